@@ -1,0 +1,193 @@
+//! The `skyfleet` binary as a user runs it.
+
+use std::process::Command;
+
+fn skyfleet(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_skyfleet"))
+        .args(args)
+        .output()
+        .expect("skyfleet runs")
+}
+
+fn eval_json(args: &[&str]) -> serde_json::Value {
+    let out = skyfleet(args);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout).unwrap();
+    assert_eq!(
+        text.trim().lines().count(),
+        1,
+        "exactly one JSON object: {text}"
+    );
+    serde_json::from_str(&text).expect("valid JSON")
+}
+
+#[test]
+fn eval_json_has_every_metric() {
+    let v = eval_json(&[
+        "eval",
+        "--preset",
+        "table1-row1",
+        "--policy",
+        "greedy",
+        "--episodes",
+        "3",
+        "--seed",
+        "4",
+        "--json",
+    ]);
+    assert_eq!(v["episodes"], 3);
+    assert!(v["decisions"].as_u64().unwrap() > 0);
+    assert!(v["decisions_per_s"].as_f64().unwrap() > 0.0);
+    for key in ["requests", "fulfilment_pct", "fleet_reward"] {
+        assert!(
+            v[key]["mean"].is_number() && v[key]["std"].is_number(),
+            "{key}"
+        );
+    }
+    assert_eq!(v["reward_by_class"].as_array().unwrap().len(), 3);
+    assert!(v["reward_by_class"][2]["mean"].is_number());
+    let sizes: Vec<u64> = v["arrivals_by_size"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_u64().unwrap())
+        .collect();
+    assert_eq!(sizes.len(), 3);
+    let fleet = v["fleet_reward"]["mean"].as_f64().unwrap();
+    let by_class: f64 = (0..3)
+        .map(|c| v["reward_by_class"][c]["mean"].as_f64().unwrap())
+        .sum();
+    assert!((fleet - by_class).abs() < 1e-6);
+    assert!(v["dropped_requests"].is_u64());
+    let pct = v["fulfilment_pct"]["mean"].as_f64().unwrap();
+    assert!((0.0..=100.0).contains(&pct));
+}
+
+#[test]
+fn same_seed_same_metrics_other_seed_other_metrics() {
+    let strip = |mut v: serde_json::Value| {
+        v.as_object_mut().unwrap().remove("decisions_per_s");
+        v.as_object_mut().unwrap().remove("seed");
+        v
+    };
+    let a = strip(eval_json(&[
+        "eval",
+        "--preset",
+        "table1-row2",
+        "--policy",
+        "random",
+        "--episodes",
+        "4",
+        "--seed",
+        "9",
+        "--json",
+    ]));
+    let b = strip(eval_json(&[
+        "eval",
+        "--preset",
+        "table1-row2",
+        "--policy",
+        "random",
+        "--episodes",
+        "4",
+        "--seed",
+        "9",
+        "--json",
+    ]));
+    let c = strip(eval_json(&[
+        "eval",
+        "--preset",
+        "table1-row2",
+        "--policy",
+        "random",
+        "--episodes",
+        "4",
+        "--seed",
+        "10",
+        "--json",
+    ]));
+    assert_eq!(a, b);
+    assert_ne!(a, c);
+}
+
+#[test]
+fn every_policy_runs_and_the_table_prints() {
+    for policy in ["random", "greedy", "odla"] {
+        let out = skyfleet(&[
+            "eval",
+            "--preset",
+            "train-oneshot",
+            "--policy",
+            policy,
+            "--episodes",
+            "2",
+        ]);
+        assert!(
+            out.status.success(),
+            "{policy}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let text = String::from_utf8(out.stdout).unwrap();
+        assert!(
+            text.contains("fulfilment %") && text.contains("fleet reward"),
+            "{text}"
+        );
+    }
+}
+
+#[test]
+fn a_bad_config_names_the_field_and_range() {
+    let dir = std::env::temp_dir().join(format!("skyfleet-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("bad.toml");
+    std::fs::write(&file, "[observation]\nk_v = 0\n").unwrap();
+    let out = skyfleet(&[
+        "eval",
+        "--config",
+        file.to_str().unwrap(),
+        "--episodes",
+        "1",
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("observation.k_v") && err.contains("1..=64"),
+        "{err}"
+    );
+    let out = skyfleet(&["eval", "--preset", "table9", "--episodes", "1"]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown preset"));
+    let out = skyfleet(&["eval", "--preset", "table1-row1", "--policy", "clever"]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown policy"));
+    // A written-out preset is a valid config file.
+    let out = skyfleet(&["show-config", "--preset", "table1-row6"]);
+    std::fs::write(&file, &out.stdout).unwrap();
+    let v = eval_json(&[
+        "eval",
+        "--config",
+        file.to_str().unwrap(),
+        "--episodes",
+        "1",
+        "--json",
+    ]);
+    assert_eq!(v["episodes"], 1);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn bench_reports_a_rate() {
+    let out = skyfleet(&[
+        "bench",
+        "--preset",
+        "train-oneshot",
+        "--seconds",
+        "0.2",
+        "--json",
+    ]);
+    assert!(out.status.success());
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(v["decisions_per_s"].as_f64().unwrap() > 0.0);
+}

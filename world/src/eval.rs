@@ -1,0 +1,258 @@
+//! In-process evaluation: play episodes with a policy and summarise them in
+//! SPEC's metrics (mean +- std over episodes).
+
+use crate::baselines::{Greedy, Odla, RandomPolicy};
+use crate::config::Config;
+use crate::observation::{ObsScratch, layout_for};
+use crate::policy::{ActionChoice, Policy, decision_key};
+use crate::world::{Decision, EpisodeStats, VehicleId, World};
+use serde::Serialize;
+use shm_schemas::{ObsBuffer, ObsReader};
+
+/// Who decides: a POSG policy from observations, or the centralised ODLA.
+pub enum Controller {
+    Posg(Box<dyn Policy>),
+    Odla(Odla),
+}
+
+/// The built-in policies by name.
+pub const BASELINES: [&str; 3] = ["random", "greedy", "odla"];
+
+impl Controller {
+    pub fn baseline(name: &str) -> Result<Controller, String> {
+        match name {
+            "random" => Ok(Controller::Posg(Box::new(RandomPolicy))),
+            "greedy" => Ok(Controller::Posg(Box::new(Greedy))),
+            "odla" => Ok(Controller::Odla(Odla::default())),
+            other => Err(format!(
+                "unknown policy `{other}`; known: {}",
+                BASELINES.join(", ")
+            )),
+        }
+    }
+}
+
+/// Plays episodes in one world, reusing every buffer between them.
+pub struct Runner {
+    pub world: World,
+    seed: u64,
+    buffers: Vec<ObsBuffer>,
+    scratch: ObsScratch,
+    choices: Vec<ActionChoice>,
+    draws: Vec<u64>,
+    decisions: Vec<(VehicleId, Decision)>,
+    deciders: Vec<VehicleId>,
+}
+
+impl Runner {
+    pub fn new(cfg: &Config, seed: u64) -> Runner {
+        Runner {
+            world: World::new(cfg.clone()),
+            seed,
+            buffers: Vec::new(),
+            scratch: ObsScratch::default(),
+            choices: Vec::new(),
+            draws: Vec::new(),
+            decisions: Vec::new(),
+            deciders: Vec::new(),
+        }
+    }
+
+    /// Plays episode `episode` (its seed derives from the run seed and this
+    /// index alone) to the end.
+    pub fn play(&mut self, controller: &mut Controller, episode: u64) -> EpisodeStats {
+        self.world.reset(self.seed, episode, 0);
+        let layout = layout_for(self.world.config());
+        let mut deciders = std::mem::take(&mut self.deciders);
+        while let Some(now) = self.world.next_deciders() {
+            deciders.clear();
+            deciders.extend_from_slice(now);
+            self.decisions.clear();
+            match controller {
+                Controller::Odla(odla) => odla.plan(&self.world, &mut self.decisions),
+                Controller::Posg(policy) => {
+                    while self.buffers.len() < deciders.len() {
+                        self.buffers.push(ObsBuffer::new(layout));
+                    }
+                    self.draws.clear();
+                    for (i, &v) in deciders.iter().enumerate() {
+                        let mut w = self.buffers[i].writer();
+                        self.world.observe(v, &mut w, &mut self.scratch);
+                        let decision = self.world.vehicles()[v as usize].decisions;
+                        self.draws
+                            .push(decision_key(self.seed, episode, v, decision));
+                    }
+                    let readers: Vec<ObsReader<'_>> = self.buffers[..deciders.len()]
+                        .iter()
+                        .map(|b| b.reader_trusted().expect("the world writes valid blocks"))
+                        .collect();
+                    policy.act_batch(&readers, &self.draws, &mut self.choices);
+                    self.decisions.extend(
+                        deciders
+                            .iter()
+                            .zip(&self.choices)
+                            .map(|(&v, c)| (v, Decision::Depot(c.depot))),
+                    );
+                }
+            }
+            self.world
+                .apply(&self.decisions)
+                .expect("baseline decisions are valid");
+        }
+        self.deciders = deciders;
+        self.world.stats().clone()
+    }
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct MeanStd {
+    pub mean: f64,
+    /// Population standard deviation (numpy's default, ddof = 0).
+    pub std: f64,
+}
+
+impl MeanStd {
+    pub fn of(xs: impl IntoIterator<Item = f64>) -> MeanStd {
+        let xs: Vec<f64> = xs.into_iter().collect();
+        if xs.is_empty() {
+            return MeanStd::default();
+        }
+        let n = xs.len() as f64;
+        let mean = xs.iter().sum::<f64>() / n;
+        let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n;
+        MeanStd {
+            mean,
+            std: var.sqrt(),
+        }
+    }
+}
+
+impl std::fmt::Display for MeanStd {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{:.1} +- {:.1}", self.mean, self.std)
+    }
+}
+
+/// SPEC's evaluation metrics over a set of episodes.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct EvalReport {
+    pub policy: String,
+    pub episodes: u64,
+    pub decisions: u64,
+    pub decisions_per_s: f64,
+    pub requests: MeanStd,
+    pub fulfilment_pct: MeanStd,
+    pub fleet_reward: MeanStd,
+    pub reward_by_class: [MeanStd; 3],
+    pub arrivals_by_size: [u64; 3],
+    /// Every drawn request by size, dropped ones included (policy-free).
+    pub arrivals_drawn_by_size: [u64; 3],
+    pub dropped_requests: u64,
+    pub delivered: u64,
+    pub seed: u64,
+}
+
+impl EvalReport {
+    pub fn from_episodes(
+        policy: &str,
+        seed: u64,
+        stats: &[EpisodeStats],
+        seconds: f64,
+    ) -> EvalReport {
+        let decisions: u64 = stats.iter().map(|s| s.decisions).sum();
+        let sum3 = |f: fn(&EpisodeStats) -> [u64; 3]| {
+            stats.iter().fold([0u64; 3], |acc, s| {
+                let x = f(s);
+                [acc[0] + x[0], acc[1] + x[1], acc[2] + x[2]]
+            })
+        };
+        let arrivals_by_size = sum3(|s| s.arrivals_by_size);
+        let arrivals_drawn_by_size = sum3(|s| s.drawn_by_size);
+        EvalReport {
+            policy: policy.to_string(),
+            episodes: stats.len() as u64,
+            decisions,
+            decisions_per_s: if seconds > 0.0 {
+                decisions as f64 / seconds
+            } else {
+                0.0
+            },
+            requests: MeanStd::of(stats.iter().map(|s| s.requests as f64)),
+            fulfilment_pct: MeanStd::of(stats.iter().map(|s| s.fulfilment_pct())),
+            fleet_reward: MeanStd::of(stats.iter().map(|s| s.fleet_reward)),
+            reward_by_class: [0, 1, 2]
+                .map(|c| MeanStd::of(stats.iter().map(|s| s.reward_by_class[c]))),
+            arrivals_by_size,
+            arrivals_drawn_by_size,
+            dropped_requests: stats.iter().map(|s| s.dropped).sum(),
+            delivered: stats.iter().map(|s| s.delivered).sum(),
+            seed,
+        }
+    }
+
+    /// Percent of entered requests of each size.
+    pub fn arrival_split_pct(&self) -> [f64; 3] {
+        let total: u64 = self.arrivals_by_size.iter().sum();
+        self.arrivals_by_size.map(|n| {
+            if total == 0 {
+                0.0
+            } else {
+                100.0 * n as f64 / total as f64
+            }
+        })
+    }
+}
+
+impl std::fmt::Display for EvalReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let split = self.arrival_split_pct();
+        writeln!(f, "policy            {}", self.policy)?;
+        writeln!(f, "episodes          {}", self.episodes)?;
+        writeln!(
+            f,
+            "decisions         {} ({:.0}/s)",
+            self.decisions, self.decisions_per_s
+        )?;
+        writeln!(f, "payload requests  {}", self.requests)?;
+        writeln!(f, "fulfilment %      {}", self.fulfilment_pct)?;
+        writeln!(f, "fleet reward      {}", self.fleet_reward)?;
+        for (c, r) in self.reward_by_class.iter().enumerate() {
+            writeln!(f, "reward V{}         {}", c + 1, r)?;
+        }
+        writeln!(
+            f,
+            "arrivals by size  {} / {} / {}  ({:.1} / {:.1} / {:.1} %)",
+            self.arrivals_by_size[0],
+            self.arrivals_by_size[1],
+            self.arrivals_by_size[2],
+            split[0],
+            split[1],
+            split[2]
+        )?;
+        write!(f, "dropped requests  {}", self.dropped_requests)
+    }
+}
+
+/// Plays episodes `0..episodes` in-process; `progress` is called after each.
+pub fn evaluate(
+    cfg: &Config,
+    policy: &str,
+    episodes: u64,
+    seed: u64,
+    mut progress: impl FnMut(u64),
+) -> Result<EvalReport, String> {
+    let mut controller = Controller::baseline(policy)?;
+    let mut runner = Runner::new(cfg, seed);
+    let start = std::time::Instant::now();
+    let mut stats = Vec::with_capacity(episodes as usize);
+    for e in 0..episodes {
+        stats.push(runner.play(&mut controller, e));
+        progress(e + 1);
+    }
+    Ok(EvalReport::from_episodes(
+        policy,
+        seed,
+        &stats,
+        start.elapsed().as_secs_f64(),
+    ))
+}
