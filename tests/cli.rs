@@ -74,42 +74,21 @@ fn same_seed_same_metrics_other_seed_other_metrics() {
         v.as_object_mut().unwrap().remove("seed");
         v
     };
-    let a = strip(eval_json(&[
-        "eval",
-        "--preset",
-        "table1-row2",
-        "--policy",
-        "random",
-        "--episodes",
-        "4",
-        "--seed",
-        "9",
-        "--json",
-    ]));
-    let b = strip(eval_json(&[
-        "eval",
-        "--preset",
-        "table1-row2",
-        "--policy",
-        "random",
-        "--episodes",
-        "4",
-        "--seed",
-        "9",
-        "--json",
-    ]));
-    let c = strip(eval_json(&[
-        "eval",
-        "--preset",
-        "table1-row2",
-        "--policy",
-        "random",
-        "--episodes",
-        "4",
-        "--seed",
-        "10",
-        "--json",
-    ]));
+    let run = |seed: &str| {
+        strip(eval_json(&[
+            "eval",
+            "--preset",
+            "table1-row2",
+            "--policy",
+            "random",
+            "--episodes",
+            "4",
+            "--seed",
+            seed,
+            "--json",
+        ]))
+    };
+    let (a, b, c) = (run("9"), run("9"), run("10"));
     assert_eq!(a, b);
     assert_ne!(a, c);
 }

@@ -152,28 +152,10 @@ impl World {
             flags |= FLAG_MASK_FALLBACK;
         }
 
-        // communicates: all ordered pairs of V_v, self loops included.
-        let mut e = 0;
-        for i in 0..nv {
-            for j in 0..nv {
-                s.communicates[e] = Edge {
-                    src: i as u16,
-                    dst: j as u16,
-                };
-                e += 1;
-            }
-        }
+        // communicates: all ordered pairs of V_v, self loops included;
         // visits: every vehicle of V_v to every depot of D.
-        let mut e = 0;
-        for i in 0..nv {
-            for d in 0..nd {
-                s.visits[e] = Edge {
-                    src: i as u16,
-                    dst: d as u16,
-                };
-                e += 1;
-            }
-        }
+        all_pairs(s.communicates, nv, nv);
+        all_pairs(s.visits, nv, nd);
 
         let veh = &vehicles[ego];
         ObsWriter::stamp_header(h, &layout);
@@ -193,5 +175,15 @@ impl World {
         h.n_assigned_to = n_assigned as u32;
         h.n_depends = np as u32;
         h.prev_reward = veh.last_reward as f32;
+    }
+}
+
+/// Writes every (src, dst) of `0..n_src x 0..n_dst`, src-major.
+fn all_pairs(out: &mut [Edge], n_src: usize, n_dst: usize) {
+    for (e, slot) in out[..n_src * n_dst].iter_mut().enumerate() {
+        *slot = Edge {
+            src: (e / n_dst) as u16,
+            dst: (e % n_dst) as u16,
+        };
     }
 }
