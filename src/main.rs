@@ -1,5 +1,7 @@
 //! `skyfleet`: the launcher and command line of the simulator-and-trainer.
 
+mod render;
+
 use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
@@ -25,6 +27,26 @@ enum Command {
     ShowConfig(WorldArgs),
     /// Measure the in-process world's decisions per second on one core.
     Bench(BenchArgs),
+    /// Render the world at an active timestep of an episode as SVG.
+    Snapshot(SnapshotArgs),
+}
+
+#[derive(Args)]
+struct SnapshotArgs {
+    #[command(flatten)]
+    world: WorldChoice,
+    /// random | greedy | odla: who plays up to the snapshot.
+    #[arg(long, default_value = "greedy")]
+    policy: String,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long, default_value_t = 0)]
+    episode: u64,
+    /// The first active timestep at or after this dt is drawn.
+    #[arg(long, default_value_t = 0)]
+    time: u32,
+    #[arg(long, default_value = "world.svg")]
+    out: PathBuf,
 }
 
 #[derive(Args)]
@@ -153,12 +175,41 @@ fn bench(args: &BenchArgs) -> Result<(), String> {
     Ok(())
 }
 
+fn snapshot(args: &SnapshotArgs) -> Result<(), String> {
+    let cfg = load(&args.world)?;
+    let mut controller = world::Controller::baseline(&args.policy)?;
+    let mut runner = world::Runner::new(&cfg, args.seed);
+    if !runner.play_until(&mut controller, args.episode, args.time) {
+        return Err(format!(
+            "episode {} ended at t = {} before t = {}",
+            args.episode,
+            runner.world.stats().end_time,
+            args.time
+        ));
+    }
+    let w = &runner.world;
+    let s = w.stats();
+    let title = format!(
+        "episode {} t = {}  requests {}  delivered {}  fleet reward {:.1}  ({})",
+        args.episode,
+        w.time(),
+        s.requests,
+        s.delivered,
+        s.fleet_reward,
+        args.policy
+    );
+    render::snapshot_svg(w, &title, &args.out)?;
+    println!("wrote {}", args.out.display());
+    Ok(())
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Eval(args) => eval(args),
         Command::ShowConfig(args) => load(&args.world).map(|cfg| print!("{}", cfg.to_toml())),
         Command::Bench(args) => bench(args),
+        Command::Snapshot(args) => snapshot(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

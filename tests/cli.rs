@@ -170,3 +170,39 @@ fn bench_reports_a_rate() {
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert!(v["decisions_per_s"].as_f64().unwrap() > 0.0);
 }
+
+#[test]
+fn snapshot_renders_the_world_as_svg() {
+    let file = std::env::temp_dir().join(format!("skyfleet-snap-{}.svg", std::process::id()));
+    let out = skyfleet(&[
+        "snapshot",
+        "--preset",
+        "table1-row1",
+        "--time",
+        "60",
+        "--out",
+        file.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let svg = std::fs::read_to_string(&file).unwrap();
+    assert!(
+        svg.starts_with("<svg") && svg.contains("D4 [") && svg.contains("v5"),
+        "{}",
+        &svg[..200]
+    );
+    std::fs::remove_file(&file).ok();
+    let out = skyfleet(&[
+        "snapshot",
+        "--preset",
+        "train-oneshot",
+        "--time",
+        "5000",
+        "--out",
+        "/dev/null",
+    ]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("ended at"));
+}

@@ -62,45 +62,65 @@ impl Runner {
     /// index alone) to the end.
     pub fn play(&mut self, controller: &mut Controller, episode: u64) -> EpisodeStats {
         self.world.reset(self.seed, episode, 0);
-        let layout = layout_for(self.world.config());
-        let mut deciders = std::mem::take(&mut self.deciders);
-        while let Some(now) = self.world.next_deciders() {
-            deciders.clear();
-            deciders.extend_from_slice(now);
-            self.decisions.clear();
-            match controller {
-                Controller::Odla(odla) => odla.plan(&self.world, &mut self.decisions),
-                Controller::Posg(policy) => {
-                    while self.buffers.len() < deciders.len() {
-                        self.buffers.push(ObsBuffer::new(layout));
-                    }
-                    self.draws.clear();
-                    for (i, &v) in deciders.iter().enumerate() {
-                        let mut w = self.buffers[i].writer();
-                        self.world.observe(v, &mut w, &mut self.scratch);
-                        let decision = self.world.vehicles()[v as usize].decisions;
-                        self.draws
-                            .push(decision_key(self.seed, episode, v, decision));
-                    }
-                    let readers: Vec<ObsReader<'_>> = self.buffers[..deciders.len()]
-                        .iter()
-                        .map(|b| b.reader_trusted().expect("the world writes valid blocks"))
-                        .collect();
-                    policy.act_batch(&readers, &self.draws, &mut self.choices);
-                    self.decisions.extend(
-                        deciders
-                            .iter()
-                            .zip(&self.choices)
-                            .map(|(&v, c)| (v, Decision::Depot(c.depot))),
-                    );
-                }
-            }
-            self.world
-                .apply(&self.decisions)
-                .expect("baseline decisions are valid");
+        while self.world.next_deciders().is_some() {
+            self.decide(controller);
         }
-        self.deciders = deciders;
         self.world.stats().clone()
+    }
+
+    /// Decides for every vehicle deciding at the current active timestep
+    /// (after `world.next_deciders()` returned them) and applies it.
+    pub fn decide(&mut self, controller: &mut Controller) {
+        let episode = self.world.episode();
+        let mut deciders = std::mem::take(&mut self.deciders);
+        deciders.clear();
+        deciders.extend_from_slice(self.world.deciders());
+        self.decisions.clear();
+        match controller {
+            Controller::Odla(odla) => odla.plan(&self.world, &mut self.decisions),
+            Controller::Posg(policy) => {
+                let layout = layout_for(self.world.config());
+                while self.buffers.len() < deciders.len() {
+                    self.buffers.push(ObsBuffer::new(layout));
+                }
+                self.draws.clear();
+                for (i, &v) in deciders.iter().enumerate() {
+                    let mut w = self.buffers[i].writer();
+                    self.world.observe(v, &mut w, &mut self.scratch);
+                    let decision = self.world.vehicles()[v as usize].decisions;
+                    self.draws
+                        .push(decision_key(self.seed, episode, v, decision));
+                }
+                let readers: Vec<ObsReader<'_>> = self.buffers[..deciders.len()]
+                    .iter()
+                    .map(|b| b.reader_trusted().expect("the world writes valid blocks"))
+                    .collect();
+                policy.act_batch(&readers, &self.draws, &mut self.choices);
+                self.decisions.extend(
+                    deciders
+                        .iter()
+                        .zip(&self.choices)
+                        .map(|(&v, c)| (v, Decision::Depot(c.depot))),
+                );
+            }
+        }
+        self.world
+            .apply(&self.decisions)
+            .expect("baseline decisions are valid");
+        self.deciders = deciders;
+    }
+
+    /// Starts episode `episode` and plays it up to the first active timestep
+    /// at or after `time`, without deciding there; false if it ended first.
+    pub fn play_until(&mut self, controller: &mut Controller, episode: u64, time: u32) -> bool {
+        self.world.reset(self.seed, episode, 0);
+        while self.world.next_deciders().is_some() {
+            if self.world.time() >= time {
+                return true;
+            }
+            self.decide(controller);
+        }
+        false
     }
 }
 
