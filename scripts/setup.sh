@@ -1,7 +1,15 @@
 #!/usr/bin/env bash
-# Idempotent set-up for a fresh machine that has only the Rust toolchain.
-# Today the build needs nothing beyond cargo; the shared-memory issue adds the
-# Python agent's venv here and the policy issue adds Debian's software Vulkan.
+# Idempotent set-up for a fresh machine that has only the Rust toolchain:
+# a Python venv (.venv) with the iceoryx2 wheel for the example Python agent.
+# Fast when already done.
 set -euo pipefail
+cd "$(dirname "$0")/.."
 command -v cargo >/dev/null || { echo "setup: cargo is missing: install the Rust toolchain (rustup)" >&2; exit 1; }
-echo "setup: $(cargo --version)"
+ICEORYX2_PY=0.10.0
+if ! .venv/bin/python -c "import iceoryx2, sys; sys.exit(0)" 2>/dev/null \
+   || [ "$(.venv/bin/python -c 'import importlib.metadata as m; print(m.version("iceoryx2"))' 2>/dev/null)" != "$ICEORYX2_PY" ]; then
+  command -v python3 >/dev/null || { apt-get update -qq && apt-get install -y -qq python3 python3-venv; }
+  python3 -m venv .venv 2>/dev/null || { apt-get update -qq && apt-get install -y -qq python3-venv && python3 -m venv .venv; }
+  .venv/bin/python -m pip install -q --disable-pip-version-check "iceoryx2==$ICEORYX2_PY"
+fi
+echo "setup: $(cargo --version); python agent: $(.venv/bin/python -c 'import importlib.metadata as m; print("iceoryx2", m.version("iceoryx2"))')"

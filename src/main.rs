@@ -1,6 +1,7 @@
 //! `skyfleet`: the launcher and command line of the simulator-and-trainer.
 
 mod render;
+mod rollout;
 
 use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -29,6 +30,54 @@ enum Command {
     Bench(BenchArgs),
     /// Render the world at an active timestep of an episode as SVG.
     Snapshot(SnapshotArgs),
+    /// Play episodes over shared memory: env-daemon and W agent processes.
+    Rollout(RolloutArgs),
+    /// Print the wire schema: version, layout hash and, for a world, every section's offset.
+    Schema(WorldArgs),
+}
+
+#[derive(Args)]
+struct RolloutArgs {
+    #[command(flatten)]
+    world: WorldChoice,
+    /// Agent processes, one shard of the worlds each.
+    #[arg(long, default_value_t = 1)]
+    workers: u32,
+    /// Worlds played at once (at least one per worker).
+    #[arg(long, default_value_t = 4)]
+    envs: u32,
+    /// Daemon threads stepping the worlds.
+    #[arg(long, default_value_t = 1)]
+    threads: u32,
+    /// random | greedy (what agent-worker runs; passed to --agent-cmd as SKYFLEET_POLICY)
+    #[arg(long, default_value = "greedy")]
+    policy: String,
+    #[arg(long, default_value_t = 20)]
+    episodes: u64,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Start this command for each worker slot instead of agent-worker;
+    /// `--run-id R --shard S` are appended (and set as SKYFLEET_RUN_ID, SKYFLEET_SHARD).
+    #[arg(long)]
+    agent_cmd: Option<String>,
+    /// Names the run's services (default: a fresh id).
+    #[arg(long)]
+    run_id: Option<String>,
+    /// An observation unanswered this long gets the fallback action.
+    #[arg(long, default_value_t = 2000)]
+    action_timeout_ms: u64,
+    /// Spin instead of sleeping on events (benchmarks).
+    #[arg(long)]
+    busy_poll: bool,
+    /// Print exactly one JSON object on stdout.
+    #[arg(long)]
+    json: bool,
+    /// Test hook: extra arguments for each agent-worker.
+    #[arg(long, hide = true, allow_hyphen_values = true)]
+    agent_arg: Vec<String>,
+    /// Test hook: extra arguments for env-daemon.
+    #[arg(long, hide = true, allow_hyphen_values = true)]
+    daemon_arg: Vec<String>,
 }
 
 #[derive(Args)]
@@ -203,6 +252,96 @@ fn snapshot(args: &SnapshotArgs) -> Result<(), String> {
     Ok(())
 }
 
+fn rollout(args: &RolloutArgs) -> Result<(), String> {
+    let cfg = load(&args.world)?;
+    if args.policy != "random" && args.policy != "greedy" && args.agent_cmd.is_none() {
+        return Err(format!(
+            "unknown policy `{}` for agent-worker; known: random, greedy",
+            args.policy
+        ));
+    }
+    let world_args = match (&args.world.preset, &args.world.config) {
+        (Some(p), _) => vec!["--preset".to_string(), p.clone()],
+        (None, Some(f)) => vec!["--config".to_string(), f.display().to_string()],
+        (None, None) => unreachable!("clap requires one"),
+    };
+    let plan = rollout::Rollout {
+        world_args,
+        workers: args.workers,
+        envs: args.envs,
+        threads: args.threads,
+        policy: args.policy.clone(),
+        episodes: args.episodes,
+        seed: args.seed,
+        agent_cmd: args.agent_cmd.clone(),
+        run_id: args.run_id.clone(),
+        action_timeout_ms: args.action_timeout_ms,
+        busy_poll: args.busy_poll,
+        agent_args: args.agent_arg.clone(),
+        daemon_args: args.daemon_arg.clone(),
+    };
+    let _ = cfg;
+    let bar = progress_bar(args.episodes, "episodes", args.json);
+    let result = rollout::run(&plan, &bar);
+    bar.finish_and_clear();
+    let result = result?;
+    let mut report = result["report"].clone();
+    let obj = report
+        .as_object_mut()
+        .ok_or("env-daemon's result has no report")?;
+    obj.insert("workers".into(), args.workers.into());
+    obj.insert("envs".into(), args.envs.into());
+    obj.insert("rejected".into(), result["rejected"].clone());
+    if args.json {
+        println!("{report}");
+    } else {
+        let r: world::EvalReport =
+            serde_json::from_value(result["report"].clone()).map_err(|e| e.to_string())?;
+        if let Some(p) = &args.world.preset {
+            println!("preset            {p}");
+        }
+        println!("workers           {} ({} worlds)", args.workers, args.envs);
+        println!("{r}");
+        println!("rejected actions  {}", result["rejected"]);
+    }
+    Ok(())
+}
+
+fn schema(args: &WorldArgs) -> Result<(), String> {
+    let cfg = load(&args.world)?;
+    let layout = world::observation::layout_for(&cfg);
+    println!("schema_version {}", shm_schemas::SCHEMA_VERSION);
+    println!("layout_hash    {:#018x}", shm_schemas::LAYOUT_HASH);
+    let c = layout.capacity;
+    println!(
+        "capacity       vehicles {} depots {} payloads {}",
+        c.vehicles, c.depots, c.payloads
+    );
+    println!(
+        "block          {} bytes ({} u64 words)",
+        layout.total_bytes,
+        layout.words()
+    );
+    let sections = [
+        ("vehicle_features", layout.vehicle_features),
+        ("vehicle_ids", layout.vehicle_ids),
+        ("depot_features", layout.depot_features),
+        ("depot_in_view", layout.depot_in_view),
+        ("action_mask", layout.action_mask),
+        ("payload_features", layout.payload_features),
+        ("payload_ids", layout.payload_ids),
+        ("communicates", layout.communicates),
+        ("visits", layout.visits),
+        ("has", layout.has),
+        ("assigned_to", layout.assigned_to),
+        ("depends", layout.depends),
+    ];
+    for (name, s) in sections {
+        println!("  {name:<17} offset {:>6}  bytes {:>6}", s.offset, s.len);
+    }
+    Ok(())
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.command {
@@ -210,6 +349,8 @@ fn main() -> ExitCode {
         Command::ShowConfig(args) => load(&args.world).map(|cfg| print!("{}", cfg.to_toml())),
         Command::Bench(args) => bench(args),
         Command::Snapshot(args) => snapshot(args),
+        Command::Rollout(args) => rollout(args),
+        Command::Schema(args) => schema(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,11 +1,296 @@
-//! agent-worker: will read its shard's observations from shared memory, run a
-//! policy in batches and send actions back (issue 4; learned policies, issue
-//! 3). Until then it refuses to run rather than pretend.
+//! agent-worker: the policy side of a multi-process rollout. It reads the
+//! run's metadata and checks the schema, greets the daemon, then, each time
+//! its shard's observations are ready, reads every pending one in place,
+//! decides for all of them in one batch and sends one batch of actions back.
 
-fn main() -> std::process::ExitCode {
-    eprintln!(
-        "agent-worker: the shared-memory rollout path is not built yet (issue 4); \
-         use `skyfleet eval` for in-process episodes"
-    );
-    std::process::ExitCode::from(2)
+use clap::{Parser, ValueEnum};
+use iceoryx2::prelude::*;
+use shm_schemas::run::{self, ACTION_WORDS, EVENT_ACTIONS_READY, EVENT_STOP, Hello, RunMeta};
+use shm_schemas::transport::{self, Liveness};
+use shm_schemas::{ActionRecord, LAYOUT_HASH, ObsReader, SCHEMA_VERSION};
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+use world::baselines::{Greedy, RandomPolicy};
+use world::{ActionChoice, Policy, decision_key};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum Misbehave {
+    UnknownWorld,
+    UnknownVehicle,
+    BadDepot,
+    Duplicate,
+    /// Never answers vehicle 0.
+    Silent,
+    /// Answers everything twice as late as the daemon's timeout.
+    Late,
+}
+
+#[derive(Parser)]
+#[command(
+    name = "agent-worker",
+    version,
+    about = "Runs a policy on one shard of a skyfleet run"
+)]
+struct Args {
+    #[arg(long)]
+    run_id: String,
+    #[arg(long)]
+    shard: u32,
+    /// random | greedy
+    #[arg(long, default_value = "greedy")]
+    policy: String,
+    /// Spin instead of sleeping on events (benchmarks only).
+    #[arg(long)]
+    busy_poll: bool,
+    /// Test hook: greet with another layout hash.
+    #[arg(long, hide = true)]
+    pretend_layout_hash: Option<u64>,
+    /// Test hook: send bad actions of this kind.
+    #[arg(long, hide = true, value_enum)]
+    misbehave: Option<Misbehave>,
+    /// With --misbehave late: how long to hold each batch.
+    #[arg(long, hide = true, default_value_t = 0)]
+    delay_ms: u64,
+}
+
+fn main() -> ExitCode {
+    let args = Args::parse();
+    match serve(&args) {
+        Ok(n) => {
+            eprintln!(
+                "agent-worker shard {}: done after {n} decisions",
+                args.shard
+            );
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("agent-worker shard {}: {e}", args.shard);
+            ExitCode::from(1)
+        }
+    }
+}
+
+fn policy(name: &str) -> Result<Box<dyn Policy>, String> {
+    match name {
+        "random" => Ok(Box::new(RandomPolicy)),
+        "greedy" => Ok(Box::new(Greedy)),
+        other => Err(format!(
+            "unknown policy `{other}` (agent-worker runs random or greedy)"
+        )),
+    }
+}
+
+/// Reads the run's metadata, waiting up to 30 s for the daemon to publish it.
+fn read_meta(node: &Node<transport::Ipc>, run_id: &str) -> Result<RunMeta, String> {
+    let t0 = Instant::now();
+    let name = run::meta_service(run_id);
+    let service = loop {
+        match transport::open_bytes(node, &name) {
+            Ok(s) => break s,
+            Err(e) if t0.elapsed() > Duration::from_secs(30) => return Err(e),
+            Err(_) => node
+                .wait(Duration::from_millis(10))
+                .map_err(|_| "interrupted".to_string())?,
+        }
+    };
+    let sub = service
+        .subscriber_builder()
+        .create()
+        .map_err(transport::ctx("metadata subscriber"))?;
+    loop {
+        if let Some(sample) = sub.receive().map_err(transport::ctx("reading metadata"))? {
+            return serde_json::from_slice(sample.payload())
+                .map_err(|e| format!("metadata is not valid JSON: {e}"));
+        }
+        if t0.elapsed() > Duration::from_secs(30) {
+            return Err(format!("no metadata on {name} within 30 s"));
+        }
+        node.wait(Duration::from_millis(5))
+            .map_err(|_| "interrupted".to_string())?;
+    }
+}
+
+fn serve(args: &Args) -> Result<u64, String> {
+    let mut policy = policy(&args.policy)?;
+    let node = transport::node(&run::agent_node(&args.run_id, args.shard))?;
+    let meta = read_meta(&node, &args.run_id)?;
+    let our_hash = args.pretend_layout_hash.unwrap_or(LAYOUT_HASH);
+    if args.pretend_layout_hash.is_none() {
+        if let Some(why) = run::check_schema(
+            SCHEMA_VERSION,
+            our_hash,
+            meta.schema_version,
+            meta.layout_hash,
+        ) {
+            return Err(format!("refused to join run {}: {why}", meta.run_id));
+        }
+    }
+    if args.shard >= meta.shards {
+        return Err(format!(
+            "shard {} does not exist: the run has {} shards",
+            args.shard, meta.shards
+        ));
+    }
+    let obs = transport::open_words(&node, &run::obs_service(&args.run_id, args.shard))?;
+    let actions = transport::open_words(&node, &run::actions_service(&args.run_id, args.shard))?;
+    let obs_ready = transport::open_event(&node, &run::obs_ready_event(&args.run_id, args.shard))?;
+    let actions_ready =
+        transport::open_event(&node, &run::actions_ready_event(&args.run_id, args.shard))?;
+    let sub = obs
+        .subscriber_builder()
+        .create()
+        .map_err(transport::ctx("observation subscriber"))?;
+    let max_batch = obs.static_config().subscriber_max_borrowed_samples();
+    let publisher = actions
+        .publisher_builder()
+        .initial_max_slice_len(max_batch * ACTION_WORDS)
+        .allocation_strategy(AllocationStrategy::PowerOfTwo)
+        .create()
+        .map_err(transport::ctx("action publisher"))?;
+    let listener = obs_ready
+        .listener_builder()
+        .create()
+        .map_err(transport::ctx("obs-ready listener"))?;
+    let notifier = actions_ready
+        .notifier_builder()
+        .create()
+        .map_err(transport::ctx("actions-ready notifier"))?;
+
+    let hello = Hello {
+        run_id: args.run_id.clone(),
+        shard: args.shard,
+        schema_version: SCHEMA_VERSION,
+        layout_hash: our_hash,
+        pid: std::process::id(),
+        agent: format!("agent-worker {}", args.policy),
+    };
+    let hello_service = transport::open_bytes(&node, &run::hello_service(&args.run_id))?;
+    let hello_pub = hello_service
+        .publisher_builder()
+        .initial_max_slice_len(4096)
+        .create()
+        .map_err(transport::ctx("hello publisher"))?;
+    transport::send_bytes(
+        &hello_pub,
+        serde_json::to_string(&hello)
+            .expect("hello serialises")
+            .as_bytes(),
+    )?;
+
+    let daemon = [run::daemon_node(&args.run_id)];
+    let mut last_check = Instant::now();
+    let mut decisions = 0u64;
+    let mut samples = Vec::with_capacity(max_batch);
+    let mut draws = Vec::with_capacity(max_batch);
+    let mut choices: Vec<ActionChoice> = Vec::with_capacity(max_batch);
+    let mut stop = false;
+    while !stop {
+        if args.busy_poll {
+            let _ = listener.try_wait(|e| stop |= e.id.as_value() == EVENT_STOP);
+        } else {
+            listener
+                .timed_wait(
+                    |e| stop |= e.id.as_value() == EVENT_STOP,
+                    Duration::from_millis(100),
+                )
+                .map_err(transport::ctx("waiting for observations"))?;
+        }
+        if node.wait(Duration::ZERO).is_err() {
+            return Err("interrupted (SIGINT or SIGTERM)".into());
+        }
+        while samples.len() < max_batch {
+            match sub
+                .receive()
+                .map_err(transport::ctx("receiving observations"))?
+            {
+                Some(s) => samples.push(s),
+                None => break,
+            }
+        }
+        if samples.is_empty() {
+            if last_check.elapsed() > Duration::from_millis(250) {
+                last_check = Instant::now();
+                // Two looks 100 ms apart, so a node list caught mid-update does not count.
+                if transport::liveness(&daemon)[0] != Liveness::Alive {
+                    std::thread::sleep(Duration::from_millis(100));
+                    let _ = listener.try_wait(|e| stop |= e.id.as_value() == EVENT_STOP);
+                    if !stop && transport::liveness(&daemon)[0] != Liveness::Alive {
+                        return Err("the daemon is gone; exiting".into());
+                    }
+                }
+            }
+            continue;
+        }
+        let mut readers = Vec::with_capacity(samples.len());
+        for s in &samples {
+            match ObsReader::new(bytemuck::cast_slice(s.payload())) {
+                Ok(r) => readers.push(r),
+                Err(e) => eprintln!(
+                    "agent-worker shard {}: skipped an observation: {e}",
+                    args.shard
+                ),
+            }
+        }
+        draws.clear();
+        draws.extend(readers.iter().map(|r| {
+            let h = r.header();
+            decision_key(meta.seed, h.episode, h.vehicle, h.decision)
+        }));
+        policy.act_batch(&readers, &draws, &mut choices);
+        let mut records: Vec<ActionRecord> = readers
+            .iter()
+            .zip(&choices)
+            .map(|(r, c)| {
+                let h = r.header();
+                ActionRecord {
+                    episode: h.episode,
+                    world: h.world,
+                    vehicle: h.vehicle,
+                    decision: h.decision,
+                    depot: c.depot as u32,
+                    log_prob: c.log_prob,
+                    value: c.value,
+                    policy_version: 0,
+                    _reserved: 0,
+                }
+            })
+            .collect();
+        decisions += records.len() as u64;
+        drop(readers);
+        samples.clear();
+        if let Some(m) = args.misbehave {
+            misbehave(m, &mut records, &meta, args.delay_ms);
+        }
+        if records.is_empty() {
+            continue;
+        }
+        let words: &[u64] = bytemuck::cast_slice(&records);
+        let sample = publisher
+            .loan_slice_uninit(words.len())
+            .map_err(transport::ctx("loaning actions"))?;
+        let sample = sample.write_from_fn(|i| words[i]);
+        sample.send().map_err(transport::ctx("sending actions"))?;
+        notifier
+            .notify_with_custom_event_id(EventId::new(EVENT_ACTIONS_READY))
+            .map_err(transport::ctx("notifying actions-ready"))?;
+    }
+    Ok(decisions)
+}
+
+/// Spoils a batch the way a buggy agent would (for the daemon's tests).
+fn misbehave(m: Misbehave, records: &mut Vec<ActionRecord>, meta: &RunMeta, delay_ms: u64) {
+    match m {
+        Misbehave::UnknownWorld => records.push(ActionRecord {
+            world: meta.worlds + 7,
+            ..records[0]
+        }),
+        Misbehave::UnknownVehicle => records.push(ActionRecord {
+            vehicle: meta.n_vehicles + 3,
+            ..records[0]
+        }),
+        Misbehave::BadDepot => records[0].depot = meta.n_depots + 1,
+        Misbehave::Duplicate => records.push(records[0]),
+        Misbehave::Silent => records.retain(|r| r.vehicle != 0),
+        Misbehave::Late => std::thread::sleep(Duration::from_millis(delay_ms)),
+    }
 }

@@ -1,12 +1,98 @@
-//! env-daemon: will advance many worlds and publish each deciding vehicle's
-//! HIG over iceoryx2 shared memory (issue 4). The world it runs is the
-//! `world` crate; until the shared-memory path lands this binary refuses to
-//! run rather than pretend.
+//! env-daemon: the world side of a multi-process rollout. Usually started by
+//! `skyfleet rollout`; its stdout carries `progress N` lines and one final
+//! `result {json}` line, its stderr the log.
 
-fn main() -> std::process::ExitCode {
-    eprintln!(
-        "env-daemon: the shared-memory rollout path is not built yet (issue 4); \
-         use `skyfleet eval` for in-process episodes"
-    );
-    std::process::ExitCode::from(2)
+use clap::Parser;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+use world::Config;
+
+#[derive(Parser)]
+#[command(
+    name = "env-daemon",
+    version,
+    about = "Advances AAM worlds and serves their observations over shared memory"
+)]
+struct Args {
+    /// Names every service of the run.
+    #[arg(long)]
+    run_id: String,
+    #[arg(long, conflicts_with = "config")]
+    preset: Option<String>,
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Shards, one agent each.
+    #[arg(long, default_value_t = 1)]
+    workers: u32,
+    /// Worlds played at once (world i belongs to shard i % workers).
+    #[arg(long, default_value_t = 1)]
+    envs: u32,
+    /// Threads stepping the worlds (each owns whole shards).
+    #[arg(long, default_value_t = 1)]
+    threads: u32,
+    #[arg(long, default_value_t = 20)]
+    episodes: u64,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// The policy the agents run, for the report.
+    #[arg(long, default_value = "agent")]
+    policy_name: String,
+    /// An observation not answered within this long gets the fallback action.
+    #[arg(long, default_value_t = 2000)]
+    action_timeout_ms: u64,
+    /// How long to wait for every agent's hello.
+    #[arg(long, default_value_t = 30000)]
+    hello_timeout_ms: u64,
+    /// Spin instead of sleeping on events (benchmarks only).
+    #[arg(long)]
+    busy_poll: bool,
+    /// Test hook: announce a different layout hash.
+    #[arg(long, hide = true)]
+    pretend_layout_hash: Option<u64>,
+}
+
+fn main() -> ExitCode {
+    let a = Args::parse();
+    let config = match (&a.preset, &a.config) {
+        (Some(p), _) => Config::preset(p),
+        (None, Some(f)) => Config::from_file(f),
+        (None, None) => Config::preset("table1-row2"),
+    };
+    let config = match config {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("env-daemon: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    let mut plan = match env_daemon::RunPlan::new(config, &a.run_id, a.workers, a.envs) {
+        Ok(p) => p,
+        Err(e) => {
+            eprintln!("env-daemon: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    plan.threads = a.threads.max(1);
+    plan.episodes = a.episodes;
+    plan.seed = a.seed;
+    plan.policy_name = a.policy_name.clone();
+    plan.action_timeout = Duration::from_millis(a.action_timeout_ms);
+    plan.hello_timeout = Duration::from_millis(a.hello_timeout_ms);
+    plan.busy_poll = a.busy_poll;
+    plan.pretend_layout_hash = a.pretend_layout_hash;
+    let result = env_daemon::run(&plan, |done| println!("progress {done}"));
+    match result {
+        Ok(r) => {
+            println!(
+                "result {}",
+                serde_json::to_string(&r).expect("a result serialises")
+            );
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("env-daemon: {e}");
+            ExitCode::from(1)
+        }
+    }
 }

@@ -10,6 +10,9 @@
 
 mod layout;
 mod observation;
+pub mod run;
+#[cfg(feature = "transport")]
+pub mod transport;
 
 pub use layout::{ObsCapacity, ObsLayout, Section};
 pub use observation::{

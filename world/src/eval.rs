@@ -6,7 +6,7 @@ use crate::config::Config;
 use crate::observation::{ObsScratch, layout_for};
 use crate::policy::{ActionChoice, Policy, decision_key};
 use crate::world::{Decision, EpisodeStats, VehicleId, World};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use shm_schemas::{ObsBuffer, ObsReader};
 
 /// Who decides: a POSG policy from observations, or the centralised ODLA.
@@ -124,7 +124,7 @@ impl Runner {
     }
 }
 
-#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct MeanStd {
     pub mean: f64,
     /// Population standard deviation (numpy's default, ddof = 0).
@@ -154,7 +154,7 @@ impl std::fmt::Display for MeanStd {
 }
 
 /// SPEC's evaluation metrics over a set of episodes.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EvalReport {
     pub policy: String,
     pub episodes: u64,

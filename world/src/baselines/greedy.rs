@@ -1,8 +1,8 @@
 //! Greedy: the nearest depot in view with a payload the vehicle can carry,
 //! else the nearest depot out of view (exploring), else the nearest depot.
-//! Distances are compared squared, in f32, on the observation's normalised
-//! coordinates, ties by depot id: an agent in another language that does the
-//! same arithmetic makes the same choices.
+//! Distances are compared squared, in f64 on the observation's f32
+//! normalised coordinates (each widened first), ties by depot id: any
+//! language with IEEE doubles makes exactly the same choices.
 
 use crate::policy::{ActionChoice, Policy};
 use shm_schemas::{ObsReader, norm};
@@ -22,7 +22,7 @@ impl Policy for Greedy {
 
     fn act(&mut self, obs: &ObsReader<'_>, _draw: u64) -> ActionChoice {
         let ego = obs.vehicle_features()[0];
-        let (x, y) = (ego[2], ego[3]);
+        let (x, y) = (ego[2] as f64, ego[3] as f64);
         let cap = class_of(ego[4]);
         let depots = obs.depot_features();
         let in_view = obs.depot_in_view();
@@ -34,7 +34,7 @@ impl Policy for Greedy {
             }
         }
         let dist2 = |d: usize| {
-            let (dx, dy) = (depots[d][0] - x, depots[d][1] - y);
+            let (dx, dy) = (depots[d][0] as f64 - x, depots[d][1] as f64 - y);
             dx * dx + dy * dy
         };
         let nearest = |keep: &dyn Fn(usize) -> bool| {

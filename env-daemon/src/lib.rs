@@ -1,0 +1,367 @@
+//! env-daemon: advances many worlds and publishes, for every deciding
+//! vehicle, its HIG over iceoryx2 shared memory to the agent of the world's
+//! shard; collects their actions and moves each world on as soon as its own
+//! vehicles have answered.
+//!
+//! Order of a run (docs/protocol.md): clean what crashed runs left, create
+//! every service, publish the run's metadata, wait for one hello per shard
+//! and check it, then play; at the end notify STOP on every shard.
+
+pub mod shard;
+
+use serde::Serialize;
+use shm_schemas::run::{self, Hello, RunMeta};
+use shm_schemas::transport::{self, Liveness};
+use shm_schemas::{LAYOUT_HASH, ObsLayout, SCHEMA_VERSION};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+use std::time::{Duration, Instant};
+use world::observation::layout_for;
+use world::{Config, EpisodeStats, EvalReport};
+
+/// Everything fixed about a run before it starts.
+#[derive(Clone, Debug)]
+pub struct RunPlan {
+    pub run_id: String,
+    pub config: Config,
+    pub layout: ObsLayout,
+    pub shards: u32,
+    pub worlds: u32,
+    pub threads: u32,
+    pub episodes: u64,
+    pub seed: u64,
+    pub policy_name: String,
+    pub action_timeout: Duration,
+    pub hello_timeout: Duration,
+    pub busy_poll: bool,
+    /// Test hook: stamp this layout hash into the metadata and every block.
+    pub pretend_layout_hash: Option<u64>,
+}
+
+impl RunPlan {
+    pub fn meta(&self) -> RunMeta {
+        RunMeta {
+            run_id: self.run_id.clone(),
+            schema_version: SCHEMA_VERSION,
+            layout_hash: self.pretend_layout_hash.unwrap_or(LAYOUT_HASH),
+            obs_words: self.layout.words(),
+            cap_vehicles: self.layout.capacity.vehicles,
+            cap_depots: self.layout.capacity.depots,
+            cap_payloads: self.layout.capacity.payloads,
+            shards: self.shards,
+            worlds: self.worlds,
+            n_vehicles: self.config.n_vehicles(),
+            n_depots: self.config.world.depots,
+            seed: self.seed,
+            episodes: self.episodes,
+            config_toml: self.config.to_toml(),
+        }
+    }
+}
+
+/// State the daemon's threads share.
+#[derive(Default)]
+pub struct SharedRun {
+    pub next_episode: AtomicU64,
+    pub episodes_done: AtomicU64,
+    pub services_ready: AtomicUsize,
+    pub go: AtomicBool,
+    abort: AtomicBool,
+    reason: Mutex<Option<String>>,
+    /// When the handshake ended and play began.
+    started: Mutex<Option<Instant>>,
+}
+
+impl SharedRun {
+    pub fn abort(&self, why: String) {
+        let mut r = self.reason.lock().expect("no thread panics holding it");
+        if r.is_none() {
+            *r = Some(why);
+        }
+        self.abort.store(true, Ordering::SeqCst);
+    }
+    pub fn aborted(&self) -> bool {
+        self.abort.load(Ordering::SeqCst)
+    }
+    pub fn reason(&self) -> Option<String> {
+        self.reason
+            .lock()
+            .expect("no thread panics holding it")
+            .clone()
+    }
+}
+
+/// Records refused from agents, by kind, plus the actions that never came.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct Rejections {
+    pub unknown_world: u64,
+    pub unknown_vehicle: u64,
+    pub bad_depot: u64,
+    pub duplicate: u64,
+    /// For an episode, vehicle or decision not awaited now (late or unsolicited).
+    pub late: u64,
+    pub malformed: u64,
+    /// Observations not answered within the action timeout (fallback applied).
+    pub missing: u64,
+    #[serde(skip)]
+    logged: u64,
+}
+
+impl Rejections {
+    /// Logs the first few refusals to stderr; all are counted.
+    pub fn log(&mut self, kind: &str, what: String) {
+        if self.logged < 20 {
+            eprintln!("env-daemon: refused ({kind}): {what}");
+        } else if self.logged == 20 {
+            eprintln!("env-daemon: further refusals are counted, not logged");
+        }
+        self.logged += 1;
+    }
+    fn add(&mut self, o: &Rejections) {
+        self.unknown_world += o.unknown_world;
+        self.unknown_vehicle += o.unknown_vehicle;
+        self.bad_depot += o.bad_depot;
+        self.duplicate += o.duplicate;
+        self.late += o.late;
+        self.malformed += o.malformed;
+        self.missing += o.missing;
+    }
+    pub fn total(&self) -> u64 {
+        self.unknown_world
+            + self.unknown_vehicle
+            + self.bad_depot
+            + self.duplicate
+            + self.late
+            + self.malformed
+            + self.missing
+    }
+}
+
+/// The daemon's answer, printed as one `result {json}` line.
+#[derive(Clone, Debug, Serialize)]
+pub struct RunResult {
+    pub report: EvalReport,
+    pub rejected: Rejections,
+    pub shards: u32,
+    pub worlds: u32,
+    pub threads: u32,
+}
+
+impl RunPlan {
+    pub fn new(config: Config, run_id: &str, shards: u32, worlds: u32) -> Result<RunPlan, String> {
+        if !run::valid_run_id(run_id) {
+            return Err(format!(
+                "run id `{run_id}` must be 1 to 32 characters of [A-Za-z0-9_-]"
+            ));
+        }
+        if shards == 0 || shards > 256 {
+            return Err(format!(
+                "--workers = {shards} is out of range: allowed 1..=256"
+            ));
+        }
+        if worlds < shards || worlds > 65_536 {
+            return Err(format!(
+                "--envs = {worlds} is out of range: allowed {shards}..=65536 (at least one world per worker)"
+            ));
+        }
+        Ok(RunPlan {
+            run_id: run_id.to_string(),
+            layout: layout_for(&config),
+            config,
+            shards,
+            worlds,
+            threads: 1,
+            episodes: 1,
+            seed: 0,
+            policy_name: "agent".into(),
+            action_timeout: Duration::from_secs(2),
+            hello_timeout: Duration::from_secs(30),
+            busy_poll: false,
+            pretend_layout_hash: None,
+        })
+    }
+}
+
+/// Runs the whole plan; `progress(done)` is called as episodes finish.
+pub fn run(plan: &RunPlan, mut progress: impl FnMut(u64)) -> Result<RunResult, String> {
+    let node = transport::node(&format!("{}-main", run::daemon_node(&plan.run_id)))?;
+    let cleaned = transport::cleanup_dead_nodes(&node);
+    if cleaned > 0 {
+        eprintln!("env-daemon: removed what {cleaned} dead node(s) left in shared memory");
+    }
+    let shared = SharedRun::default();
+    let threads = plan.threads.clamp(1, plan.shards);
+    let outcome = std::thread::scope(|scope| -> Result<Vec<shard::ThreadResult>, String> {
+        let handles: Vec<_> = (0..threads)
+            .map(|t| {
+                let shards: Vec<u32> = (0..plan.shards).filter(|s| s % threads == t).collect();
+                let shared = &shared;
+                scope.spawn(move || {
+                    let r = shard::run_thread(plan, shared, shards);
+                    if let Err(e) = &r {
+                        shared.abort(e.clone());
+                    }
+                    r
+                })
+            })
+            .collect();
+        let conducted = conduct(plan, &node, &shared, threads as usize, &mut progress);
+        if let Err(e) = &conducted {
+            shared.abort(e.clone());
+        }
+        let mut results = Vec::new();
+        for h in handles {
+            match h.join() {
+                Ok(Ok(r)) => results.push(r),
+                Ok(Err(e)) => shared.abort(e),
+                Err(_) => shared.abort("a daemon thread panicked".into()),
+            }
+        }
+        match shared.reason() {
+            Some(why) => Err(why),
+            None => Ok(results),
+        }
+    })?;
+    // Decisions per second of play, the handshake left out.
+    let started = shared
+        .started
+        .lock()
+        .expect("no thread panics holding it")
+        .unwrap_or_else(Instant::now);
+    let seconds = started.elapsed().as_secs_f64();
+    let mut episodes: Vec<(u64, EpisodeStats)> = Vec::new();
+    let mut rejected = Rejections::default();
+    for r in outcome {
+        episodes.extend(r.episodes);
+        rejected.add(&r.rejections);
+    }
+    // Metrics over episodes in index order: the same sums, whoever played them.
+    episodes.sort_by_key(|(e, _)| *e);
+    let stats: Vec<EpisodeStats> = episodes.into_iter().map(|(_, s)| s).collect();
+    Ok(RunResult {
+        report: EvalReport::from_episodes(&plan.policy_name, plan.seed, &stats, seconds),
+        rejected,
+        shards: plan.shards,
+        worlds: plan.worlds,
+        threads,
+    })
+}
+
+/// The main thread: metadata, handshake, then liveness of every agent until
+/// the threads are done.
+fn conduct(
+    plan: &RunPlan,
+    node: &iceoryx2::node::Node<transport::Ipc>,
+    shared: &SharedRun,
+    threads: usize,
+    progress: &mut impl FnMut(u64),
+) -> Result<(), String> {
+    let agents = plan.shards as usize;
+    let meta_service = transport::create_meta(node, &plan.run_id, agents)?;
+    let hello_service = transport::create_hello(node, &plan.run_id, agents)?;
+    let meta_pub = meta_service
+        .publisher_builder()
+        .initial_max_slice_len(64 * 1024)
+        .allocation_strategy(iceoryx2::prelude::AllocationStrategy::PowerOfTwo)
+        .create()
+        .map_err(transport::ctx("creating the metadata publisher"))?;
+    let hellos = hello_service
+        .subscriber_builder()
+        .create()
+        .map_err(transport::ctx("creating the hello subscriber"))?;
+    let wait = |what: &str| -> Result<(), String> {
+        match node.wait(Duration::from_millis(5)) {
+            Ok(()) => Ok(()),
+            Err(_) => Err(format!("interrupted (SIGINT or SIGTERM) {what}")),
+        }
+    };
+    let t0 = Instant::now();
+    while shared
+        .services_ready
+        .load(std::sync::atomic::Ordering::SeqCst)
+        < threads
+    {
+        if shared.aborted() {
+            return Ok(());
+        }
+        wait("while creating services")?;
+    }
+    let meta = plan.meta();
+    transport::send_bytes(
+        &meta_pub,
+        serde_json::to_string(&meta)
+            .expect("meta serialises")
+            .as_bytes(),
+    )?;
+
+    // Handshake: one hello per shard, each checked against the metadata.
+    let agent_nodes: Vec<String> = (0..plan.shards)
+        .map(|s| run::agent_node(&plan.run_id, s))
+        .collect();
+    let mut greeted = vec![false; agents];
+    while greeted.iter().any(|g| !g) {
+        if t0.elapsed() > plan.hello_timeout {
+            let missing: Vec<usize> = (0..agents).filter(|&s| !greeted[s]).collect();
+            return Err(format!(
+                "no hello from the agents of shards {missing:?} within {:?}",
+                plan.hello_timeout
+            ));
+        }
+        // New subscribers get the metadata from history once we update.
+        let _ =
+            iceoryx2::port::update_connections::UpdateConnections::update_connections(&meta_pub);
+        while let Some(sample) = hellos
+            .receive()
+            .map_err(transport::ctx("receiving hellos"))?
+        {
+            let hello: Hello = serde_json::from_slice(sample.payload())
+                .map_err(|e| format!("an agent sent a hello that is not valid JSON: {e}"))?;
+            if let Some(why) = hello.mismatch(&meta) {
+                return Err(format!("refused: {why}"));
+            }
+            greeted[hello.shard as usize] = true;
+        }
+        wait("during the handshake")?;
+    }
+    *shared.started.lock().expect("no thread panics holding it") = Some(Instant::now());
+    shared.go.store(true, std::sync::atomic::Ordering::SeqCst);
+
+    // Play: report progress, and notice a dead agent within a second.
+    let mut last_check = Instant::now();
+    // A shard counts as lost after two looks in a row (200 ms apart) without it.
+    let mut unseen = vec![0u32; agents];
+    let mut reported = 0;
+    loop {
+        let done = shared
+            .episodes_done
+            .load(std::sync::atomic::Ordering::SeqCst);
+        if done != reported {
+            reported = done;
+            progress(done);
+        }
+        if shared.aborted() || done >= plan.episodes {
+            return Ok(());
+        }
+        if last_check.elapsed() >= Duration::from_millis(200) {
+            last_check = Instant::now();
+            for (s, state) in transport::liveness(&agent_nodes).into_iter().enumerate() {
+                unseen[s] = if state == Liveness::Alive {
+                    0
+                } else {
+                    unseen[s] + 1
+                };
+                if unseen[s] >= 2 {
+                    let what = if state == Liveness::Dead {
+                        "died"
+                    } else {
+                        "is gone"
+                    };
+                    return Err(format!(
+                        "the agent of shard {s} {what}; stopping the run (its worlds are not moved to other agents)"
+                    ));
+                }
+            }
+        }
+        wait("while playing")?;
+    }
+}

@@ -1,0 +1,399 @@
+//! One daemon thread: the worlds of its shards, their observation streams
+//! out and action streams in. A world waits only for its own vehicles'
+//! actions; whichever world is answered first moves on first.
+
+use crate::{Rejections, RunPlan, SharedRun};
+use iceoryx2::prelude::*;
+use iceoryx2::waitset::WaitSetRunResult;
+use shm_schemas::run::{self, ACTION_WORDS, EVENT_OBS_READY, EVENT_STOP};
+use shm_schemas::transport::{
+    self, EventListener, EventNotifier, ShardSizes, WordsPublisher, WordsSubscriber,
+};
+use shm_schemas::{ActionRecord, ObsLayout, ObsWriter};
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+use world::observation::ObsScratch;
+use world::world::{Decision, NodeId, VehicleId};
+use world::{EpisodeStats, World};
+
+/// An observation sent and not yet answered.
+struct Outstanding {
+    vehicle: VehicleId,
+    decision: u32,
+    answer: Option<NodeId>,
+}
+
+struct Slot {
+    id: u32,
+    world: World,
+    /// The episode being played, if any.
+    episode: Option<u64>,
+    outstanding: Vec<Outstanding>,
+    answered: usize,
+    sent_at: Instant,
+    /// Needs `next_deciders` (fresh, or its decisions were just applied).
+    ready: bool,
+}
+
+struct ShardPorts {
+    shard: u32,
+    obs: WordsPublisher,
+    obs_ready: EventNotifier,
+    actions: WordsSubscriber,
+    slots: Vec<Slot>,
+}
+
+/// What a thread hands back: finished episodes, and what it refused.
+pub struct ThreadResult {
+    pub episodes: Vec<(u64, EpisodeStats)>,
+    pub rejections: Rejections,
+}
+
+/// Opens this thread's shards (services first, so agents can open them once
+/// the metadata is out), waits for the go, then plays until every episode is
+/// done or the run is aborted.
+pub fn run_thread(
+    plan: &RunPlan,
+    shared: &SharedRun,
+    shards: Vec<u32>,
+) -> Result<ThreadResult, String> {
+    let node = transport::node(&run::daemon_node(&plan.run_id))?;
+    let layout: ObsLayout = plan.layout;
+    let mut ports = Vec::new();
+    // Kept apart from `ports`: the waitset borrows them while ports change.
+    let mut listeners: Vec<EventListener> = Vec::new();
+    // The services must outlive the ports made from them.
+    let mut services = Vec::new();
+    for &shard in &shards {
+        let worlds: Vec<u32> = (0..plan.worlds)
+            .filter(|w| w % plan.shards == shard)
+            .collect();
+        let sizes = ShardSizes {
+            obs_words: layout.words(),
+            max_outstanding: (worlds.len() * plan.config.n_vehicles() as usize).max(1),
+        };
+        let obs = transport::create_obs(&node, &plan.run_id, shard, sizes)?;
+        let actions = transport::create_actions(&node, &plan.run_id, shard, sizes)?;
+        let obs_ready = transport::create_event(&node, &run::obs_ready_event(&plan.run_id, shard))?;
+        let actions_ready =
+            transport::create_event(&node, &run::actions_ready_event(&plan.run_id, shard))?;
+        let p = ShardPorts {
+            shard,
+            obs: transport::obs_publisher(&obs, sizes)?,
+            obs_ready: obs_ready
+                .notifier_builder()
+                .create()
+                .map_err(transport::ctx("obs-ready notifier"))?,
+            actions: actions
+                .subscriber_builder()
+                .create()
+                .map_err(transport::ctx("actions subscriber"))?,
+            slots: worlds
+                .iter()
+                .map(|&id| Slot {
+                    id,
+                    world: World::new(plan.config.clone()),
+                    episode: None,
+                    outstanding: Vec::new(),
+                    answered: 0,
+                    sent_at: Instant::now(),
+                    ready: true,
+                })
+                .collect(),
+        };
+        listeners.push(
+            actions_ready
+                .listener_builder()
+                .create()
+                .map_err(transport::ctx("actions-ready listener"))?,
+        );
+        services.push((obs, actions, obs_ready, actions_ready));
+        ports.push(p);
+    }
+    shared.services_ready.fetch_add(1, Ordering::SeqCst);
+    while !shared.go.load(Ordering::SeqCst) {
+        if shared.aborted() {
+            return Ok(ThreadResult {
+                episodes: Vec::new(),
+                rejections: Rejections::default(),
+            });
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+
+    let waitset = WaitSetBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+        .create::<transport::Ipc>()
+        .map_err(transport::ctx("creating the waitset"))?;
+    let mut guards = Vec::new();
+    for l in &listeners {
+        guards.push(
+            waitset
+                .attach_notification(l)
+                .map_err(transport::ctx("attaching a listener"))?,
+        );
+    }
+    let mut result = ThreadResult {
+        episodes: Vec::new(),
+        rejections: Rejections::default(),
+    };
+    let mut scratch = ObsScratch::default();
+    let mut decisions: Vec<(VehicleId, Decision)> = Vec::new();
+    let tick = Duration::from_millis(20);
+    loop {
+        if shared.aborted() {
+            break;
+        }
+        // Step every world whose decisions were applied; send observations.
+        let mut busy = false;
+        for p in &mut ports {
+            let mut sent = 0usize;
+            for slot in &mut p.slots {
+                if slot.ready {
+                    sent += step_slot(plan, shared, slot, &p.obs, &mut scratch, &mut result)?;
+                }
+                busy |= slot.episode.is_some();
+            }
+            if sent > 0 {
+                p.obs_ready
+                    .notify_with_custom_event_id(EventId::new(EVENT_OBS_READY))
+                    .map_err(transport::ctx("notifying obs-ready"))?;
+            }
+        }
+        if !busy {
+            break;
+        }
+        // Wait for actions (or a tick, to check timeouts and the abort flag).
+        if plan.busy_poll {
+            std::hint::spin_loop();
+        } else {
+            let outcome = waitset.wait_and_process_once_with_timeout(
+                |id| {
+                    for (l, g) in listeners.iter().zip(&guards) {
+                        if id.has_event_from(g) {
+                            // Consume the wake-up; the batches are read below.
+                            let _ = l.try_wait(|_| {});
+                        }
+                    }
+                    CallbackProgression::Continue
+                },
+                tick,
+            );
+            match outcome {
+                Ok(WaitSetRunResult::TerminationRequest) | Ok(WaitSetRunResult::Interrupt) => {
+                    shared.abort("interrupted (SIGINT or SIGTERM)".into());
+                    break;
+                }
+                Ok(_) => {}
+                Err(e) => return Err(format!("waiting for actions: {e:?}")),
+            }
+        }
+        let now = Instant::now();
+        for p in &mut ports {
+            receive_actions(plan, p, &mut result.rejections)?;
+            for slot in &mut p.slots {
+                if slot.episode.is_none() || slot.ready {
+                    continue;
+                }
+                if slot.answered < slot.outstanding.len()
+                    && now.duration_since(slot.sent_at) >= plan.action_timeout
+                {
+                    // Missing actions: the documented fallback.
+                    for o in slot.outstanding.iter_mut().filter(|o| o.answer.is_none()) {
+                        result.rejections.missing += 1;
+                        result.rejections.log(
+                            "missing",
+                            format!(
+                                "shard {} world {} vehicle {}: no action within {:?}",
+                                p.shard, slot.id, o.vehicle, plan.action_timeout
+                            ),
+                        );
+                        o.answer = Some(fallback(&mut slot.world, o.vehicle));
+                    }
+                    slot.answered = slot.outstanding.len();
+                }
+                if slot.answered == slot.outstanding.len() {
+                    decisions.clear();
+                    decisions.extend(
+                        slot.outstanding
+                            .iter()
+                            .map(|o| (o.vehicle, Decision::Depot(o.answer.unwrap()))),
+                    );
+                    slot.world
+                        .apply(&decisions)
+                        .map_err(|e| format!("world {}: {e}", slot.id))?;
+                    slot.outstanding.clear();
+                    slot.answered = 0;
+                    slot.ready = true;
+                }
+            }
+        }
+    }
+    for p in &ports {
+        let _ = p
+            .obs_ready
+            .notify_with_custom_event_id(EventId::new(EVENT_STOP));
+    }
+    Ok(result)
+}
+
+/// The fallback for a missing or refused action: the vehicle's nearest
+/// depot (its own, when it is at one: it waits a dt).
+pub fn fallback(world: &mut World, vehicle: VehicleId) -> NodeId {
+    let node = world.vehicles()[vehicle as usize].node;
+    world.depots_by_distance(node)[0]
+}
+
+/// Advances one world to its next active timestep (starting the next
+/// episode when one ends) and publishes an observation per decider.
+fn step_slot(
+    plan: &RunPlan,
+    shared: &SharedRun,
+    slot: &mut Slot,
+    obs: &WordsPublisher,
+    scratch: &mut ObsScratch,
+    result: &mut ThreadResult,
+) -> Result<usize, String> {
+    loop {
+        if slot.episode.is_none() {
+            let next = shared.next_episode.fetch_add(1, Ordering::SeqCst);
+            if next >= plan.episodes {
+                slot.ready = false;
+                return Ok(0);
+            }
+            slot.world.reset(plan.seed, next, slot.id);
+            slot.episode = Some(next);
+        }
+        match slot.world.next_deciders() {
+            Some(deciders) => {
+                let deciders: Vec<VehicleId> = deciders.to_vec();
+                slot.outstanding.clear();
+                for &v in &deciders {
+                    let sample = obs
+                        .loan_slice_uninit(plan.layout.words())
+                        .map_err(transport::ctx("loaning an observation"))?;
+                    let mut sample = sample.write_from_fn(|_| 0u64);
+                    let bytes: &mut [u8] = bytemuck::cast_slice_mut(sample.payload_mut());
+                    let mut writer =
+                        ObsWriter::new(&plan.layout, bytes).map_err(|e| e.to_string())?;
+                    slot.world.observe(v, &mut writer, scratch);
+                    if let Some(h) = plan.pretend_layout_hash {
+                        let (header, _) = writer.sections();
+                        header.layout_hash = h;
+                    }
+                    sample
+                        .send()
+                        .map_err(transport::ctx("sending an observation"))?;
+                    let decision = slot.world.vehicles()[v as usize].decisions;
+                    slot.outstanding.push(Outstanding {
+                        vehicle: v,
+                        decision,
+                        answer: None,
+                    });
+                }
+                slot.answered = 0;
+                slot.sent_at = Instant::now();
+                slot.ready = false;
+                return Ok(deciders.len());
+            }
+            None => {
+                let episode = slot.episode.take().expect("an episode was playing");
+                result.episodes.push((episode, slot.world.stats().clone()));
+                shared.episodes_done.fetch_add(1, Ordering::SeqCst);
+            }
+        }
+    }
+}
+
+/// Drains the shard's action batches, refusing (and counting) every record
+/// that does not answer an outstanding observation exactly.
+fn receive_actions(plan: &RunPlan, p: &mut ShardPorts, rej: &mut Rejections) -> Result<(), String> {
+    let n_depots = plan.config.world.depots;
+    let n_vehicles = plan.config.n_vehicles();
+    while let Some(sample) = p
+        .actions
+        .receive()
+        .map_err(transport::ctx("receiving actions"))?
+    {
+        let words = sample.payload();
+        if words.len() % ACTION_WORDS != 0 {
+            rej.malformed += 1;
+            rej.log(
+                "malformed",
+                format!(
+                    "shard {}: batch of {} words is not whole records",
+                    p.shard,
+                    words.len()
+                ),
+            );
+        }
+        let records: &[ActionRecord] =
+            bytemuck::cast_slice(&words[..words.len() / ACTION_WORDS * ACTION_WORDS]);
+        for r in records {
+            let Some(slot) = p.slots.iter_mut().find(|s| s.id == r.world) else {
+                rej.unknown_world += 1;
+                rej.log(
+                    "unknown world",
+                    format!(
+                        "shard {}: action for world {} it does not hold",
+                        p.shard, r.world
+                    ),
+                );
+                continue;
+            };
+            if r.vehicle >= n_vehicles {
+                rej.unknown_vehicle += 1;
+                rej.log(
+                    "unknown vehicle",
+                    format!(
+                        "world {}: vehicle {} (the fleet has {n_vehicles})",
+                        r.world, r.vehicle
+                    ),
+                );
+                continue;
+            }
+            let awaited = slot.episode == Some(r.episode) && !slot.ready;
+            let found = slot
+                .outstanding
+                .iter_mut()
+                .find(|o| o.vehicle == r.vehicle && o.decision == r.decision);
+            let (true, Some(o)) = (awaited, found) else {
+                rej.late += 1;
+                rej.log(
+                    "late",
+                    format!(
+                        "world {} episode {} vehicle {} decision {}: not awaited",
+                        r.world, r.episode, r.vehicle, r.decision
+                    ),
+                );
+                continue;
+            };
+            if o.answer.is_some() {
+                rej.duplicate += 1;
+                rej.log(
+                    "duplicate",
+                    format!(
+                        "world {} vehicle {} decision {}: answered twice",
+                        r.world, r.vehicle, r.decision
+                    ),
+                );
+                continue;
+            }
+            if r.depot >= n_depots {
+                rej.bad_depot += 1;
+                rej.log(
+                    "bad depot",
+                    format!(
+                        "world {} vehicle {}: depot {} of {n_depots}; falling back",
+                        r.world, r.vehicle, r.depot
+                    ),
+                );
+                o.answer = Some(fallback(&mut slot.world, r.vehicle));
+            } else {
+                o.answer = Some(r.depot as NodeId);
+            }
+            slot.answered += 1;
+        }
+    }
+    Ok(())
+}

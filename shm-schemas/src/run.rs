@@ -1,0 +1,196 @@
+//! The services of one run, their names, event ids and handshake messages.
+//! Every name carries the run id, so two runs on one machine never meet.
+
+use serde::{Deserialize, Serialize};
+
+/// Event id on `obs-ready`: new observations wait in the shard's `obs` service.
+pub const EVENT_OBS_READY: usize = 1;
+/// Event id on `obs-ready`: the run is over; agents exit.
+pub const EVENT_STOP: usize = 2;
+/// Event id on `actions-ready`: new action batches wait in `actions`.
+pub const EVENT_ACTIONS_READY: usize = 1;
+
+/// u64 words of one action record in an `actions` sample.
+pub const ACTION_WORDS: usize = std::mem::size_of::<crate::ActionRecord>() / 8;
+
+/// A run id is 1 to 32 characters of [A-Za-z0-9_-].
+pub fn valid_run_id(run: &str) -> bool {
+    !run.is_empty()
+        && run.len() <= 32
+        && run
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_')
+}
+
+pub fn meta_service(run: &str) -> String {
+    format!("skyfleet/{run}/meta")
+}
+pub fn hello_service(run: &str) -> String {
+    format!("skyfleet/{run}/hello")
+}
+pub fn obs_service(run: &str, shard: u32) -> String {
+    format!("skyfleet/{run}/shard/{shard}/obs")
+}
+pub fn obs_ready_event(run: &str, shard: u32) -> String {
+    format!("skyfleet/{run}/shard/{shard}/obs-ready")
+}
+pub fn actions_service(run: &str, shard: u32) -> String {
+    format!("skyfleet/{run}/shard/{shard}/actions")
+}
+pub fn actions_ready_event(run: &str, shard: u32) -> String {
+    format!("skyfleet/{run}/shard/{shard}/actions-ready")
+}
+pub fn daemon_node(run: &str) -> String {
+    format!("skyfleet/{run}/daemon")
+}
+pub fn agent_node(run: &str, shard: u32) -> String {
+    format!("skyfleet/{run}/agent/{shard}")
+}
+
+/// Published once by the daemon (history 1) before anything else: what an
+/// agent must know, and check, before it subscribes to its shard.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RunMeta {
+    pub run_id: String,
+    pub schema_version: u32,
+    pub layout_hash: u64,
+    /// u64 words of every observation sample.
+    pub obs_words: usize,
+    pub cap_vehicles: u16,
+    pub cap_depots: u16,
+    pub cap_payloads: u16,
+    pub shards: u32,
+    pub worlds: u32,
+    pub n_vehicles: u32,
+    pub n_depots: u32,
+    pub seed: u64,
+    pub episodes: u64,
+    /// The run's whole config, as TOML.
+    pub config_toml: String,
+}
+
+/// Sent once by each agent on `hello` after it has opened its shard's services.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Hello {
+    pub run_id: String,
+    pub shard: u32,
+    pub schema_version: u32,
+    pub layout_hash: u64,
+    pub pid: u32,
+    /// A free-form name of the agent program.
+    pub agent: String,
+}
+
+impl Hello {
+    /// Why this agent cannot join the run, if it cannot.
+    pub fn mismatch(&self, meta: &RunMeta) -> Option<String> {
+        if self.run_id != meta.run_id {
+            return Some(format!(
+                "agent of shard {} is for run {}, not {}",
+                self.shard, self.run_id, meta.run_id
+            ));
+        }
+        if self.shard >= meta.shards {
+            return Some(format!(
+                "agent names shard {}, but the run has {} shards",
+                self.shard, meta.shards
+            ));
+        }
+        check_schema(
+            self.schema_version,
+            self.layout_hash,
+            meta.schema_version,
+            meta.layout_hash,
+        )
+        .map(|e| {
+            format!(
+                "agent `{}` of shard {} (pid {}): {e}",
+                self.agent, self.shard, self.pid
+            )
+        })
+    }
+}
+
+/// The handshake's check, the same words on both sides.
+pub fn check_schema(
+    theirs_version: u32,
+    theirs_hash: u64,
+    ours_version: u32,
+    ours_hash: u64,
+) -> Option<String> {
+    if theirs_version != ours_version {
+        return Some(format!(
+            "schema version mismatch: agent speaks {theirs_version}, daemon speaks {ours_version}"
+        ));
+    }
+    if theirs_hash != ours_hash {
+        return Some(format!(
+            "layout hash mismatch: agent has {theirs_hash:#018x}, daemon has {ours_hash:#018x}"
+        ));
+    }
+    None
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn run_ids_and_names() {
+        assert!(valid_run_id("abc-12_X"));
+        assert!(!valid_run_id(""));
+        assert!(!valid_run_id("a/b"));
+        assert!(!valid_run_id(&"x".repeat(33)));
+        assert_eq!(obs_service("r1", 3), "skyfleet/r1/shard/3/obs");
+        assert_eq!(ACTION_WORDS, 5);
+    }
+
+    #[test]
+    fn handshake_refuses_other_versions_and_hashes() {
+        let meta = RunMeta {
+            run_id: "r".into(),
+            schema_version: 1,
+            layout_hash: 7,
+            obs_words: 10,
+            cap_vehicles: 1,
+            cap_depots: 1,
+            cap_payloads: 1,
+            shards: 2,
+            worlds: 2,
+            n_vehicles: 1,
+            n_depots: 1,
+            seed: 0,
+            episodes: 1,
+            config_toml: String::new(),
+        };
+        let ok = Hello {
+            run_id: "r".into(),
+            shard: 1,
+            schema_version: 1,
+            layout_hash: 7,
+            pid: 1,
+            agent: "a".into(),
+        };
+        assert_eq!(ok.mismatch(&meta), None);
+        let e = Hello {
+            layout_hash: 8,
+            ..ok.clone()
+        }
+        .mismatch(&meta)
+        .unwrap();
+        assert!(e.contains("layout hash mismatch"), "{e}");
+        let e = Hello {
+            schema_version: 2,
+            ..ok.clone()
+        }
+        .mismatch(&meta)
+        .unwrap();
+        assert!(e.contains("schema version mismatch"), "{e}");
+        assert!(
+            Hello { shard: 2, ..ok }
+                .mismatch(&meta)
+                .unwrap()
+                .contains("2 shards")
+        );
+    }
+}

@@ -1,0 +1,227 @@
+//! The iceoryx2 services of a run, created by the daemon with the sizes the
+//! run needs and opened by agents, so that every side agrees on them.
+
+use crate::run;
+use iceoryx2::node::NodeView;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::{event, publish_subscribe};
+
+pub type Ipc = ipc::Service;
+pub type BytesService = publish_subscribe::PortFactory<Ipc, [u8], ()>;
+pub type WordsService = publish_subscribe::PortFactory<Ipc, [u64], ()>;
+pub type EventService = event::PortFactory<Ipc>;
+pub type WordsPublisher = Publisher<Ipc, [u64], ()>;
+pub type WordsSubscriber = Subscriber<Ipc, [u64], ()>;
+pub type BytesPublisher = Publisher<Ipc, [u8], ()>;
+pub type BytesSubscriber = Subscriber<Ipc, [u8], ()>;
+pub type EventListener = Listener<Ipc>;
+pub type EventNotifier = Notifier<Ipc>;
+
+/// Turns any iceoryx2 error into a sentence naming what failed.
+pub fn ctx<E: std::fmt::Debug>(what: impl std::fmt::Display) -> impl FnOnce(E) -> String {
+    move |e| format!("{what}: {e:?}")
+}
+
+fn service_name(name: &str) -> Result<ServiceName, String> {
+    ServiceName::new(name).map_err(ctx(format!("service name {name}")))
+}
+
+/// A node named `name`; SIGINT and SIGTERM end its waits instead of the process.
+pub fn node(name: &str) -> Result<Node<Ipc>, String> {
+    // iceoryx2 warns that it runs on its default config; only errors matter here.
+    set_log_level_from_env_or(LogLevel::Error);
+    let node_name = NodeName::new(name).map_err(ctx(format!("node name {name}")))?;
+    NodeBuilder::new()
+        .name(&node_name)
+        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+        .create::<Ipc>()
+        .map_err(ctx(format!("creating node {name}")))
+}
+
+/// Removes what crashed processes left in shared memory; returns how many
+/// dead nodes were cleaned.
+pub fn cleanup_dead_nodes(node: &Node<Ipc>) -> u64 {
+    node.try_cleanup_dead_nodes().cleanups
+}
+
+/// Whether a node of this name lives, died, or is not there at all.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Liveness {
+    Alive,
+    Dead,
+    Missing,
+}
+
+/// The liveness of every node named in `names`, in one pass over the nodes.
+pub fn liveness(names: &[String]) -> Vec<Liveness> {
+    let mut out = vec![Liveness::Missing; names.len()];
+    let _ = Node::<Ipc>::list(Config::global_config(), |state| {
+        let (details, alive) = match &state {
+            NodeState::Alive(view) => (view.details().clone(), true),
+            NodeState::Dead(view) => (view.details().clone(), false),
+            _ => (None, false),
+        };
+        if let Some(d) = details {
+            if let Some(i) = names.iter().position(|n| n.as_str() == d.name().as_str()) {
+                // A live node of the name wins over a dead one left earlier.
+                if alive {
+                    out[i] = Liveness::Alive;
+                } else if out[i] == Liveness::Missing {
+                    out[i] = Liveness::Dead;
+                }
+            }
+        }
+        CallbackProgression::Continue
+    });
+    out
+}
+
+/// Sizes of one shard's services.
+#[derive(Clone, Copy, Debug)]
+pub struct ShardSizes {
+    /// u64 words of one observation block.
+    pub obs_words: usize,
+    /// Most observations that can be outstanding in the shard at once.
+    pub max_outstanding: usize,
+}
+
+/// The observation stream may not lose a sample: buffers hold the worst
+/// backlog and a full buffer makes the publisher wait (no safe overflow).
+pub fn create_obs(
+    node: &Node<Ipc>,
+    run_id: &str,
+    shard: u32,
+    s: ShardSizes,
+) -> Result<WordsService, String> {
+    let name = run::obs_service(run_id, shard);
+    node.service_builder(&service_name(&name)?)
+        .publish_subscribe::<[u64]>()
+        .enable_safe_overflow(false)
+        .subscriber_max_buffer_size(s.max_outstanding)
+        .subscriber_max_borrowed_samples(s.max_outstanding)
+        .history_size(0)
+        .max_publishers(1)
+        .max_subscribers(4)
+        .create()
+        .map_err(ctx(format!("creating {name}")))
+}
+
+pub fn obs_publisher(service: &WordsService, s: ShardSizes) -> Result<WordsPublisher, String> {
+    service
+        .publisher_builder()
+        .initial_max_slice_len(s.obs_words)
+        .max_loaned_samples(4)
+        .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+        .create()
+        .map_err(ctx("creating the observation publisher"))
+}
+
+/// Action batches: a misbehaving agent that floods only loses its own
+/// oldest batches (safe overflow), which the daemon then treats as missing.
+pub fn create_actions(
+    node: &Node<Ipc>,
+    run_id: &str,
+    shard: u32,
+    s: ShardSizes,
+) -> Result<WordsService, String> {
+    let name = run::actions_service(run_id, shard);
+    node.service_builder(&service_name(&name)?)
+        .publish_subscribe::<[u64]>()
+        .enable_safe_overflow(true)
+        .subscriber_max_buffer_size(s.max_outstanding.max(16))
+        .subscriber_max_borrowed_samples(4)
+        .history_size(0)
+        .max_publishers(2)
+        .max_subscribers(2)
+        .create()
+        .map_err(ctx(format!("creating {name}")))
+}
+
+pub fn open_words(node: &Node<Ipc>, name: &str) -> Result<WordsService, String> {
+    node.service_builder(&service_name(name)?)
+        .publish_subscribe::<[u64]>()
+        .open()
+        .map_err(ctx(format!("opening {name}")))
+}
+
+/// An event service between the daemon and one shard's agent.
+pub fn create_event(node: &Node<Ipc>, name: &str) -> Result<EventService, String> {
+    node.service_builder(&service_name(name)?)
+        .event()
+        .max_notifiers(4)
+        .max_listeners(4)
+        .event_id_max_value(8)
+        .create()
+        .map_err(ctx(format!("creating {name}")))
+}
+
+pub fn open_event(node: &Node<Ipc>, name: &str) -> Result<EventService, String> {
+    node.service_builder(&service_name(name)?)
+        .event()
+        .open()
+        .map_err(ctx(format!("opening {name}")))
+}
+
+/// The run's metadata (history 1, so a late joiner still reads it).
+pub fn create_meta(node: &Node<Ipc>, run_id: &str, agents: usize) -> Result<BytesService, String> {
+    let name = run::meta_service(run_id);
+    node.service_builder(&service_name(&name)?)
+        .publish_subscribe::<[u8]>()
+        .history_size(1)
+        .subscriber_max_buffer_size(1)
+        .max_publishers(1)
+        .max_subscribers(agents + 4)
+        .create()
+        .map_err(ctx(format!("creating {name}")))
+}
+
+/// Agents' hellos, one publisher each.
+pub fn create_hello(node: &Node<Ipc>, run_id: &str, agents: usize) -> Result<BytesService, String> {
+    let name = run::hello_service(run_id);
+    node.service_builder(&service_name(&name)?)
+        .publish_subscribe::<[u8]>()
+        .history_size(0)
+        .subscriber_max_buffer_size(agents + 4)
+        .max_publishers(agents + 4)
+        .max_subscribers(2)
+        .create()
+        .map_err(ctx(format!("creating {name}")))
+}
+
+pub fn open_bytes(node: &Node<Ipc>, name: &str) -> Result<BytesService, String> {
+    node.service_builder(&service_name(name)?)
+        .publish_subscribe::<[u8]>()
+        .open()
+        .map_err(ctx(format!("opening {name}")))
+}
+
+/// Sends `bytes` as one sample.
+pub fn send_bytes(publisher: &BytesPublisher, bytes: &[u8]) -> Result<(), String> {
+    let sample = publisher
+        .loan_slice_uninit(bytes.len())
+        .map_err(ctx("loaning a sample"))?;
+    let sample = sample.write_from_fn(|i| bytes[i]);
+    sample.send().map(|_| ()).map_err(ctx("sending a sample"))
+}
+
+/// Every service of the run still known to iceoryx2 (empty after a clean end).
+pub fn services_of_run(run_id: &str) -> Vec<String> {
+    let prefix = format!("skyfleet/{run_id}/");
+    let mut found = Vec::new();
+    use iceoryx2::service::Service as _;
+    let _ = Ipc::list(
+        Config::global_config(),
+        |s: iceoryx2::service::ServiceDetails<Ipc>| {
+            let name = s.static_details.name().as_str().to_string();
+            if name.starts_with(&prefix) {
+                found.push(name);
+            }
+            CallbackProgression::Continue
+        },
+    );
+    found
+}

@@ -1,0 +1,268 @@
+//! `skyfleet rollout`: starts env-daemon and one agent per worker slot as
+//! separate OS processes, shows progress, prints the metrics, and leaves no
+//! process and no shared memory of the run behind (on success, on failure,
+//! and on Ctrl-C).
+
+use indicatif::ProgressBar;
+use shm_schemas::transport;
+use std::io::BufRead;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+static INTERRUPTED: AtomicBool = AtomicBool::new(false);
+
+pub struct Rollout {
+    /// `--preset NAME` or `--config FILE`, passed on to the daemon.
+    pub world_args: Vec<String>,
+    pub workers: u32,
+    pub envs: u32,
+    pub threads: u32,
+    pub policy: String,
+    pub episodes: u64,
+    pub seed: u64,
+    pub agent_cmd: Option<String>,
+    pub run_id: Option<String>,
+    pub action_timeout_ms: u64,
+    pub busy_poll: bool,
+    /// Extra arguments for every agent-worker (test hooks).
+    pub agent_args: Vec<String>,
+    /// Extra arguments for the daemon (test hooks).
+    pub daemon_args: Vec<String>,
+}
+
+/// Where env-daemon and agent-worker are: `SKYFLEET_BIN_DIR`, else beside this executable.
+fn bin_dir() -> PathBuf {
+    if let Some(d) = std::env::var_os("SKYFLEET_BIN_DIR") {
+        return PathBuf::from(d);
+    }
+    std::env::current_exe()
+        .ok()
+        .and_then(|p| p.parent().map(Path::to_path_buf))
+        .unwrap_or_else(|| PathBuf::from("."))
+}
+
+fn binary(name: &str) -> Result<PathBuf, String> {
+    let p = bin_dir().join(name);
+    if p.is_file() {
+        Ok(p)
+    } else {
+        Err(format!(
+            "{} not found (build the whole workspace: cargo build --workspace)",
+            p.display()
+        ))
+    }
+}
+
+fn fresh_run_id() -> String {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.subsec_nanos())
+        .unwrap_or(0);
+    format!("r{}x{nanos:x}", std::process::id())
+}
+
+fn signal(child: &Child, sig: i32) {
+    // SAFETY: kill(2) on a pid we spawned and have not yet reaped.
+    unsafe {
+        libc::kill(child.id() as i32, sig);
+    }
+}
+
+/// Asks every live child to stop (SIGINT), then kills what is left after 3 s.
+fn stop_all(children: &mut [(String, Child)]) {
+    for (_, c) in children.iter_mut() {
+        if matches!(c.try_wait(), Ok(None)) {
+            signal(c, libc::SIGINT);
+        }
+    }
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_secs(3) {
+        if children
+            .iter_mut()
+            .all(|(_, c)| !matches!(c.try_wait(), Ok(None)))
+        {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    for (name, c) in children.iter_mut() {
+        if matches!(c.try_wait(), Ok(None)) {
+            eprintln!("skyfleet: {name} did not stop; killing it");
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+fn describe(status: ExitStatus) -> String {
+    use std::os::unix::process::ExitStatusExt;
+    match (status.code(), status.signal()) {
+        (Some(c), _) => format!("exit code {c}"),
+        (None, Some(s)) => format!("signal {s}"),
+        _ => "an unknown status".into(),
+    }
+}
+
+/// Plays the rollout; returns the daemon's result object (report + extras).
+pub fn run(r: &Rollout, bar: &ProgressBar) -> Result<serde_json::Value, String> {
+    let run_id = r.run_id.clone().unwrap_or_else(fresh_run_id);
+    if !shm_schemas::run::valid_run_id(&run_id) {
+        return Err(format!(
+            "run id `{run_id}` must be 1 to 32 characters of [A-Za-z0-9_-]"
+        ));
+    }
+    let _ = ctrlc::set_handler(|| INTERRUPTED.store(true, Ordering::SeqCst));
+    let mut daemon_cmd = Command::new(binary("env-daemon")?);
+    daemon_cmd
+        .args(["--run-id", &run_id])
+        .args(&r.world_args)
+        .args([
+            "--workers",
+            &r.workers.to_string(),
+            "--envs",
+            &r.envs.to_string(),
+        ])
+        .args([
+            "--threads",
+            &r.threads.to_string(),
+            "--episodes",
+            &r.episodes.to_string(),
+        ])
+        .args(["--seed", &r.seed.to_string(), "--policy-name", &r.policy])
+        .args(["--action-timeout-ms", &r.action_timeout_ms.to_string()])
+        .args(&r.daemon_args)
+        .stdout(Stdio::piped())
+        .stdin(Stdio::null());
+    if r.busy_poll {
+        daemon_cmd.arg("--busy-poll");
+    }
+    let mut daemon = daemon_cmd
+        .spawn()
+        .map_err(|e| format!("starting env-daemon: {e}"))?;
+    let stdout = daemon.stdout.take().expect("piped");
+    let (tx, rx) = mpsc::channel::<String>();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stdout)
+            .lines()
+            .map_while(Result::ok)
+        {
+            if tx.send(line).is_err() {
+                break;
+            }
+        }
+    });
+    let mut children: Vec<(String, Child)> = vec![("env-daemon".into(), daemon)];
+    let worker = binary("agent-worker");
+    for shard in 0..r.workers {
+        let mut cmd = match &r.agent_cmd {
+            Some(line) => {
+                let mut c = Command::new("sh");
+                c.arg("-c")
+                    .arg(format!("exec {line} --run-id {run_id} --shard {shard}"));
+                c
+            }
+            None => {
+                let mut c = Command::new(worker.clone()?);
+                c.args([
+                    "--run-id",
+                    &run_id,
+                    "--shard",
+                    &shard.to_string(),
+                    "--policy",
+                    &r.policy,
+                ]);
+                c.args(&r.agent_args);
+                if r.busy_poll {
+                    c.arg("--busy-poll");
+                }
+                c
+            }
+        };
+        cmd.env("SKYFLEET_RUN_ID", &run_id)
+            .env("SKYFLEET_SHARD", shard.to_string())
+            .env("SKYFLEET_POLICY", &r.policy);
+        cmd.stdin(Stdio::null());
+        match cmd.spawn() {
+            Ok(c) => children.push((format!("agent of shard {shard}"), c)),
+            Err(e) => {
+                stop_all(&mut children);
+                return Err(format!("starting the agent of shard {shard}: {e}"));
+            }
+        }
+    }
+    let outcome = supervise(&mut children, &rx, bar);
+    stop_all(&mut children);
+    // Whatever a killed process left in shared memory goes now.
+    if let Ok(node) = transport::node(&format!("skyfleet/{run_id}/launcher")) {
+        transport::cleanup_dead_nodes(&node);
+    }
+    outcome
+}
+
+fn supervise(
+    children: &mut [(String, Child)],
+    rx: &mpsc::Receiver<String>,
+    bar: &ProgressBar,
+) -> Result<serde_json::Value, String> {
+    let mut result = None;
+    loop {
+        while let Ok(line) = rx.try_recv() {
+            if let Some(n) = line.strip_prefix("progress ") {
+                bar.set_position(n.trim().parse().unwrap_or(0));
+            } else if let Some(json) = line.strip_prefix("result ") {
+                result = Some(
+                    serde_json::from_str::<serde_json::Value>(json)
+                        .map_err(|e| format!("env-daemon's result: {e}"))?,
+                );
+            }
+        }
+        if INTERRUPTED.load(Ordering::SeqCst) {
+            return Err("interrupted; the run was stopped".into());
+        }
+        // The daemon first: once it has ended well, an agent's exit is no failure.
+        let daemon_status = children[0].1.try_wait().ok().flatten();
+        if daemon_status.is_none() {
+            for i in 1..children.len() {
+                if let Ok(Some(status)) = children[i].1.try_wait() {
+                    if !status.success() {
+                        let pid = children[i].1.id();
+                        return Err(format!(
+                            "{} (pid {pid}) stopped with {}; the run was stopped",
+                            children[i].0,
+                            describe(status)
+                        ));
+                    }
+                }
+            }
+        }
+        if let Some(status) = daemon_status {
+            // Collect the last lines the daemon printed.
+            std::thread::sleep(Duration::from_millis(20));
+            while let Ok(line) = rx.try_recv() {
+                if let Some(json) = line.strip_prefix("result ") {
+                    result = serde_json::from_str(json).ok();
+                }
+            }
+            return match (status.success(), result) {
+                (true, Some(r)) => {
+                    // Agents exit on the daemon's STOP; give them a moment.
+                    let t0 = Instant::now();
+                    while t0.elapsed() < Duration::from_secs(3)
+                        && children[1..]
+                            .iter_mut()
+                            .any(|(_, c)| matches!(c.try_wait(), Ok(None)))
+                    {
+                        std::thread::sleep(Duration::from_millis(10));
+                    }
+                    Ok(r)
+                }
+                (true, None) => Err("env-daemon ended without a result".into()),
+                (false, _) => Err(format!("env-daemon stopped with {}", describe(status))),
+            };
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}

@@ -1,0 +1,401 @@
+//! Multi-process rollouts over iceoryx2: the real binaries, real shared memory.
+//! Needs the whole workspace built (`cargo test --workspace`) and, for the
+//! Python agent, `scripts/setup.sh` (the venv with the iceoryx2 wheel).
+
+use serde_json::Value;
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+fn skyfleet() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_skyfleet"))
+}
+
+fn run_id(tag: &str) -> String {
+    format!("t{}{tag}", std::process::id())
+}
+
+fn json_of(out: &Output) -> Value {
+    assert!(
+        out.status.success(),
+        "skyfleet failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(text.trim().lines().count(), 1, "one JSON object: {text}");
+    serde_json::from_str(&text).expect("valid JSON")
+}
+
+/// The metrics that must match between processes and in-process play.
+fn metrics(v: &Value) -> Value {
+    let keys = [
+        "episodes",
+        "decisions",
+        "requests",
+        "fulfilment_pct",
+        "fleet_reward",
+        "reward_by_class",
+        "arrivals_by_size",
+        "arrivals_drawn_by_size",
+        "dropped_requests",
+        "delivered",
+    ];
+    Value::Object(
+        keys.iter()
+            .map(|k| (k.to_string(), v[*k].clone()))
+            .collect(),
+    )
+}
+
+fn eval(preset: &str, policy: &str, episodes: u64, seed: u64) -> Value {
+    let out = skyfleet()
+        .args(["eval", "--preset", preset, "--policy", policy, "--json"])
+        .args([
+            "--episodes",
+            &episodes.to_string(),
+            "--seed",
+            &seed.to_string(),
+        ])
+        .output()
+        .unwrap();
+    json_of(&out)
+}
+
+fn rollout(
+    run: &str,
+    preset: &str,
+    policy: &str,
+    workers: u32,
+    envs: u32,
+    episodes: u64,
+    seed: u64,
+    extra: &[&str],
+) -> Output {
+    skyfleet()
+        .args([
+            "rollout", "--preset", preset, "--policy", policy, "--json", "--run-id", run,
+        ])
+        .args([
+            "--workers",
+            &workers.to_string(),
+            "--envs",
+            &envs.to_string(),
+        ])
+        .args([
+            "--episodes",
+            &episodes.to_string(),
+            "--seed",
+            &seed.to_string(),
+        ])
+        .args(extra)
+        .output()
+        .unwrap()
+}
+
+/// Nothing of the run is left: no service, no process.
+fn assert_clean(run: &str) {
+    let left = shm_schemas::transport::services_of_run(run);
+    assert!(
+        left.is_empty(),
+        "services of run {run} left behind: {left:?}"
+    );
+    assert!(
+        pids_with(&format!("--run-id {run} ")).is_empty(),
+        "processes of run {run} left behind"
+    );
+}
+
+/// Pids whose command line contains `needle` (arguments joined by spaces).
+fn pids_with(needle: &str) -> Vec<i32> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else {
+            continue;
+        };
+        let Ok(raw) = std::fs::read(e.path().join("cmdline")) else {
+            continue;
+        };
+        let line = String::from_utf8_lossy(&raw).replace('\0', " ");
+        if line.contains(needle)
+            && !line.contains("skyfleet rollout")
+            && pid != std::process::id() as i32
+        {
+            out.push(pid);
+        }
+    }
+    out
+}
+
+#[test]
+fn one_and_three_workers_match_in_process_eval() {
+    for policy in ["random", "greedy"] {
+        let expected = metrics(&eval("table1-row2", policy, 6, 21));
+        for (workers, envs) in [(1, 2), (3, 5)] {
+            let run = run_id(&format!("m{policy}{workers}"));
+            let got = json_of(&rollout(
+                &run,
+                "table1-row2",
+                policy,
+                workers,
+                envs,
+                6,
+                21,
+                &[],
+            ));
+            assert_eq!(metrics(&got), expected, "{policy}, W = {workers}");
+            assert_eq!(got["workers"], workers);
+            assert_eq!(got["rejected"]["missing"], 0);
+            assert_clean(&run);
+        }
+    }
+}
+
+#[test]
+fn the_python_agent_plays_whole_episodes_like_greedy() {
+    let root = env!("CARGO_MANIFEST_DIR");
+    let python = format!("{root}/.venv/bin/python");
+    assert!(
+        std::path::Path::new(&python).exists(),
+        "run scripts/setup.sh first: {python} is missing"
+    );
+    let cmd = format!("{python} {root}/examples/python-agent/agent.py");
+    let run = run_id("py");
+    let got = json_of(&rollout(
+        &run,
+        "table1-row1",
+        "greedy",
+        2,
+        3,
+        4,
+        8,
+        &["--agent-cmd", &cmd],
+    ));
+    assert_eq!(metrics(&got), metrics(&eval("table1-row1", "greedy", 4, 8)));
+    assert_clean(&run);
+}
+
+#[test]
+fn bad_actions_are_refused_counted_and_the_run_goes_on() {
+    let cases = [
+        ("unknown-world", "unknown_world", vec![]),
+        ("unknown-vehicle", "unknown_vehicle", vec![]),
+        ("bad-depot", "bad_depot", vec![]),
+        ("duplicate", "duplicate", vec![]),
+        ("silent", "missing", vec!["--action-timeout-ms", "100"]),
+        (
+            "late",
+            "late",
+            vec![
+                "--action-timeout-ms",
+                "50",
+                "--agent-arg=--delay-ms",
+                "--agent-arg=120",
+            ],
+        ),
+    ];
+    for (kind, counter, extra) in cases {
+        let run = run_id(&format!("bad{}", kind.replace('-', "")));
+        let mut args = vec![
+            "--agent-arg=--misbehave".to_string(),
+            format!("--agent-arg={kind}"),
+        ];
+        args.extend(extra.iter().map(|s| s.to_string()));
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let got = json_of(&rollout(&run, "train-oneshot", "greedy", 1, 2, 2, 3, &args));
+        assert_eq!(got["episodes"], 2, "{kind}: the run finished");
+        assert!(
+            got["rejected"][counter].as_u64().unwrap() > 0,
+            "{kind}: {}",
+            got["rejected"]
+        );
+        assert_clean(&run);
+    }
+    // Rejections that fall back change the episodes, so the honest agent's
+    // figures differ only where something was refused.
+    let honest = metrics(&eval("train-oneshot", "greedy", 2, 3));
+    let run = run_id("badok");
+    let got = json_of(&rollout(
+        &run,
+        "train-oneshot",
+        "greedy",
+        1,
+        2,
+        2,
+        3,
+        &["--agent-arg=--misbehave", "--agent-arg=unknown-world"],
+    ));
+    assert_eq!(
+        metrics(&got),
+        honest,
+        "a record for an unknown world changes nothing else"
+    );
+}
+
+#[test]
+fn a_killed_worker_stops_the_run_with_a_clear_error() {
+    let run = run_id("kill");
+    let mut child = skyfleet()
+        .args([
+            "rollout",
+            "--preset",
+            "table1-row6",
+            "--policy",
+            "random",
+            "--json",
+            "--run-id",
+            &run,
+        ])
+        .args(["--workers", "2", "--envs", "4", "--episodes", "100000"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let needle = format!("--run-id {run} --shard 1");
+    let t0 = Instant::now();
+    let pid = loop {
+        if let Some(&p) = pids_with(&needle).first() {
+            break p;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "the worker of shard 1 never started"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    std::thread::sleep(Duration::from_millis(500));
+    let killed_at = Instant::now();
+    unsafe { libc::kill(pid, libc::SIGKILL) };
+    let out = child.wait_with_output().unwrap();
+    let took = killed_at.elapsed();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("shard 1") && (err.contains("signal 9") || err.contains("died")),
+        "{err}"
+    );
+    assert!(
+        took < Duration::from_secs(5),
+        "noticed and stopped after {took:?}"
+    );
+    assert_clean(&run);
+}
+
+#[test]
+fn two_concurrent_runs_do_not_cross_talk() {
+    let (a, b) = (run_id("ca"), run_id("cb"));
+    let spawn = |run: &str, seed: &str| {
+        skyfleet()
+            .args([
+                "rollout",
+                "--preset",
+                "table1-row2",
+                "--policy",
+                "random",
+                "--json",
+                "--run-id",
+                run,
+            ])
+            .args([
+                "--workers",
+                "2",
+                "--envs",
+                "3",
+                "--episodes",
+                "5",
+                "--seed",
+                seed,
+            ])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let (ca, cb) = (spawn(&a, "1"), spawn(&b, "2"));
+    let (oa, ob) = (
+        ca.wait_with_output().unwrap(),
+        cb.wait_with_output().unwrap(),
+    );
+    assert_eq!(
+        metrics(&json_of(&oa)),
+        metrics(&eval("table1-row2", "random", 5, 1))
+    );
+    assert_eq!(
+        metrics(&json_of(&ob)),
+        metrics(&eval("table1-row2", "random", 5, 2))
+    );
+    assert_clean(&a);
+    assert_clean(&b);
+}
+
+#[test]
+fn a_schema_mismatch_is_refused_on_both_sides() {
+    // The agent claims another layout: the daemon refuses it.
+    let run = run_id("hsa");
+    let out = rollout(
+        &run,
+        "table1-row1",
+        "greedy",
+        1,
+        1,
+        1,
+        0,
+        &["--agent-arg=--pretend-layout-hash", "--agent-arg=12345"],
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("refused") && err.contains("layout hash mismatch"),
+        "{err}"
+    );
+    assert_clean(&run);
+    // The daemon announces another layout: the agent refuses to join.
+    let run = run_id("hsd");
+    let out = rollout(
+        &run,
+        "table1-row1",
+        "greedy",
+        1,
+        1,
+        1,
+        0,
+        &["--daemon-arg=--pretend-layout-hash", "--daemon-arg=12345"],
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("refused to join") && err.contains("layout hash mismatch"),
+        "{err}"
+    );
+    assert_clean(&run);
+}
+
+#[test]
+fn ctrl_c_stops_every_process_and_leaves_nothing() {
+    let run = run_id("int");
+    let child = skyfleet()
+        .args([
+            "rollout",
+            "--preset",
+            "table1-row2",
+            "--policy",
+            "greedy",
+            "--json",
+            "--run-id",
+            &run,
+        ])
+        .args(["--workers", "2", "--envs", "2", "--episodes", "100000"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    while pids_with(&format!("--run-id {run} --shard 1")).is_empty() {
+        assert!(t0.elapsed() < Duration::from_secs(20));
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let out = child.wait_with_output().unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("interrupted"));
+    assert_clean(&run);
+}
