@@ -113,6 +113,14 @@ struct BenchArgs {
     /// Print exactly one JSON object on stdout.
     #[arg(long)]
     json: bool,
+    /// Also measure multi-process rollouts (random agents) for W = 1, 2, 4 and
+    /// several world counts, beside the in-process rate, plus the round-trip
+    /// latency of a single world.
+    #[arg(long)]
+    rollout: bool,
+    /// Episodes per rollout measurement.
+    #[arg(long, default_value_t = 4000)]
+    rollout_episodes: u64,
 }
 
 #[derive(Args)]
@@ -209,19 +217,89 @@ fn bench(args: &BenchArgs) -> Result<(), String> {
     bar.finish_and_clear();
     let secs = start.elapsed().as_secs_f64();
     let rate = decisions as f64 / secs;
-    if args.json {
-        let out = serde_json::json!({
-            "bench": "world-in-process", "policy": args.policy, "episodes": episodes,
-            "decisions": decisions, "seconds": secs, "decisions_per_s": rate,
-        });
-        println!("{out}");
-    } else {
+    let mut out = serde_json::json!({
+        "bench": "world-in-process", "policy": args.policy, "episodes": episodes,
+        "decisions": decisions, "seconds": secs, "decisions_per_s": rate,
+    });
+    if !args.json {
         println!(
             "world in-process, policy {}: {decisions} decisions in {episodes} episodes, {secs:.2} s: {rate:.0} decisions/s",
             args.policy
         );
     }
+    if args.rollout {
+        out["rollouts"] = bench_rollouts(args, rate)?;
+    }
+    if args.json {
+        println!("{out}");
+    }
     Ok(())
+}
+
+/// End-to-end rollouts with random agents beside the in-process `base` rate.
+fn bench_rollouts(args: &BenchArgs, base: f64) -> Result<serde_json::Value, String> {
+    let world_args = match (&args.world.preset, &args.world.config) {
+        (Some(p), _) => vec!["--preset".to_string(), p.clone()],
+        (None, Some(f)) => vec!["--config".to_string(), f.display().to_string()],
+        (None, None) => unreachable!("clap requires one"),
+    };
+    // A single world first: its time per round trip is the latency.
+    // (workers, worlds, daemon threads, episodes)
+    let e = args.rollout_episodes;
+    let plans = [
+        (1u32, 1u32, 1u32, (e / 8).max(1)),
+        (1, 32, 1, e),
+        (1, 256, 1, e),
+        (2, 64, 2, e),
+        (2, 256, 2, e),
+        (4, 128, 2, e),
+        (4, 512, 2, e),
+    ];
+    if !args.json {
+        println!(
+            "{:>3} {:>5} {:>7} {:>14} {:>22} {:>16}",
+            "W", "envs", "threads", "decisions/s", "ratio to in-process", "round trip (us)"
+        );
+    }
+    let mut rows = Vec::new();
+    for (workers, envs, threads, episodes) in plans {
+        let r = rollout::Rollout {
+            world_args: world_args.clone(),
+            workers,
+            envs,
+            threads,
+            policy: "random".into(),
+            episodes,
+            seed: args.seed,
+            agent_cmd: None,
+            run_id: None,
+            action_timeout_ms: 10_000,
+            busy_poll: false,
+            agent_args: vec![],
+            daemon_args: vec![],
+        };
+        let result = rollout::run(&r, &ProgressBar::hidden())?;
+        let rate = result["report"]["decisions_per_s"].as_f64().unwrap_or(0.0);
+        let trips = result["round_trips"].as_f64().unwrap_or(0.0);
+        let secs = result["seconds"].as_f64().unwrap_or(0.0);
+        // Each world waits for its own round trips, all worlds at once.
+        let latency_us = if trips > 0.0 {
+            1e6 * secs * envs as f64 / trips
+        } else {
+            0.0
+        };
+        if !args.json {
+            println!(
+                "{workers:>3} {envs:>5} {threads:>7} {rate:>14.0} {:>22.2} {latency_us:>16.1}",
+                rate / base
+            );
+        }
+        rows.push(serde_json::json!({
+            "workers": workers, "envs": envs, "threads": threads, "decisions_per_s": rate,
+            "ratio_to_in_process": rate / base, "round_trip_us": latency_us,
+        }));
+    }
+    Ok(serde_json::Value::Array(rows))
 }
 
 fn snapshot(args: &SnapshotArgs) -> Result<(), String> {

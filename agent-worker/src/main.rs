@@ -56,13 +56,7 @@ struct Args {
 fn main() -> ExitCode {
     let args = Args::parse();
     match serve(&args) {
-        Ok(n) => {
-            eprintln!(
-                "agent-worker shard {}: done after {n} decisions",
-                args.shard
-            );
-            ExitCode::SUCCESS
-        }
+        Ok(_) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("agent-worker shard {}: {e}", args.shard);
             ExitCode::from(1)

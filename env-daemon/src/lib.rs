@@ -145,6 +145,10 @@ pub struct RunResult {
     pub shards: u32,
     pub worlds: u32,
     pub threads: u32,
+    /// World-timesteps whose observations went out and whose actions came back.
+    pub round_trips: u64,
+    /// Seconds of play (the handshake left out).
+    pub seconds: f64,
 }
 
 impl RunPlan {
@@ -231,6 +235,7 @@ pub fn run(plan: &RunPlan, mut progress: impl FnMut(u64)) -> Result<RunResult, S
     let seconds = started.elapsed().as_secs_f64();
     let mut episodes: Vec<(u64, EpisodeStats)> = Vec::new();
     let mut rejected = Rejections::default();
+    let round_trips = outcome.iter().map(|r| r.round_trips).sum();
     for r in outcome {
         episodes.extend(r.episodes);
         rejected.add(&r.rejections);
@@ -244,6 +249,8 @@ pub fn run(plan: &RunPlan, mut progress: impl FnMut(u64)) -> Result<RunResult, S
         shards: plan.shards,
         worlds: plan.worlds,
         threads,
+        round_trips,
+        seconds,
     })
 }
 

@@ -47,6 +47,8 @@ struct ShardPorts {
 pub struct ThreadResult {
     pub episodes: Vec<(u64, EpisodeStats)>,
     pub rejections: Rejections,
+    /// Observation batches answered (one per world per active timestep).
+    pub round_trips: u64,
 }
 
 /// Opens this thread's shards (services first, so agents can open them once
@@ -116,6 +118,7 @@ pub fn run_thread(
             return Ok(ThreadResult {
                 episodes: Vec::new(),
                 rejections: Rejections::default(),
+                round_trips: 0,
             });
         }
         std::thread::sleep(Duration::from_millis(2));
@@ -136,6 +139,7 @@ pub fn run_thread(
     let mut result = ThreadResult {
         episodes: Vec::new(),
         rejections: Rejections::default(),
+        round_trips: 0,
     };
     let mut scratch = ObsScratch::default();
     let mut decisions: Vec<(VehicleId, Decision)> = Vec::new();
@@ -225,6 +229,7 @@ pub fn run_thread(
                     slot.outstanding.clear();
                     slot.answered = 0;
                     slot.ready = true;
+                    result.round_trips += 1;
                 }
             }
         }

@@ -173,7 +173,6 @@ def main():
         sample.payload()[i] = b
     sample.assume_init().send()
 
-    decisions = 0
     stop = False
     while not stop:
         for event in listener.timed_wait(iox2.Duration.from_millis(100)):
@@ -196,8 +195,6 @@ def main():
             words[i] = w
         out.assume_init().send()
         notifier.notify_with_custom_event_id(iox2.EventId.new(EVENT_ACTIONS_READY))
-        decisions += len(records) // 5
-    print(f"python agent shard {shard}: done after {decisions} decisions", file=sys.stderr)
     return 0
 
 
