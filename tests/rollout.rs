@@ -233,7 +233,7 @@ fn bad_actions_are_refused_counted_and_the_run_goes_on() {
 #[test]
 fn a_killed_worker_stops_the_run_with_a_clear_error() {
     let run = run_id("kill");
-    let mut child = skyfleet()
+    let child = skyfleet()
         .args([
             "rollout",
             "--preset",
