@@ -399,3 +399,43 @@ fn ctrl_c_stops_every_process_and_leaves_nothing() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("interrupted"));
     assert_clean(&run);
 }
+
+#[test]
+fn what_a_crashed_run_left_is_cleaned_when_the_next_run_starts() {
+    let crashed = run_id("crash");
+    let daemon = std::path::Path::new(env!("CARGO_BIN_EXE_skyfleet")).with_file_name("env-daemon");
+    let mut child = Command::new(daemon)
+        .args([
+            "--run-id",
+            &crashed,
+            "--preset",
+            "table1-row1",
+            "--workers",
+            "1",
+            "--envs",
+            "1",
+        ])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    // It waits for an agent that never comes; kill it while its services exist.
+    let t0 = Instant::now();
+    while shm_schemas::transport::services_of_run(&crashed).len() < 4 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "the daemon never created its services"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(
+        !shm_schemas::transport::services_of_run(&crashed).is_empty(),
+        "a crash leaves services behind"
+    );
+    let run = run_id("after");
+    json_of(&rollout(&run, "table1-row1", "random", 1, 1, 1, 0, &[]));
+    assert_clean(&crashed);
+    assert_clean(&run);
+}
