@@ -156,6 +156,17 @@ struct EvalArgs {
     json: bool,
 }
 
+impl WorldChoice {
+    /// The same choice as arguments for env-daemon.
+    fn as_args(&self) -> Vec<String> {
+        match (&self.preset, &self.config) {
+            (Some(p), _) => vec!["--preset".into(), p.clone()],
+            (_, Some(f)) => vec!["--config".into(), f.display().to_string()],
+            (None, None) => unreachable!("clap requires one"),
+        }
+    }
+}
+
 fn load(choice: &WorldChoice) -> Result<Config, String> {
     match (&choice.preset, &choice.config) {
         (Some(name), _) => Config::preset(name).map_err(|e| e.to_string()),
@@ -238,11 +249,7 @@ fn bench(args: &BenchArgs) -> Result<(), String> {
 
 /// End-to-end rollouts with random agents beside the in-process `base` rate.
 fn bench_rollouts(args: &BenchArgs, base: f64) -> Result<serde_json::Value, String> {
-    let world_args = match (&args.world.preset, &args.world.config) {
-        (Some(p), _) => vec!["--preset".to_string(), p.clone()],
-        (None, Some(f)) => vec!["--config".to_string(), f.display().to_string()],
-        (None, None) => unreachable!("clap requires one"),
-    };
+    let world_args = args.world.as_args();
     // A single world first: its time per round trip is the latency.
     // (workers, worlds, daemon threads, episodes)
     let e = args.rollout_episodes;
@@ -331,18 +338,15 @@ fn snapshot(args: &SnapshotArgs) -> Result<(), String> {
 }
 
 fn rollout(args: &RolloutArgs) -> Result<(), String> {
-    let cfg = load(&args.world)?;
+    // Refuse a bad config here, before any process starts.
+    load(&args.world)?;
     if args.policy != "random" && args.policy != "greedy" && args.agent_cmd.is_none() {
         return Err(format!(
             "unknown policy `{}` for agent-worker; known: random, greedy",
             args.policy
         ));
     }
-    let world_args = match (&args.world.preset, &args.world.config) {
-        (Some(p), _) => vec!["--preset".to_string(), p.clone()],
-        (None, Some(f)) => vec!["--config".to_string(), f.display().to_string()],
-        (None, None) => unreachable!("clap requires one"),
-    };
+    let world_args = args.world.as_args();
     let plan = rollout::Rollout {
         world_args,
         workers: args.workers,
@@ -358,7 +362,6 @@ fn rollout(args: &RolloutArgs) -> Result<(), String> {
         agent_args: args.agent_arg.clone(),
         daemon_args: args.daemon_arg.clone(),
     };
-    let _ = cfg;
     let bar = progress_bar(args.episodes, "episodes", args.json);
     let result = rollout::run(&plan, &bar);
     bar.finish_and_clear();

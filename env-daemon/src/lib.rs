@@ -107,9 +107,35 @@ pub struct Rejections {
     logged: u64,
 }
 
+/// Why a record from an agent was refused (or an answer never came).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Refusal {
+    UnknownWorld,
+    UnknownVehicle,
+    BadDepot,
+    Duplicate,
+    Late,
+    Malformed,
+    Missing,
+}
+
 impl Rejections {
-    /// Logs the first few refusals to stderr; all are counted.
-    pub fn log(&mut self, kind: &str, what: String) {
+    /// Counts a refusal and logs the first few on stderr.
+    pub fn refuse(&mut self, kind: Refusal, what: String) {
+        let counter = match kind {
+            Refusal::UnknownWorld => &mut self.unknown_world,
+            Refusal::UnknownVehicle => &mut self.unknown_vehicle,
+            Refusal::BadDepot => &mut self.bad_depot,
+            Refusal::Duplicate => &mut self.duplicate,
+            Refusal::Late => &mut self.late,
+            Refusal::Malformed => &mut self.malformed,
+            Refusal::Missing => &mut self.missing,
+        };
+        *counter += 1;
+        self.log(&format!("{kind:?}"), what);
+    }
+
+    fn log(&mut self, kind: &str, what: String) {
         if self.logged < 20 {
             eprintln!("env-daemon: refused ({kind}): {what}");
         } else if self.logged == 20 {

@@ -2,7 +2,7 @@
 //! out and action streams in. A world waits only for its own vehicles'
 //! actions; whichever world is answered first moves on first.
 
-use crate::{Rejections, RunPlan, SharedRun};
+use crate::{Refusal, Rejections, RunPlan, SharedRun};
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use shm_schemas::run::{self, ACTION_WORDS, EVENT_OBS_READY, EVENT_STOP};
@@ -204,9 +204,8 @@ pub fn run_thread(
                 {
                     // Missing actions: the documented fallback.
                     for o in slot.outstanding.iter_mut().filter(|o| o.answer.is_none()) {
-                        result.rejections.missing += 1;
-                        result.rejections.log(
-                            "missing",
+                        result.rejections.refuse(
+                            Refusal::Missing,
                             format!(
                                 "shard {} world {} vehicle {}: no action within {:?}",
                                 p.shard, slot.id, o.vehicle, plan.action_timeout
@@ -322,9 +321,8 @@ fn receive_actions(plan: &RunPlan, p: &mut ShardPorts, rej: &mut Rejections) -> 
     {
         let words = sample.payload();
         if words.len() % ACTION_WORDS != 0 {
-            rej.malformed += 1;
-            rej.log(
-                "malformed",
+            rej.refuse(
+                Refusal::Malformed,
                 format!(
                     "shard {}: batch of {} words is not whole records",
                     p.shard,
@@ -336,9 +334,8 @@ fn receive_actions(plan: &RunPlan, p: &mut ShardPorts, rej: &mut Rejections) -> 
             bytemuck::cast_slice(&words[..words.len() / ACTION_WORDS * ACTION_WORDS]);
         for r in records {
             let Some(slot) = p.slots.iter_mut().find(|s| s.id == r.world) else {
-                rej.unknown_world += 1;
-                rej.log(
-                    "unknown world",
+                rej.refuse(
+                    Refusal::UnknownWorld,
                     format!(
                         "shard {}: action for world {} it does not hold",
                         p.shard, r.world
@@ -347,9 +344,8 @@ fn receive_actions(plan: &RunPlan, p: &mut ShardPorts, rej: &mut Rejections) -> 
                 continue;
             };
             if r.vehicle >= n_vehicles {
-                rej.unknown_vehicle += 1;
-                rej.log(
-                    "unknown vehicle",
+                rej.refuse(
+                    Refusal::UnknownVehicle,
                     format!(
                         "world {}: vehicle {} (the fleet has {n_vehicles})",
                         r.world, r.vehicle
@@ -363,9 +359,8 @@ fn receive_actions(plan: &RunPlan, p: &mut ShardPorts, rej: &mut Rejections) -> 
                 .iter_mut()
                 .find(|o| o.vehicle == r.vehicle && o.decision == r.decision);
             let (true, Some(o)) = (awaited, found) else {
-                rej.late += 1;
-                rej.log(
-                    "late",
+                rej.refuse(
+                    Refusal::Late,
                     format!(
                         "world {} episode {} vehicle {} decision {}: not awaited",
                         r.world, r.episode, r.vehicle, r.decision
@@ -374,9 +369,8 @@ fn receive_actions(plan: &RunPlan, p: &mut ShardPorts, rej: &mut Rejections) -> 
                 continue;
             };
             if o.answer.is_some() {
-                rej.duplicate += 1;
-                rej.log(
-                    "duplicate",
+                rej.refuse(
+                    Refusal::Duplicate,
                     format!(
                         "world {} vehicle {} decision {}: answered twice",
                         r.world, r.vehicle, r.decision
@@ -385,9 +379,8 @@ fn receive_actions(plan: &RunPlan, p: &mut ShardPorts, rej: &mut Rejections) -> 
                 continue;
             }
             if r.depot >= n_depots {
-                rej.bad_depot += 1;
-                rej.log(
-                    "bad depot",
+                rej.refuse(
+                    Refusal::BadDepot,
                     format!(
                         "world {} vehicle {}: depot {} of {n_depots}; falling back",
                         r.world, r.vehicle, r.depot
