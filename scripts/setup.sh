@@ -1,10 +1,16 @@
 #!/usr/bin/env bash
 # Idempotent set-up for a fresh machine that has only the Rust toolchain:
-# a Python venv (.venv) with the iceoryx2 wheel for the example Python agent.
+# Debian's software Vulkan device for the wgpu tests, and a Python venv
+# (.venv) with the iceoryx2 wheel for the example Python agent.
 # Fast when already done.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 command -v cargo >/dev/null || { echo "setup: cargo is missing: install the Rust toolchain (rustup)" >&2; exit 1; }
+# A software Vulkan device (Mesa's lavapipe) so burn-wgpu runs without a GPU.
+if ! ls /usr/share/vulkan/icd.d/lvp_icd*.json >/dev/null 2>&1 || ! ldconfig -p | grep -q libvulkan.so.1; then
+  command -v apt-get >/dev/null || { echo "setup: no apt-get: install Mesa's Vulkan drivers (lavapipe) and libvulkan1 by hand" >&2; exit 1; }
+  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq mesa-vulkan-drivers libvulkan1 >/dev/null
+fi
 ICEORYX2_PY=0.10.0
 if ! .venv/bin/python -c "import iceoryx2, sys; sys.exit(0)" 2>/dev/null \
    || [ "$(.venv/bin/python -c 'import importlib.metadata as m; print(m.version("iceoryx2"))' 2>/dev/null)" != "$ICEORYX2_PY" ]; then

@@ -34,12 +34,27 @@ enum Command {
     Rollout(RolloutArgs),
     /// Print the wire schema: version, layout hash and, for a world, every section's offset.
     Schema(WorldArgs),
+    /// Write a network's seeded random initialisation as a weights file.
+    InitWeights(InitWeightsArgs),
+}
+
+#[derive(Args)]
+struct InitWeightsArgs {
+    /// hetgat-encdec | hetgat-encdec-masked | hetgat | hetgcn
+    #[arg(long)]
+    policy: String,
+    #[arg(long, default_value_t = 0)]
+    init_seed: u64,
+    #[arg(long)]
+    out: PathBuf,
 }
 
 #[derive(Args)]
 struct RolloutArgs {
     #[command(flatten)]
     world: WorldChoice,
+    #[command(flatten)]
+    net: NetArgs,
     /// Agent processes, one shard of the worlds each.
     #[arg(long, default_value_t = 1)]
     workers: u32,
@@ -102,7 +117,9 @@ struct SnapshotArgs {
 struct BenchArgs {
     #[command(flatten)]
     world: WorldChoice,
-    /// random | greedy | odla
+    #[command(flatten)]
+    net: NetArgs,
+    /// random | greedy | odla | a network
     #[arg(long, default_value = "random")]
     policy: String,
     /// How long to measure.
@@ -140,11 +157,38 @@ struct WorldArgs {
     world: WorldChoice,
 }
 
+/// How a network policy is made.
+#[derive(Args, Clone)]
+struct NetArgs {
+    /// Weights for a network policy (burn's record file); without, a seeded random initialisation.
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// Where a network runs: cpu (burn's flex backend) | wgpu.
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Seed of a network's random initialisation.
+    #[arg(long, default_value_t = 0)]
+    init_seed: u64,
+}
+
+impl NetArgs {
+    /// The controller for `name`: ODLA, a baseline, or a network.
+    fn controller(&self, name: &str) -> Result<world::Controller, String> {
+        if name == "odla" {
+            return world::Controller::baseline(name);
+        }
+        policy::posg_policy(name, self.weights.as_deref(), &self.device, self.init_seed)
+            .map(world::Controller::Posg)
+    }
+}
+
 #[derive(Args)]
 struct EvalArgs {
     #[command(flatten)]
     world: WorldChoice,
-    /// random | greedy | odla
+    #[command(flatten)]
+    net: NetArgs,
+    /// random | greedy | odla | hetgat-encdec | hetgat-encdec-masked | hetgat | hetgcn
     #[arg(long, default_value = "greedy")]
     policy: String,
     #[arg(long, default_value_t = 20)]
@@ -194,9 +238,15 @@ fn progress_bar(len: u64, what: &str, hidden: bool) -> ProgressBar {
 fn eval(args: &EvalArgs) -> Result<(), String> {
     let cfg = load(&args.world)?;
     let bar = progress_bar(args.episodes, "episodes", args.json);
-    let report = world::evaluate(&cfg, &args.policy, args.episodes, args.seed, |n| {
-        bar.set_position(n)
-    })?;
+    let mut controller = args.net.controller(&args.policy)?;
+    let report = world::evaluate_with(
+        &cfg,
+        &mut controller,
+        &args.policy,
+        args.episodes,
+        args.seed,
+        |n| bar.set_position(n),
+    );
     bar.finish_and_clear();
     if args.json {
         println!(
@@ -215,7 +265,7 @@ fn eval(args: &EvalArgs) -> Result<(), String> {
 /// Plays whole episodes until `seconds` have passed; one core.
 fn bench(args: &BenchArgs) -> Result<(), String> {
     let cfg = load(&args.world)?;
-    let mut controller = world::Controller::baseline(&args.policy)?;
+    let mut controller = args.net.controller(&args.policy)?;
     let mut runner = world::Runner::new(&cfg, args.seed);
     let bar = progress_bar((args.seconds * 10.0) as u64, "bench", args.json);
     let start = std::time::Instant::now();
@@ -340,12 +390,16 @@ fn snapshot(args: &SnapshotArgs) -> Result<(), String> {
 fn rollout(args: &RolloutArgs) -> Result<(), String> {
     // Refuse a bad config here, before any process starts.
     load(&args.world)?;
-    if args.policy != "random" && args.policy != "greedy" && args.agent_cmd.is_none() {
-        return Err(format!(
-            "unknown policy `{}` for agent-worker; known: random, greedy",
-            args.policy
-        ));
+    if args.agent_cmd.is_none() {
+        // Refuse an unknown policy or a bad weights file before any process starts.
+        args.net.controller(&args.policy)?;
     }
+    let mut agent_args = args.agent_arg.clone();
+    if let Some(w) = &args.net.weights {
+        agent_args.extend(["--weights".to_string(), w.display().to_string()]);
+    }
+    agent_args.extend(["--device".to_string(), args.net.device.clone()]);
+    agent_args.extend(["--init-seed".to_string(), args.net.init_seed.to_string()]);
     let world_args = args.world.as_args();
     let plan = rollout::Rollout {
         world_args,
@@ -359,7 +413,7 @@ fn rollout(args: &RolloutArgs) -> Result<(), String> {
         run_id: args.run_id.clone(),
         action_timeout_ms: args.action_timeout_ms,
         busy_poll: args.busy_poll,
-        agent_args: args.agent_arg.clone(),
+        agent_args,
         daemon_args: args.daemon_arg.clone(),
     };
     let bar = progress_bar(args.episodes, "episodes", args.json);
@@ -423,6 +477,26 @@ fn schema(args: &WorldArgs) -> Result<(), String> {
     Ok(())
 }
 
+fn init_weights(args: &InitWeightsArgs) -> Result<(), String> {
+    let arch = policy::Architecture::from_name(&args.policy).ok_or_else(|| {
+        format!(
+            "`{}` is not a network; known: {}",
+            args.policy,
+            policy::Architecture::NAMES.join(", ")
+        )
+    })?;
+    let net = policy::NetPolicy::new(arch, None, policy::device("cpu")?, args.init_seed)
+        .map_err(|e| e.to_string())?;
+    policy::save_weights(&net.net, &args.out).map_err(|e| e.to_string())?;
+    println!(
+        "wrote {} ({}, init seed {})",
+        args.out.display(),
+        args.policy,
+        args.init_seed
+    );
+    Ok(())
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.command {
@@ -432,6 +506,7 @@ fn main() -> ExitCode {
         Command::Snapshot(args) => snapshot(args),
         Command::Rollout(args) => rollout(args),
         Command::Schema(args) => schema(args),
+        Command::InitWeights(args) => init_weights(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -206,3 +206,91 @@ fn snapshot_renders_the_world_as_svg() {
     ]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("ended at"));
 }
+
+#[test]
+fn network_policies_with_weights_and_devices() {
+    let dir = std::env::temp_dir().join(format!("skyfleet-nets-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("hetgat.bpk");
+    let out = skyfleet(&[
+        "init-weights",
+        "--policy",
+        "hetgat",
+        "--init-seed",
+        "7",
+        "--out",
+        file.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let base = [
+        "eval",
+        "--preset",
+        "train-oneshot",
+        "--episodes",
+        "2",
+        "--seed",
+        "1",
+        "--json",
+    ];
+    let with = |extra: &[&str]| {
+        let mut a: Vec<&str> = base.to_vec();
+        a.extend_from_slice(extra);
+        let mut v = eval_json(&a);
+        v.as_object_mut().unwrap().remove("decisions_per_s");
+        v
+    };
+    // The saved initialisation plays exactly as the seed it came from.
+    let from_file = with(&["--policy", "hetgat", "--weights", file.to_str().unwrap()]);
+    assert_eq!(from_file, with(&["--policy", "hetgat", "--init-seed", "7"]));
+    // And on the GPU path (a software Vulkan device where there is no GPU).
+    let on_wgpu = with(&[
+        "--policy",
+        "hetgat",
+        "--weights",
+        file.to_str().unwrap(),
+        "--device",
+        "wgpu",
+    ]);
+    assert_eq!(on_wgpu["episodes"], 2);
+    // Weights of another network, or no file at all, are refused clearly.
+    let out = skyfleet(&[
+        "eval",
+        "--preset",
+        "train-oneshot",
+        "--policy",
+        "hetgat-encdec",
+        "--weights",
+        file.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("hetgat.bpk") && err.contains("hetgat-encdec"),
+        "{err}"
+    );
+    let out = skyfleet(&[
+        "eval",
+        "--preset",
+        "train-oneshot",
+        "--policy",
+        "hetgcn",
+        "--weights",
+        "/nonexistent/w.bpk",
+    ]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/w.bpk"));
+    let out = skyfleet(&[
+        "eval",
+        "--preset",
+        "train-oneshot",
+        "--policy",
+        "hetgcn",
+        "--device",
+        "tpu",
+    ]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown device"));
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -439,3 +439,32 @@ fn what_a_crashed_run_left_is_cleaned_when_the_next_run_starts() {
     assert_clean(&crashed);
     assert_clean(&run);
 }
+
+#[test]
+fn a_network_policy_plays_the_same_over_shared_memory() {
+    let run = run_id("net");
+    let got = json_of(&rollout(
+        &run,
+        "train-oneshot",
+        "hetgat-encdec-masked",
+        2,
+        3,
+        3,
+        4,
+        &["--init-seed", "3"],
+    ));
+    let out = skyfleet()
+        .args([
+            "eval",
+            "--preset",
+            "train-oneshot",
+            "--policy",
+            "hetgat-encdec-masked",
+            "--json",
+        ])
+        .args(["--episodes", "3", "--seed", "4", "--init-seed", "3"])
+        .output()
+        .unwrap();
+    assert_eq!(metrics(&got), metrics(&json_of(&out)));
+    assert_clean(&run);
+}

@@ -10,8 +10,7 @@ use shm_schemas::transport::{self, Liveness};
 use shm_schemas::{ActionRecord, LAYOUT_HASH, ObsReader, SCHEMA_VERSION};
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
-use world::baselines::{Greedy, RandomPolicy};
-use world::{ActionChoice, Policy, decision_key};
+use world::{ActionChoice, decision_key};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 enum Misbehave {
@@ -36,9 +35,18 @@ struct Args {
     run_id: String,
     #[arg(long)]
     shard: u32,
-    /// random | greedy
+    /// random | greedy | hetgat-encdec | hetgat-encdec-masked | hetgat | hetgcn
     #[arg(long, default_value = "greedy")]
     policy: String,
+    /// Weights for a network policy (burn's record file).
+    #[arg(long)]
+    weights: Option<std::path::PathBuf>,
+    /// Where a network runs: cpu | wgpu.
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Seed of a network's random initialisation (without --weights).
+    #[arg(long, default_value_t = 0)]
+    init_seed: u64,
     /// Spin instead of sleeping on events (benchmarks only).
     #[arg(long)]
     busy_poll: bool,
@@ -61,16 +69,6 @@ fn main() -> ExitCode {
             eprintln!("agent-worker shard {}: {e}", args.shard);
             ExitCode::from(1)
         }
-    }
-}
-
-fn policy(name: &str) -> Result<Box<dyn Policy>, String> {
-    match name {
-        "random" => Ok(Box::new(RandomPolicy)),
-        "greedy" => Ok(Box::new(Greedy)),
-        other => Err(format!(
-            "unknown policy `{other}` (agent-worker runs random or greedy)"
-        )),
     }
 }
 
@@ -105,7 +103,12 @@ fn read_meta(node: &Node<transport::Ipc>, run_id: &str) -> Result<RunMeta, Strin
 }
 
 fn serve(args: &Args) -> Result<u64, String> {
-    let mut policy = policy(&args.policy)?;
+    let mut policy = policy::posg_policy(
+        &args.policy,
+        args.weights.as_deref(),
+        &args.device,
+        args.init_seed,
+    )?;
     let node = transport::node(&run::agent_node(&args.run_id, args.shard))?;
     let meta = read_meta(&node, &args.run_id)?;
     let our_hash = args.pretend_layout_hash.unwrap_or(LAYOUT_HASH);

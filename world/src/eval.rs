@@ -253,26 +253,40 @@ impl std::fmt::Display for EvalReport {
     }
 }
 
-/// Plays episodes `0..episodes` in-process; `progress` is called after each.
+/// Plays episodes `0..episodes` in-process with a built-in baseline.
 pub fn evaluate(
     cfg: &Config,
     policy: &str,
     episodes: u64,
     seed: u64,
-    mut progress: impl FnMut(u64),
+    progress: impl FnMut(u64),
 ) -> Result<EvalReport, String> {
     let mut controller = Controller::baseline(policy)?;
+    Ok(evaluate_with(
+        cfg,
+        &mut controller,
+        policy,
+        episodes,
+        seed,
+        progress,
+    ))
+}
+
+/// Plays episodes `0..episodes` in-process; `progress` is called after each.
+pub fn evaluate_with(
+    cfg: &Config,
+    controller: &mut Controller,
+    name: &str,
+    episodes: u64,
+    seed: u64,
+    mut progress: impl FnMut(u64),
+) -> EvalReport {
     let mut runner = Runner::new(cfg, seed);
     let start = std::time::Instant::now();
     let mut stats = Vec::with_capacity(episodes as usize);
     for e in 0..episodes {
-        stats.push(runner.play(&mut controller, e));
+        stats.push(runner.play(controller, e));
         progress(e + 1);
     }
-    Ok(EvalReport::from_episodes(
-        policy,
-        seed,
-        &stats,
-        start.elapsed().as_secs_f64(),
-    ))
+    EvalReport::from_episodes(name, seed, &stats, start.elapsed().as_secs_f64())
 }

@@ -15,6 +15,6 @@ pub mod policy;
 pub mod world;
 
 pub use config::{Config, ConfigError, Mode, Yield};
-pub use eval::{Controller, EvalReport, MeanStd, Runner, evaluate};
+pub use eval::{Controller, EvalReport, MeanStd, Runner, evaluate, evaluate_with};
 pub use policy::{ActionChoice, Policy, decision_key};
 pub use world::{Decision, EpisodeStats, World};

@@ -1,0 +1,96 @@
+//! Batched forward in decisions/s at batch 1, 64 and 1024, and one
+//! forward + backward + Adam step on a minibatch of 48, per device.
+//! Run: `cargo bench -p policy --bench networks` (add `-- wgpu` for the GPU
+//! path only, `-- cpu` for the CPU).
+
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::tensor::Device;
+use criterion::{Criterion, Throughput, criterion_group, criterion_main};
+use policy::{Architecture, GraphBatch, PolicyNet};
+use shm_schemas::{ObsBuffer, ObsReader};
+use world::Config;
+use world::observation::{ObsScratch, layout_for};
+use world::world::{Decision, World};
+
+fn observations(n: usize) -> Vec<ObsBuffer> {
+    let cfg = Config::preset("train-oneshot").unwrap();
+    let mut w = World::new(cfg.clone());
+    let mut scratch = ObsScratch::default();
+    let mut out = Vec::new();
+    let mut episode = 0;
+    while out.len() < n {
+        w.reset(1, episode, 0);
+        episode += 1;
+        while let Some(d) = w.next_deciders() {
+            let d = d.to_vec();
+            for &v in &d {
+                let mut b = ObsBuffer::new(layout_for(&cfg));
+                w.observe(v, &mut b.writer(), &mut scratch);
+                out.push(b);
+            }
+            let acts: Vec<_> = d
+                .iter()
+                .map(|&v| (v, Decision::Depot((v % 10) as u16)))
+                .collect();
+            w.apply(&acts).unwrap();
+        }
+    }
+    out.truncate(n);
+    out
+}
+
+fn devices() -> Vec<(&'static str, Device)> {
+    vec![
+        ("cpu", policy::device("cpu").unwrap()),
+        ("wgpu", policy::device("wgpu").unwrap()),
+    ]
+}
+
+fn forward(c: &mut Criterion) {
+    let bufs = observations(1024);
+    let obs: Vec<ObsReader<'_>> = bufs.iter().map(|b| b.reader().unwrap()).collect();
+    let mut group = c.benchmark_group("forward");
+    group.sample_size(10);
+    for (name, dev) in devices() {
+        let net = PolicyNet::new(Architecture::EncDecMasked, &dev);
+        for batch in [1usize, 64, 1024] {
+            group.throughput(Throughput::Elements(batch as u64));
+            group.bench_function(format!("{name}/encdec-masked/batch-{batch}"), |b| {
+                b.iter(|| {
+                    let g = GraphBatch::from_observations(&obs[..batch], &dev);
+                    let out = net.forward(&g);
+                    // Read the result back, as an agent must.
+                    out.log_probs.into_data()
+                })
+            });
+        }
+    }
+    group.finish();
+}
+
+fn update(c: &mut Criterion) {
+    let bufs = observations(48);
+    let obs: Vec<ObsReader<'_>> = bufs.iter().map(|b| b.reader().unwrap()).collect();
+    let mut group = c.benchmark_group("update");
+    group.sample_size(10);
+    for (name, dev) in devices() {
+        let dev = dev.autodiff();
+        let mut net = Some(PolicyNet::new(Architecture::EncDecMasked, &dev));
+        let mut adam = AdamConfig::new().init();
+        let batch = GraphBatch::from_observations(&obs, &dev);
+        group.throughput(Throughput::Elements(1));
+        group.bench_function(format!("{name}/encdec-masked/minibatch-48"), |b| {
+            b.iter(|| {
+                let model = net.take().unwrap();
+                let out = model.forward(&batch);
+                let loss = out.log_probs.exp().sum() + out.value.powf_scalar(2.0).sum();
+                let grads = GradientsParams::from_grads(loss.backward(), &model);
+                net = Some(adam.step(1e-4, model, grads));
+            })
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, forward, update);
+criterion_main!(benches);

@@ -1,0 +1,398 @@
+//! The networks on real observations: shapes, probabilities, the mask,
+//! equivariance, padding, gradients, and CPU/wgpu agreement.
+
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::tensor::{Device, Tensor};
+use policy::{Architecture, GraphBatch, NetPolicy, PolicyNet, device};
+use shm_schemas::{Edge, ObsBuffer, ObsReader};
+use world::Config;
+use world::observation::{ObsScratch, layout_for};
+use world::world::{Decision, World};
+
+/// Observation blocks from a few greedy-free steps of real episodes.
+fn observations(preset: &str, n: usize, configure: impl Fn(&mut Config)) -> Vec<ObsBuffer> {
+    let mut cfg = Config::preset(preset).unwrap();
+    configure(&mut cfg);
+    cfg.validate().unwrap();
+    let mut w = World::new(cfg.clone());
+    let mut scratch = ObsScratch::default();
+    let mut out = Vec::new();
+    let mut episode = 0;
+    while out.len() < n {
+        w.reset(5, episode, 0);
+        episode += 1;
+        while let Some(d) = w.next_deciders() {
+            let d = d.to_vec();
+            for &v in &d {
+                let mut b = ObsBuffer::new(layout_for(&cfg));
+                let mut wr = b.writer();
+                w.observe(v, &mut wr, &mut scratch);
+                out.push(b);
+            }
+            let t = w.time();
+            let acts: Vec<_> = d
+                .iter()
+                .map(|&v| (v, Decision::Depot(((v + t) % cfg.world.depots) as u16)))
+                .collect();
+            w.apply(&acts).unwrap();
+            if out.len() >= n {
+                break;
+            }
+        }
+    }
+    out.truncate(n);
+    out
+}
+
+fn readers(bufs: &[ObsBuffer]) -> Vec<ObsReader<'_>> {
+    bufs.iter().map(|b| b.reader().unwrap()).collect()
+}
+
+fn probs_of(net: &PolicyNet, obs: &[ObsReader<'_>], dev: &Device) -> (Vec<f32>, Vec<f32>, usize) {
+    let batch = GraphBatch::from_observations(obs, dev);
+    let nd = batch.nodes[1];
+    let out = net.forward(&batch);
+    let lp: Vec<f32> = out.log_probs.into_data().try_to_vec::<f32>().unwrap();
+    let v: Vec<f32> = out.value.into_data().try_to_vec::<f32>().unwrap();
+    (lp.iter().map(|l| l.exp()).collect(), v, nd)
+}
+
+fn all_archs() -> [Architecture; 4] {
+    [
+        Architecture::EncDec,
+        Architecture::EncDecMasked,
+        Architecture::HetGat,
+        Architecture::HetGcn,
+    ]
+}
+
+#[test]
+fn probabilities_sum_to_one_and_masked_depots_get_exactly_zero() {
+    let dev = Device::flex();
+    let bufs = observations("table1-row2", 40, |_| {});
+    let obs = readers(&bufs);
+    for arch in all_archs() {
+        let net = PolicyNet::new(arch, &dev);
+        let (p, v, nd) = probs_of(&net, &obs, &dev);
+        assert_eq!(p.len(), obs.len() * nd);
+        assert_eq!(v.len(), obs.len());
+        let mut saw_mask = false;
+        for (b, o) in obs.iter().enumerate() {
+            let row = &p[b * nd..(b + 1) * nd];
+            let sum: f32 = row.iter().sum();
+            assert!((sum - 1.0).abs() < 1e-5, "{arch:?}: sums to {sum}");
+            for (d, &m) in o.action_mask().iter().enumerate() {
+                if arch.masked() && m == 0 {
+                    saw_mask = true;
+                    assert_eq!(row[d], 0.0, "{arch:?}: masked depot {d} has {}", row[d]);
+                }
+            }
+        }
+        assert!(!arch.masked() || saw_mask, "the sample holds masked depots");
+    }
+}
+
+/// A copy of `o` with its vehicle, depot and payload nodes permuted
+/// (`perm[t][old] = new`), edges remapped accordingly.
+fn permuted(o: &ObsReader<'_>, perm: [&[usize]; 3]) -> ObsBuffer {
+    let layout = *o.layout();
+    let mut b = ObsBuffer::new(layout);
+    let mut w = b.writer();
+    let (h, s) = w.sections();
+    *h = *o.header();
+    for (i, f) in o.vehicle_features().iter().enumerate() {
+        s.vehicle_features[perm[0][i]] = *f;
+        s.vehicle_ids[perm[0][i]] = o.vehicle_ids()[i];
+    }
+    for (i, f) in o.depot_features().iter().enumerate() {
+        s.depot_features[perm[1][i]] = *f;
+        s.depot_in_view[perm[1][i]] = o.depot_in_view()[i];
+        s.action_mask[perm[1][i]] = o.action_mask()[i];
+    }
+    for (i, f) in o.payload_features().iter().enumerate() {
+        s.payload_features[perm[2][i]] = *f;
+        s.payload_ids[perm[2][i]] = o.payload_ids()[i];
+    }
+    let map = |edges: &[Edge], out: &mut [Edge], ps: &[usize], pd: &[usize]| {
+        for (k, e) in edges.iter().enumerate() {
+            out[k] = Edge {
+                src: ps[e.src as usize] as u16,
+                dst: pd[e.dst as usize] as u16,
+            };
+        }
+    };
+    map(o.communicates(), s.communicates, perm[0], perm[0]);
+    map(o.visits(), s.visits, perm[0], perm[1]);
+    map(o.has(), s.has, perm[2], perm[1]);
+    map(o.assigned_to(), s.assigned_to, perm[2], perm[0]);
+    map(o.depends(), s.depends, perm[2], perm[2]);
+    b
+}
+
+fn reversal(n: usize) -> Vec<usize> {
+    (0..n).rev().collect()
+}
+
+fn rotation(n: usize) -> Vec<usize> {
+    (0..n).map(|i| (i + 1) % n.max(1)).collect()
+}
+
+#[test]
+fn permutation_equivariance() {
+    let dev = Device::flex();
+    let bufs = observations("table1-row2", 12, |_| {});
+    for arch in all_archs() {
+        let net = PolicyNet::new(arch, &dev);
+        for buf in &bufs {
+            let o = buf.reader().unwrap();
+            let h = o.header();
+            let (nv, nd, np) = (
+                h.n_vehicles as usize,
+                h.n_depots as usize,
+                h.n_payloads as usize,
+            );
+            let ident_d: Vec<usize> = (0..nd).collect();
+            let (base, base_v, _) = probs_of(&net, &[o], &dev);
+            // Vehicles and payloads shuffled: the same distribution.
+            let shuffled = permuted(&o, [&reversal(nv), &ident_d, &rotation(np)]);
+            let (p, v, _) = probs_of(&net, &[shuffled.reader().unwrap()], &dev);
+            for d in 0..nd {
+                assert!(
+                    (p[d] - base[d]).abs() < 1e-5,
+                    "{arch:?}: depot {d}: {} vs {}",
+                    p[d],
+                    base[d]
+                );
+            }
+            assert!((v[0] - base_v[0]).abs() < 1e-4);
+            // Depots permuted: the distribution is permuted the same way.
+            let perm_d = rotation(nd);
+            let moved = permuted(
+                &o,
+                [
+                    &(0..nv).collect::<Vec<_>>(),
+                    &perm_d,
+                    &(0..np).collect::<Vec<_>>(),
+                ],
+            );
+            let (p, _, _) = probs_of(&net, &[moved.reader().unwrap()], &dev);
+            for d in 0..nd {
+                assert!(
+                    (p[perm_d[d]] - base[d]).abs() < 1e-5,
+                    "{arch:?}: depot {d} moved"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn one_network_runs_on_other_fleets_depots_and_views() {
+    let dev = Device::flex();
+    let net = PolicyNet::new(Architecture::EncDecMasked, &dev);
+    let small = observations("train-oneshot", 5, |_| {});
+    let big = observations("table1-row6", 5, |c| c.observation.k_d = 8);
+    assert_eq!(big[0].reader().unwrap().header().n_depots, 15);
+    for bufs in [&small, &big] {
+        let obs = readers(bufs);
+        let (p, _, nd) = probs_of(&net, &obs, &dev);
+        for b in 0..obs.len() {
+            assert!((p[b * nd..(b + 1) * nd].iter().sum::<f32>() - 1.0).abs() < 1e-5);
+        }
+    }
+}
+
+#[test]
+fn padding_never_leaks() {
+    let dev = Device::flex();
+    let small = observations("table1-row1", 3, |_| {});
+    let big = observations("table1-row6", 3, |c| c.observation.k_d = 8);
+    for arch in all_archs() {
+        let net = PolicyNet::new(arch, &dev);
+        let alone = readers(&small[..1]);
+        let (p1, v1, nd1) = probs_of(&net, &alone, &dev);
+        let mut mixed = readers(&big);
+        mixed.insert(1, small[0].reader().unwrap());
+        let (p2, v2, nd2) = probs_of(&net, &mixed, &dev);
+        assert!(nd2 > nd1);
+        for d in 0..nd1 {
+            assert!((p1[d] - p2[nd2 + d]).abs() < 1e-5, "{arch:?}: depot {d}");
+        }
+        for d in nd1..nd2 {
+            assert_eq!(
+                p2[nd2 + d],
+                0.0,
+                "{arch:?}: a padding depot got probability"
+            );
+        }
+        assert!(
+            (v1[0] - v2[1]).abs() < 1e-4,
+            "{arch:?}: value {} vs {}",
+            v1[0],
+            v2[1]
+        );
+    }
+}
+
+/// Names every float parameter with its module path and whether it got a gradient.
+struct GradCheck<'a> {
+    path: Vec<String>,
+    grads: &'a burn::tensor::Gradients,
+    missing: Vec<String>,
+    seen: usize,
+}
+
+impl ModuleVisitor for GradCheck<'_> {
+    fn enter_module(&mut self, name: &str, _container: &str) {
+        self.path.push(name.to_string());
+    }
+    fn exit_module(&mut self, _name: &str, _container: &str) {
+        self.path.pop();
+    }
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        self.seen += 1;
+        let g = param.val().grad(self.grads);
+        let nonzero = g
+            .map(|g| g.abs().sum().into_scalar::<f32>() > 0.0)
+            .unwrap_or(false);
+        if !nonzero {
+            self.missing.push(self.path.join("."));
+        }
+    }
+}
+
+/// Parameters that get no gradient, by SPEC's consequences:
+/// - the val node's input is zeros: its first projection, and the
+///   destination half of the attention of every relation into val (it
+///   multiplies that zero projection);
+/// - a softmax over one incoming edge is 1: the attention of g -> val and of
+///   depends, and the payload type's destination projection, which only
+///   feeds the logits of depends (its one incoming relation);
+/// - HetGCN has no attention, and depots are never a source in the encoder:
+///   depot embeddings before the last layer feed nothing, so the visits and
+///   has projections of the first two layers learn nothing.
+fn expected_without_gradient(arch: Architecture, path: &str) -> bool {
+    let gcn_dead = arch == Architecture::HetGcn
+        && [
+            "encoder.0.relations.1.",
+            "encoder.0.relations.2.",
+            "encoder.1.relations.1.",
+            "encoder.1.relations.2.",
+        ]
+        .iter()
+        .any(|p| path.starts_with(p));
+    gcn_dead
+        || path.starts_with("decoder.0.project_dst.2.")
+        || path.starts_with("decoder.0.relations.2.att_dst")
+        || (path.starts_with("decoder.") && path.contains(".relations.0.att_"))
+        || (path.starts_with("encoder.") && path.contains(".relations.4.att_"))
+        || (path.starts_with("encoder.") && path.contains(".project_dst.2."))
+}
+
+#[test]
+fn every_parameter_learns_except_the_ones_spec_names() {
+    let dev = Device::flex().autodiff();
+    let bufs = observations("table1-row2", 16, |_| {});
+    let obs = readers(&bufs);
+    for arch in all_archs() {
+        let net = PolicyNet::new(arch, &dev);
+        let batch = GraphBatch::from_observations(&obs, &dev);
+        let out = net.forward(&batch);
+        // A loss that weighs every depot's probability differently, and the value.
+        let [b, nd] = batch.action_mask.dims();
+        let weights: Vec<f32> = (0..b * nd)
+            .map(|i| ((i % nd) as f32 + 1.0) / nd as f32)
+            .collect();
+        let weights = Tensor::<2>::from_data(burn::tensor::TensorData::new(weights, [b, nd]), &dev);
+        let loss = (out.log_probs.exp() * weights).sum() + out.value.powf_scalar(2.0).sum();
+        let grads = loss.backward();
+        let mut check = GradCheck {
+            path: Vec::new(),
+            grads: &grads,
+            missing: Vec::new(),
+            seen: 0,
+        };
+        net.visit(&mut check);
+        assert!(
+            check.seen > 20,
+            "{arch:?}: visited {} parameters",
+            check.seen
+        );
+        let unexpected: Vec<&String> = check
+            .missing
+            .iter()
+            .filter(|p| !expected_without_gradient(arch, p))
+            .collect();
+        assert!(
+            unexpected.is_empty(),
+            "{arch:?}: no gradient for {unexpected:?}"
+        );
+    }
+}
+
+#[test]
+fn weights_round_trip_and_a_foreign_file_is_refused() {
+    let dev = Device::flex();
+    let dir = std::env::temp_dir().join(format!("skyfleet-weights-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("encdec.bpk");
+    let a = NetPolicy::new(Architecture::EncDecMasked, None, dev.clone(), 1).unwrap();
+    policy::save_weights(&a.net, &file).unwrap();
+    let b = NetPolicy::new(Architecture::EncDecMasked, Some(&file), dev.clone(), 2).unwrap();
+    let bufs = observations("train-oneshot", 6, |_| {});
+    let obs = readers(&bufs);
+    assert_eq!(
+        probs_of(&a.net, &obs, &dev).0,
+        probs_of(&b.net, &obs, &dev).0
+    );
+    assert_eq!(
+        probs_of(&a.net, &obs, &dev).1,
+        probs_of(&b.net, &obs, &dev).1
+    );
+    // Another seed is another initialisation (the critic shows it plainly).
+    let c = NetPolicy::new(Architecture::EncDecMasked, None, dev.clone(), 2).unwrap();
+    assert_ne!(
+        probs_of(&a.net, &obs, &dev).1,
+        probs_of(&c.net, &obs, &dev).1,
+        "seeds differ"
+    );
+    let err = NetPolicy::new(Architecture::HetGcn, Some(&file), dev.clone(), 1)
+        .err()
+        .expect("refused")
+        .to_string();
+    assert!(
+        err.contains("encdec.bpk") && err.contains("hetgcn"),
+        "{err}"
+    );
+    std::fs::write(dir.join("junk.bpk"), b"not weights").unwrap();
+    let err = NetPolicy::new(Architecture::EncDec, Some(&dir.join("junk.bpk")), dev, 1)
+        .err()
+        .expect("refused")
+        .to_string();
+    assert!(err.contains("junk.bpk"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn cpu_and_wgpu_agree() {
+    let cpu = device("cpu").unwrap();
+    let gpu = device("wgpu").unwrap();
+    let bufs = observations("table1-row2", 24, |_| {});
+    let obs = readers(&bufs);
+    for arch in all_archs() {
+        let net = PolicyNet::new(arch, &cpu);
+        let record = net.clone().into_record();
+        let on_gpu = PolicyNet::new(arch, &gpu).load_record(record);
+        let (pc, vc, _) = probs_of(&net, &obs, &cpu);
+        let (pg, vg, _) = probs_of(&on_gpu, &obs, &gpu);
+        for (i, (a, b)) in pc.iter().zip(&pg).enumerate() {
+            assert!(
+                (a - b).abs() < 1e-4,
+                "{arch:?}: probability {i}: cpu {a} vs wgpu {b}"
+            );
+        }
+        for (a, b) in vc.iter().zip(&vg) {
+            assert!((a - b).abs() < 1e-4, "{arch:?}: value cpu {a} vs wgpu {b}");
+        }
+    }
+}
