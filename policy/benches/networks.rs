@@ -1,7 +1,7 @@
 //! Batched forward in decisions/s at batch 1, 64 and 1024, and one
 //! forward + backward + Adam step on a minibatch of 48, per device.
-//! Run: `cargo bench -p policy --bench networks` (add `-- wgpu` for the GPU
-//! path only, `-- cpu` for the CPU).
+//! Run: `cargo bench -p policy --bench networks`; with
+//! `SKYFLEET_BENCH_WGPU=1` the wgpu device is measured too.
 
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::Device;
@@ -39,11 +39,14 @@ fn observations(n: usize) -> Vec<ObsBuffer> {
     out
 }
 
+/// The CPU always; wgpu with SKYFLEET_BENCH_WGPU=1 (on a software Vulkan
+/// device one wgpu iteration takes up to seconds, too long for every test run).
 fn devices() -> Vec<(&'static str, Device)> {
-    vec![
-        ("cpu", policy::device("cpu").unwrap()),
-        ("wgpu", policy::device("wgpu").unwrap()),
-    ]
+    let mut d = vec![("cpu", policy::device("cpu").unwrap())];
+    if std::env::var_os("SKYFLEET_BENCH_WGPU").is_some() {
+        d.push(("wgpu", policy::device("wgpu").unwrap()));
+    }
+    d
 }
 
 fn forward(c: &mut Criterion) {

@@ -21,6 +21,9 @@ pub const RELATIONS: [(usize, usize); 5] = [
     (PAYLOAD, PAYLOAD), // depends
 ];
 
+/// Relations whose edges are only self loops (depends).
+pub const SELF_LOOPS: [bool; 5] = [false, false, false, false, true];
+
 pub struct GraphBatch {
     pub size: usize,
     /// Padded node counts: vehicles, depots, payloads (at least 1 each).

@@ -24,6 +24,9 @@ pub struct Relation {
     att_src: Option<Param<Tensor<2>>>,
     src: usize,
     dst: usize,
+    /// Only self edges (depends): a softmax over one edge is 1, so the
+    /// message is the projection itself, with no attention to compute.
+    self_loop: bool,
 }
 
 #[derive(Module, Debug)]
@@ -41,12 +44,14 @@ fn linear(d_in: usize, d_out: usize, device: &Device) -> Linear {
 }
 
 impl HetLayer {
-    /// `relations` are (source type, destination type) pairs.
+    /// `relations` are (source type, destination type) pairs; `self_loops`
+    /// marks those whose edges are only i -> i.
     pub fn new(
         in_widths: &[usize],
         out_widths: &[usize],
         heads: usize,
         relations: &[(usize, usize)],
+        self_loops: &[bool],
         attention: bool,
         device: &Device,
     ) -> HetLayer {
@@ -66,12 +71,14 @@ impl HetLayer {
             },
             relations: relations
                 .iter()
-                .map(|&(src, dst)| Relation {
+                .zip(self_loops)
+                .map(|(&(src, dst), &self_loop)| Relation {
                     project: linear(in_widths[src], out_widths[dst], device),
                     att_dst: attention.then(|| att(dst)),
                     att_src: attention.then(|| att(dst)),
                     src,
                     dst,
+                    self_loop,
                 })
                 .collect(),
             heads,
@@ -93,6 +100,17 @@ impl HetLayer {
         let mut sums: Vec<Option<Tensor<3>>> = vec![None; h.len()];
         let mut counts = vec![0usize; h.len()];
         for (r, rel) in self.relations.iter().enumerate() {
+            if rel.self_loop {
+                // Each node's one edge to itself (row sums are 1 for present nodes).
+                let present = adjacency[r].clone().sum_dim(2); // [B,N,1]
+                let message = leaky_relu(rel.project.forward(h[rel.src].clone()) * present, SLOPE);
+                sums[rel.dst] = Some(match sums[rel.dst].take() {
+                    Some(s) => s + message,
+                    None => message,
+                });
+                counts[rel.dst] += 1;
+                continue;
+            }
             let src = split_heads(rel.project.forward(h[rel.src].clone()), heads); // [B,H,Ns,C]
             let adj = adjacency[r].clone().unsqueeze_dim::<4>(1); // [B,1,Nd,Ns]
             let weights = match (&rel.att_dst, &rel.att_src, &dst_proj[rel.dst]) {

@@ -1,6 +1,6 @@
 //! The networks of the paper's appendix table, as SPEC fixes them.
 
-use crate::batch::{DEPOT, GraphBatch, PAYLOAD, RELATIONS, VEHICLE};
+use crate::batch::{DEPOT, GraphBatch, PAYLOAD, RELATIONS, SELF_LOOPS, VEHICLE};
 use crate::layer::{HetLayer, SLOPE};
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
@@ -104,16 +104,33 @@ impl PolicyNet {
         let enc_dec = matches!(arch, Architecture::EncDec | Architecture::EncDecMasked);
         let last = if enc_dec { [64, 64, 64] } else { [64, 1, 64] };
         let encoder = vec![
-            HetLayer::new(&[5, 4, 4], &[32, 32, 32], 8, &RELATIONS, attention, device),
+            HetLayer::new(
+                &[5, 4, 4],
+                &[32, 32, 32],
+                8,
+                &RELATIONS,
+                &SELF_LOOPS,
+                attention,
+                device,
+            ),
             HetLayer::new(
                 &[32, 32, 32],
                 &[32, 32, 32],
                 8,
                 &RELATIONS,
+                &SELF_LOOPS,
                 attention,
                 device,
             ),
-            HetLayer::new(&[32, 32, 32], &last, 1, &RELATIONS, attention, device),
+            HetLayer::new(
+                &[32, 32, 32],
+                &last,
+                1,
+                &RELATIONS,
+                &SELF_LOOPS,
+                attention,
+                device,
+            ),
         ];
         let decoder = if enc_dec {
             vec![
@@ -122,6 +139,7 @@ impl PolicyNet {
                     &[48, 48, 48],
                     8,
                     &DECODER_RELATIONS,
+                    &[false; 4],
                     true,
                     device,
                 ),
@@ -130,6 +148,7 @@ impl PolicyNet {
                     &[64, 64, 64],
                     1,
                     &DECODER_RELATIONS,
+                    &[false; 4],
                     true,
                     device,
                 ),
