@@ -64,7 +64,7 @@ struct RolloutArgs {
     /// Daemon threads stepping the worlds.
     #[arg(long, default_value_t = 1)]
     threads: u32,
-    /// random | greedy (what agent-worker runs; passed to --agent-cmd as SKYFLEET_POLICY)
+    /// What agent-worker runs: random | greedy | a network (passed to --agent-cmd as SKYFLEET_POLICY)
     #[arg(long, default_value = "greedy")]
     policy: String,
     #[arg(long, default_value_t = 20)]

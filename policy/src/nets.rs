@@ -103,55 +103,21 @@ impl PolicyNet {
         let attention = arch != Architecture::HetGcn;
         let enc_dec = matches!(arch, Architecture::EncDec | Architecture::EncDecMasked);
         let last = if enc_dec { [64, 64, 64] } else { [64, 1, 64] };
+        let encoder_layer = |i: &[usize], o: &[usize], heads| {
+            HetLayer::new(i, o, heads, &RELATIONS, &SELF_LOOPS, attention, device)
+        };
         let encoder = vec![
-            HetLayer::new(
-                &[5, 4, 4],
-                &[32, 32, 32],
-                8,
-                &RELATIONS,
-                &SELF_LOOPS,
-                attention,
-                device,
-            ),
-            HetLayer::new(
-                &[32, 32, 32],
-                &[32, 32, 32],
-                8,
-                &RELATIONS,
-                &SELF_LOOPS,
-                attention,
-                device,
-            ),
-            HetLayer::new(
-                &[32, 32, 32],
-                &last,
-                1,
-                &RELATIONS,
-                &SELF_LOOPS,
-                attention,
-                device,
-            ),
+            encoder_layer(&[5, 4, 4], &[32, 32, 32], 8),
+            encoder_layer(&[32, 32, 32], &[32, 32, 32], 8),
+            encoder_layer(&[32, 32, 32], &last, 1),
         ];
+        let decoder_layer = |i: &[usize], o: &[usize], heads| {
+            HetLayer::new(i, o, heads, &DECODER_RELATIONS, &[false; 4], true, device)
+        };
         let decoder = if enc_dec {
             vec![
-                HetLayer::new(
-                    &[192, 64, 32],
-                    &[48, 48, 48],
-                    8,
-                    &DECODER_RELATIONS,
-                    &[false; 4],
-                    true,
-                    device,
-                ),
-                HetLayer::new(
-                    &[48, 48, 48],
-                    &[64, 64, 64],
-                    1,
-                    &DECODER_RELATIONS,
-                    &[false; 4],
-                    true,
-                    device,
-                ),
+                decoder_layer(&[192, 64, 32], &[48, 48, 48], 8),
+                decoder_layer(&[48, 48, 48], &[64, 64, 64], 1),
             ]
         } else {
             Vec::new()
