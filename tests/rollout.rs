@@ -1,5 +1,5 @@
 //! Multi-process rollouts over iceoryx2: the real binaries, real shared memory.
-//! Needs the whole workspace built (`cargo test --workspace`) and, for the
+//! Needs the workspace binaries built (`cargo build --workspace --all-targets`) and, for the
 //! Python agent, `scripts/setup.sh` (the venv with the iceoryx2 wheel).
 
 use serde_json::Value;
