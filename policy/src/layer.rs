@@ -100,34 +100,13 @@ impl HetLayer {
         let mut sums: Vec<Option<Tensor<3>>> = vec![None; h.len()];
         let mut counts = vec![0usize; h.len()];
         for (r, rel) in self.relations.iter().enumerate() {
-            if rel.self_loop {
+            let message = if rel.self_loop {
                 // Each node's one edge to itself (row sums are 1 for present nodes).
                 let present = adjacency[r].clone().sum_dim(2); // [B,N,1]
-                let message = leaky_relu(rel.project.forward(h[rel.src].clone()) * present, SLOPE);
-                sums[rel.dst] = Some(match sums[rel.dst].take() {
-                    Some(s) => s + message,
-                    None => message,
-                });
-                counts[rel.dst] += 1;
-                continue;
-            }
-            let src = split_heads(rel.project.forward(h[rel.src].clone()), heads); // [B,H,Ns,C]
-            let adj = adjacency[r].clone().unsqueeze_dim::<4>(1); // [B,1,Nd,Ns]
-            let weights = match (&rel.att_dst, &rel.att_src, &dst_proj[rel.dst]) {
-                (Some(a_dst), Some(a_src), Some(dst)) if self.attention => {
-                    let s_src = score(&src, a_src).swap_dims(2, 3); // [B,H,1,Ns]
-                    let s_dst = score(dst, a_dst); // [B,H,Nd,1]
-                    let logits = leaky_relu(s_dst + s_src, SLOPE);
-                    // Non-edges far below any logit; rows without edges then weigh nothing.
-                    let logits = logits + (adj.clone() - 1.0) * 1e9;
-                    softmax(logits, 3) * adj
-                }
-                _ => {
-                    let degree = adj.clone().sum_dim(3).clamp_min(1.0);
-                    adj / degree
-                }
+                leaky_relu(rel.project.forward(h[rel.src].clone()) * present, SLOPE)
+            } else {
+                self.attend(rel, &dst_proj, &h[rel.src], &adjacency[r])
             };
-            let message = leaky_relu(merge_heads(weights.matmul(src)), SLOPE); // [B,Nd,W]
             sums[rel.dst] = Some(match sums[rel.dst].take() {
                 Some(s) => s + message,
                 None => message,
@@ -146,6 +125,34 @@ impl HetLayer {
                 }
             })
             .collect()
+    }
+
+    /// One relation's message into its destination nodes: [B, N_dst, W].
+    fn attend(
+        &self,
+        rel: &Relation,
+        dst_proj: &[Option<Tensor<4>>],
+        h_src: &Tensor<3>,
+        adjacency: &Tensor<3>,
+    ) -> Tensor<3> {
+        let heads = self.heads;
+        let src = split_heads(rel.project.forward(h_src.clone()), heads); // [B,H,Ns,C]
+        let adj = adjacency.clone().unsqueeze_dim::<4>(1); // [B,1,Nd,Ns]
+        let weights = match (&rel.att_dst, &rel.att_src, &dst_proj[rel.dst]) {
+            (Some(a_dst), Some(a_src), Some(dst)) if self.attention => {
+                let s_src = score(&src, a_src).swap_dims(2, 3); // [B,H,1,Ns]
+                let s_dst = score(dst, a_dst); // [B,H,Nd,1]
+                let logits = leaky_relu(s_dst + s_src, SLOPE);
+                // Non-edges far below any logit; rows without edges then weigh nothing.
+                let logits = logits + (adj.clone() - 1.0) * 1e9;
+                softmax(logits, 3) * adj
+            }
+            _ => {
+                let degree = adj.clone().sum_dim(3).clamp_min(1.0);
+                adj / degree
+            }
+        };
+        leaky_relu(merge_heads(weights.matmul(src)), SLOPE)
     }
 }
 

@@ -76,8 +76,9 @@ pub fn load_weights(net: PolicyNet, path: &Path) -> Result<PolicyNet, WeightsErr
             net.architecture().name()
         )));
     }
+    let name = net.architecture().name();
     net.try_load_record(record.validate(true))
-        .map_err(|e| refuse(format!("does not fit a {} network: {e}", "this")))
+        .map_err(|e| refuse(format!("does not fit a {name} network: {e}")))
 }
 
 pub fn save_weights(net: &PolicyNet, path: &Path) -> Result<(), WeightsError> {
