@@ -270,9 +270,16 @@ fn step_slot(
         }
         match slot.world.next_deciders() {
             Some(deciders) => {
-                let deciders: Vec<VehicleId> = deciders.to_vec();
+                // The outstanding list doubles as the deciders' list: no copy a timestep.
                 slot.outstanding.clear();
-                for &v in &deciders {
+                slot.outstanding
+                    .extend(deciders.iter().map(|&vehicle| Outstanding {
+                        vehicle,
+                        decision: 0,
+                        answer: None,
+                    }));
+                for i in 0..slot.outstanding.len() {
+                    let v = slot.outstanding[i].vehicle;
                     let sample = obs
                         .loan_slice_uninit(plan.layout.words())
                         .map_err(transport::ctx("loaning an observation"))?;
@@ -288,17 +295,12 @@ fn step_slot(
                     sample
                         .send()
                         .map_err(transport::ctx("sending an observation"))?;
-                    let decision = slot.world.vehicles()[v as usize].decisions;
-                    slot.outstanding.push(Outstanding {
-                        vehicle: v,
-                        decision,
-                        answer: None,
-                    });
+                    slot.outstanding[i].decision = slot.world.vehicles()[v as usize].decisions;
                 }
                 slot.answered = 0;
                 slot.sent_at = Instant::now();
                 slot.ready = false;
-                return Ok(deciders.len());
+                return Ok(slot.outstanding.len());
             }
             None => {
                 let episode = slot.episode.take().expect("an episode was playing");
