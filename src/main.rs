@@ -498,6 +498,7 @@ fn init_weights(args: &InitWeightsArgs) -> Result<(), String> {
 }
 
 fn main() -> ExitCode {
+    policy::keep_tensor_buffers_in_heap();
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Eval(args) => eval(args),

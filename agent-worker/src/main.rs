@@ -62,6 +62,7 @@ struct Args {
 }
 
 fn main() -> ExitCode {
+    policy::keep_tensor_buffers_in_heap();
     let args = Args::parse();
     match serve(&args) {
         Ok(_) => ExitCode::SUCCESS,

@@ -50,6 +50,7 @@ fn devices() -> Vec<(&'static str, Device)> {
 }
 
 fn forward(c: &mut Criterion) {
+    policy::keep_tensor_buffers_in_heap();
     let bufs = observations(1024);
     let obs: Vec<ObsReader<'_>> = bufs.iter().map(|b| b.reader().unwrap()).collect();
     let mut group = c.benchmark_group("forward");
@@ -59,12 +60,8 @@ fn forward(c: &mut Criterion) {
         for batch in [1usize, 64, 1024] {
             group.throughput(Throughput::Elements(batch as u64));
             group.bench_function(format!("{name}/encdec-masked/batch-{batch}"), |b| {
-                b.iter(|| {
-                    let g = GraphBatch::from_observations(&obs[..batch], &dev);
-                    let out = net.forward(&g);
-                    // Read the result back, as an agent must.
-                    out.log_probs.into_data()
-                })
+                // Batch building and reading back included, as an agent does it.
+                b.iter(|| policy::forward_observations(&net, &obs[..batch], &dev))
             });
         }
     }
@@ -72,6 +69,7 @@ fn forward(c: &mut Criterion) {
 }
 
 fn update(c: &mut Criterion) {
+    policy::keep_tensor_buffers_in_heap();
     let bufs = observations(48);
     let obs: Vec<ObsReader<'_>> = bufs.iter().map(|b| b.reader().unwrap()).collect();
     let mut group = c.benchmark_group("update");
@@ -84,11 +82,13 @@ fn update(c: &mut Criterion) {
         group.throughput(Throughput::Elements(1));
         group.bench_function(format!("{name}/encdec-masked/minibatch-48"), |b| {
             b.iter(|| {
-                let model = net.take().unwrap();
-                let out = model.forward(&batch);
-                let loss = out.log_probs.exp().sum() + out.value.powf_scalar(2.0).sum();
-                let grads = GradientsParams::from_grads(loss.backward(), &model);
-                net = Some(adam.step(1e-4, model, grads));
+                policy::in_tensor_pool(|| {
+                    let model = net.take().unwrap();
+                    let out = model.forward(&batch);
+                    let loss = out.log_probs.exp().sum() + out.value.powf_scalar(2.0).sum();
+                    let grads = GradientsParams::from_grads(loss.backward(), &model);
+                    net = Some(adam.step(1e-4, model, grads));
+                })
             })
         });
     }

@@ -1,10 +1,10 @@
-//! Many HIGs of different sizes as one padded batch of dense tensors: node
-//! features per type, one 0/1 adjacency per relation (destination x
-//! source), and presence masks, so a forward pass is a few batched matrix
-//! products with no loop over graphs. Built straight from observation
-//! blocks (in shared memory or not).
+//! Many HIGs of different sizes as one padded batch: node features per type,
+//! presence masks, and per relation its edges in the form the layer reads
+//! fastest, so a forward pass is a few batched tensor operations with no
+//! loop over graphs. Built straight from observation blocks (in shared
+//! memory or not).
 
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Device, Int, Tensor, TensorData};
 use shm_schemas::{Edge, ObsReader};
 
 /// Node types of the encoder graph, in this order.
@@ -24,6 +24,30 @@ pub const RELATIONS: [(usize, usize); 5] = [
 /// Relations whose edges are only self loops (depends).
 pub const SELF_LOOPS: [bool; 5] = [false, false, false, false, true];
 
+/// Logit added where a dense relation has no edge: far below any real logit,
+/// so those entries weigh exactly 0 after the softmax.
+pub const NO_EDGE: f32 = -1e9;
+
+/// The edges of one relation over the padded batch.
+#[derive(Clone, Debug)]
+pub enum Edges {
+    /// Every (destination, source) pair of each graph: `bias` [B, 1, N_dst,
+    /// N_src] is 0 on an edge and [`NO_EDGE`] elsewhere; `has_in` [B, N_dst,
+    /// 1] is 1 where a destination has at least one incoming edge.
+    Dense { bias: Tensor<4>, has_in: Tensor<3> },
+    /// An edge list over the flattened nodes (graph b's node i is b * N + i):
+    /// for relations with few edges per destination (has: one depot per
+    /// payload), where a dense form would be mostly padding.
+    Sparse {
+        src: Tensor<1, Int>,
+        dst: Tensor<1, Int>,
+        edges: usize,
+    },
+    /// Only i -> i for present nodes (`present` [B, N, 1]): a softmax over
+    /// one edge is 1, so there is no attention to compute.
+    SelfLoop { present: Tensor<3> },
+}
+
 pub struct GraphBatch {
     pub size: usize,
     /// Padded node counts: vehicles, depots, payloads (at least 1 each).
@@ -32,17 +56,33 @@ pub struct GraphBatch {
     pub features: [Tensor<3>; 3],
     /// Presence per type: [B, N_t], 1 for a real node.
     pub present: [Tensor<2>; 3],
-    /// Per relation of [`RELATIONS`]: [B, N_dst, N_src], 1 where an edge is.
-    pub adjacency: [Tensor<3>; 5],
+    /// Per relation of [`RELATIONS`].
+    pub edges: [Edges; 5],
     /// [B, N_d]: 1 where the rebalancing mask lets the depot be chosen.
     pub action_mask: Tensor<2>,
 }
 
-fn fill_edges(buf: &mut [f32], b: usize, n_dst: usize, n_src: usize, edges: &[Edge]) {
-    let base = b * n_dst * n_src;
-    for e in edges {
-        buf[base + e.dst as usize * n_src + e.src as usize] = 1.0;
+/// Whether `device` runs on burn's CPU backend, where edge lists (gathers
+/// and scatter-adds over rows) beat dense padded attention; a GPU keeps the
+/// dense form (its scatter-add runs one thread per column).
+pub fn prefers_edge_lists(device: &Device) -> bool {
+    matches!(
+        device.clone().without_autodiff().as_dispatch(),
+        burn_dispatch::DispatchDevice::Flex(_)
+    )
+}
+
+/// 0 on each edge, [`NO_EDGE`] elsewhere, and which destinations have an edge.
+fn dense(bsz: usize, n_dst: usize, n_src: usize, graphs: &[&[Edge]]) -> (Vec<f32>, Vec<f32>) {
+    let mut bias = vec![NO_EDGE; bsz * n_dst * n_src];
+    let mut has_in = vec![0.0; bsz * n_dst];
+    for (b, edges) in graphs.iter().enumerate() {
+        for e in *edges {
+            bias[(b * n_dst + e.dst as usize) * n_src + e.src as usize] = 0.0;
+            has_in[b * n_dst + e.dst as usize] = 1.0;
+        }
     }
+    (bias, has_in)
 }
 
 impl GraphBatch {
@@ -57,7 +97,6 @@ impl GraphBatch {
         let widths = [5, 4, 4];
         let mut feats: [Vec<f32>; 3] = [0, 1, 2].map(|t| vec![0.0; bsz * n[t] * widths[t]]);
         let mut present: [Vec<f32>; 3] = [0, 1, 2].map(|t| vec![0.0; bsz * n[t]]);
-        let mut adj: [Vec<f32>; 5] = RELATIONS.map(|(s, d)| vec![0.0; bsz * n[d] * n[s]]);
         let mut mask = vec![0.0; bsz * nd];
         for (b, o) in obs.iter().enumerate() {
             for (i, f) in o.vehicle_features().iter().enumerate() {
@@ -73,17 +112,57 @@ impl GraphBatch {
                 feats[PAYLOAD][(b * np + i) * 4..][..4].copy_from_slice(f);
                 present[PAYLOAD][b * np + i] = 1.0;
             }
-            let edges = [
-                o.communicates(),
-                o.visits(),
-                o.has(),
-                o.assigned_to(),
-                o.depends(),
-            ];
-            for (r, (s, d)) in RELATIONS.iter().enumerate() {
-                fill_edges(&mut adj[r], b, n[*d], n[*s], edges[r]);
-            }
         }
+        let edge_lists = prefers_edge_lists(device);
+        let relation_edges = |r: usize| -> Edges {
+            let (s, d) = RELATIONS[r];
+            let graphs: Vec<&[Edge]> = obs
+                .iter()
+                .map(|o| match r {
+                    0 => o.communicates(),
+                    1 => o.visits(),
+                    2 => o.has(),
+                    3 => o.assigned_to(),
+                    _ => o.depends(),
+                })
+                .collect();
+            if r == 4 {
+                // depends: each present payload's edge to itself.
+                let p = Tensor::<2>::from_data(
+                    TensorData::new(present[PAYLOAD].clone(), [bsz, np]),
+                    device,
+                );
+                return Edges::SelfLoop {
+                    present: p.unsqueeze_dim(2),
+                };
+            }
+            // has and assigned_to are sparse (a payload has one depot); the
+            // complete relations among present nodes stay dense.
+            if edge_lists && (r == 2 || r == 3) {
+                let edges: usize = graphs.iter().map(|g| g.len()).sum();
+                let mut src = Vec::with_capacity(edges);
+                let mut dst = Vec::with_capacity(edges);
+                for (b, g) in graphs.iter().enumerate() {
+                    for e in *g {
+                        src.push((b * n[s] + e.src as usize) as i64);
+                        dst.push((b * n[d] + e.dst as usize) as i64);
+                    }
+                }
+                let ints =
+                    |v: Vec<i64>| Tensor::<1, Int>::from_data(TensorData::new(v, [edges]), device);
+                return Edges::Sparse {
+                    src: ints(src),
+                    dst: ints(dst),
+                    edges,
+                };
+            }
+            let (bias, has_in) = dense(bsz, n[d], n[s], &graphs);
+            Edges::Dense {
+                bias: Tensor::from_data(TensorData::new(bias, [bsz, 1, n[d], n[s]]), device),
+                has_in: Tensor::from_data(TensorData::new(has_in, [bsz, n[d], 1]), device),
+            }
+        };
+        let edges = [0, 1, 2, 3, 4].map(relation_edges);
         let t3 = |v: Vec<f32>, a: usize, c: usize| {
             Tensor::<3>::from_data(TensorData::new(v, [bsz, a, c]), device)
         };
@@ -91,19 +170,12 @@ impl GraphBatch {
             |v: Vec<f32>, a: usize| Tensor::<2>::from_data(TensorData::new(v, [bsz, a]), device);
         let [fv, fd, fp] = feats;
         let [pv, pd, pp] = present;
-        let [a0, a1, a2, a3, a4] = adj;
         GraphBatch {
             size: bsz,
             nodes: n,
             features: [t3(fv, nv, 5), t3(fd, nd, 4), t3(fp, np, 4)],
             present: [t2(pv, nv), t2(pd, nd), t2(pp, np)],
-            adjacency: [
-                t3(a0, nv, nv),
-                t3(a1, nd, nv),
-                t3(a2, nd, np),
-                t3(a3, nv, np),
-                t3(a4, np, np),
-            ],
+            edges,
             action_mask: t2(mask, nd),
         }
     }

@@ -8,12 +8,20 @@
 //! Heads are concatenated, each of width = layer width / heads. HetGCN is the
 //! same layer with the attention replaced by the mean over incoming edges.
 
+use crate::batch::Edges;
 use burn::module::{Module, Param};
 use burn::nn::{Initializer, Linear, LinearConfig};
-use burn::tensor::activation::{leaky_relu, softmax};
-use burn::tensor::{Device, Tensor};
+use burn::tensor::activation::{relu, softmax};
+use burn::tensor::{Device, IndexingUpdateOp, Int, Tensor};
 
 pub const SLOPE: f64 = 0.2;
+
+/// LeakyReLU with slope [`SLOPE`], as 0.2 x + 0.8 relu(x): relu has its own
+/// kernel and backward in burn, while burn's generic leaky_relu is a
+/// comparison, a scaling and a select, each recorded for the backward pass.
+pub fn leaky<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    relu(x.clone()) * (1.0 - SLOPE) + x * SLOPE
+}
 
 #[derive(Module, Debug)]
 pub struct Relation {
@@ -24,8 +32,9 @@ pub struct Relation {
     att_src: Option<Param<Tensor<2>>>,
     src: usize,
     dst: usize,
-    /// Only self edges (depends): a softmax over one edge is 1, so the
-    /// message is the projection itself, with no attention to compute.
+    /// Only self edges (depends, g -> val): a softmax over one edge is 1, so
+    /// the message is the projection itself (the batch gives these edges as
+    /// [`Edges::SelfLoop`]).
     self_loop: bool,
 }
 
@@ -87,26 +96,20 @@ impl HetLayer {
         }
     }
 
-    /// `h[t]`: [B, N_t, F_t]; `adjacency[r]`: [B, N_dst, N_src] for relation r.
-    pub fn forward(&self, h: &[Tensor<3>], adjacency: &[Tensor<3>]) -> Vec<Tensor<3>> {
-        let heads = self.heads;
-        let dst_proj: Vec<Option<Tensor<4>>> = (0..h.len())
-            .map(|t| {
-                self.project_dst
-                    .get(t)
-                    .map(|w| split_heads(w.forward(h[t].clone()), heads))
-            })
-            .collect();
+    /// `h[t]`: [B, N_t, F_t]; `edges[r]`: relation r's edges in the batch.
+    pub fn forward(&self, h: &[Tensor<3>], edges: &[Edges]) -> Vec<Tensor<3>> {
         let mut sums: Vec<Option<Tensor<3>>> = vec![None; h.len()];
         let mut counts = vec![0usize; h.len()];
         for (r, rel) in self.relations.iter().enumerate() {
-            let message = if rel.self_loop {
-                // Each node's one edge to itself (row sums are 1 for present nodes).
-                let present = adjacency[r].clone().sum_dim(2); // [B,N,1]
-                leaky_relu(rel.project.forward(h[rel.src].clone()) * present, SLOPE)
-            } else {
-                self.attend(rel, &dst_proj, &h[rel.src], &adjacency[r])
+            let values = apply(rel.project.weight.val(), h[rel.src].clone()); // [B,Ns,W]
+            let message = match &edges[r] {
+                // Each present node's one edge to itself.
+                Edges::SelfLoop { present } => values * present.clone(),
+                Edges::Dense { bias, has_in } => self.dense(rel, h, values, bias, has_in),
+                Edges::Sparse { src, dst, edges } => self.sparse(rel, h, values, src, dst, *edges),
             };
+            debug_assert!(!rel.self_loop || matches!(edges[r], Edges::SelfLoop { .. }));
+            let message = leaky(message);
             sums[rel.dst] = Some(match sums[rel.dst].take() {
                 Some(s) => s + message,
                 None => message,
@@ -127,33 +130,128 @@ impl HetLayer {
             .collect()
     }
 
-    /// One relation's message into its destination nodes: [B, N_dst, W].
-    fn attend(
+    /// Per-head attention scores of every source and destination node,
+    /// a_src . W_phi h_j ([B,Ns,H]) and a_dst . W h_i ([B,Nd,H]); None for HetGCN.
+    fn scores(&self, rel: &Relation, h: &[Tensor<3>]) -> Option<(Tensor<3>, Tensor<3>)> {
+        if !self.attention {
+            return None;
+        }
+        let (a_dst, a_src) = (rel.att_dst.as_ref()?, rel.att_src.as_ref()?);
+        let w_dst = self.project_dst.get(rel.dst)?;
+        Some((
+            apply(fold(&rel.project, a_src), h[rel.src].clone()),
+            apply(fold(w_dst, a_dst), h[rel.dst].clone()),
+        ))
+    }
+
+    /// A relation whose edges are every (destination, source) pair of a graph
+    /// where `bias` is 0: masked softmax over sources, one batched matmul.
+    fn dense(
         &self,
         rel: &Relation,
-        dst_proj: &[Option<Tensor<4>>],
-        h_src: &Tensor<3>,
-        adjacency: &Tensor<3>,
+        h: &[Tensor<3>],
+        values: Tensor<3>,
+        bias: &Tensor<4>,
+        has_in: &Tensor<3>,
     ) -> Tensor<3> {
-        let heads = self.heads;
-        let src = split_heads(rel.project.forward(h_src.clone()), heads); // [B,H,Ns,C]
-        let adj = adjacency.clone().unsqueeze_dim::<4>(1); // [B,1,Nd,Ns]
-        let weights = match (&rel.att_dst, &rel.att_src, &dst_proj[rel.dst]) {
-            (Some(a_dst), Some(a_src), Some(dst)) if self.attention => {
-                let s_src = score(&src, a_src).swap_dims(2, 3); // [B,H,1,Ns]
-                let s_dst = score(dst, a_dst); // [B,H,Nd,1]
-                let logits = leaky_relu(s_dst + s_src, SLOPE);
-                // Non-edges far below any logit; rows without edges then weigh nothing.
-                let logits = logits + (adj.clone() - 1.0) * 1e9;
-                softmax(logits, 3) * adj
+        let logits = match self.scores(rel, h) {
+            Some((s_src, s_dst)) => {
+                let s_src = s_src.swap_dims(1, 2).unsqueeze_dim::<4>(2); // [B,H,1,Ns]
+                let s_dst = s_dst.swap_dims(1, 2).unsqueeze_dim::<4>(3); // [B,H,Nd,1]
+                leaky(s_dst + s_src) + bias.clone()
             }
-            _ => {
-                let degree = adj.clone().sum_dim(3).clamp_min(1.0);
-                adj / degree
-            }
+            // HetGCN: equal logits on every edge, so the softmax is the mean over edges.
+            None => bias.clone(),
         };
-        leaky_relu(merge_heads(weights.matmul(src)), SLOPE)
+        let weights = softmax(logits, 3); // [B,H|1,Nd,Ns]
+        let values = split_heads(values, self.heads); // [B,H,Ns,C]
+        let out = if has_in.dims()[1] == 1 {
+            // One destination (the decoder's g and val): a weighted sum, not B*H tiny matmuls.
+            (weights.swap_dims(2, 3) * values).sum_dim(2)
+        } else {
+            weights.matmul(values)
+        };
+        // A destination without edges got a uniform softmax over non-edges: drop it.
+        merge_heads(out) * has_in.clone()
     }
+
+    /// A relation given as an edge list over the flattened nodes: per-edge
+    /// logits, a softmax within each destination's incoming edges by
+    /// scatter-adds, and the weighted values scatter-added into it.
+    fn sparse(
+        &self,
+        rel: &Relation,
+        h: &[Tensor<3>],
+        values: Tensor<3>,
+        src: &Tensor<1, Int>,
+        dst: &Tensor<1, Int>,
+        edges: usize,
+    ) -> Tensor<3> {
+        let [b, ns, w] = values.dims();
+        let nd = h[rel.dst].dims()[1];
+        let (heads, c) = (self.heads, w / self.heads);
+        let device = values.device();
+        if edges == 0 {
+            return Tensor::zeros([b, nd, w], &device);
+        }
+        let weights = match self.scores(rel, h) {
+            Some((s_src, s_dst)) => {
+                let s_src = s_src.reshape([b * ns, heads]).select(0, src.clone());
+                let s_dst = s_dst.reshape([b * nd, heads]).select(0, dst.clone());
+                let logits = leaky(s_src + s_dst); // [E,H]
+                // Shifted by each destination's largest logit: the same softmax, no overflow.
+                let top = Tensor::<2>::full([b * nd, heads], f32::MIN, &device)
+                    .select_assign(
+                        0,
+                        dst.clone(),
+                        logits.clone().detach(),
+                        IndexingUpdateOp::Max,
+                    )
+                    .select(0, dst.clone());
+                (logits - top).exp()
+            }
+            None => Tensor::ones([edges, heads], &device),
+        };
+        let total = Tensor::<2>::zeros([b * nd, heads], &device).select_assign(
+            0,
+            dst.clone(),
+            weights.clone(),
+            IndexingUpdateOp::Add,
+        );
+        let weighted = values
+            .reshape([b * ns, w])
+            .select(0, src.clone())
+            .reshape([edges, heads, c])
+            * weights.unsqueeze_dim::<3>(2);
+        let sum = Tensor::<2>::zeros([b * nd, w], &device).select_assign(
+            0,
+            dst.clone(),
+            weighted.reshape([edges, w]),
+            IndexingUpdateOp::Add,
+        );
+        // A destination without edges has sum 0 and total 0: its message is 0.
+        (sum.reshape([b * nd, heads, c]) / total.clamp_min(1e-30).unsqueeze_dim::<3>(2))
+            .reshape([b, nd, w])
+    }
+}
+
+/// x [B, N, F] times w [F, W] as one [B*N, F] matmul (burn's linear may
+/// keep the batch dimension: B small matmuls instead of one).
+fn apply(w: Tensor<2>, x: Tensor<3>) -> Tensor<3> {
+    let [b, n, f] = x.dims();
+    let out = w.dims()[1];
+    x.reshape([b * n, f]).matmul(w).reshape([b, n, out])
+}
+
+/// The attention vector folded into a projection, per head:
+/// a_h . (W x)_h = (W_h a_h) . x, so W [F, H*C] and a [H, C] give [F, H].
+fn fold(project: &Linear, a: &Param<Tensor<2>>) -> Tensor<2> {
+    let w = project.weight.val();
+    let [f, _] = w.dims();
+    let [heads, c] = a.val().dims();
+    (w.reshape([f, heads, c]) * a.val().unsqueeze_dim::<3>(0))
+        .sum_dim(2)
+        .reshape([f, heads])
 }
 
 /// [B, N, H*C] -> [B, H, N, C]
@@ -166,10 +264,4 @@ fn split_heads(x: Tensor<3>, heads: usize) -> Tensor<4> {
 fn merge_heads(x: Tensor<4>) -> Tensor<3> {
     let [b, h, n, c] = x.dims();
     x.swap_dims(1, 2).reshape([b, n, h * c])
-}
-
-/// a . x per head: [B,H,N,C] x [H,C] -> [B,H,N,1]
-fn score(x: &Tensor<4>, a: &Param<Tensor<2>>) -> Tensor<4> {
-    let [h, c] = a.val().dims();
-    (x.clone() * a.val().reshape([1, h, 1, c])).sum_dim(3)
 }

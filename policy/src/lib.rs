@@ -13,9 +13,25 @@ pub use nets::{Architecture, PolicyNet, PolicyOutput};
 
 use burn::module::Module;
 use burn::tensor::{Device, DeviceKind};
+use rayon::prelude::*;
 use shm_schemas::ObsReader;
 use std::path::Path;
 use world::{ActionChoice, Policy, keyed};
+
+/// Keeps large freed buffers in the process heap. burn's CPU backend
+/// allocates a fresh buffer for nearly every tensor operation; glibc serves
+/// those above its mmap threshold with a new mapping each time, so every
+/// operation page-faults its output in and unmaps it again. Call once at
+/// the start of a program that runs networks (binaries, benches).
+pub fn keep_tensor_buffers_in_heap() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes glibc's allocation thresholds.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_TOP_PAD, 64 << 20);
+    }
+}
 
 /// `cpu` (burn's flex backend) or `wgpu`.
 pub fn device(name: &str) -> Result<Device, String> {
@@ -125,30 +141,112 @@ impl Policy for NetPolicy {
         if obs.is_empty() {
             return;
         }
-        let batch = GraphBatch::from_observations(obs, &self.device);
-        let nd = batch.nodes[batch::DEPOT];
-        let result = self.net.forward(&batch);
-        let log_probs: Vec<f32> = result
-            .log_probs
-            .into_data()
-            .try_to_vec::<f32>()
-            .expect("f32 log-probabilities");
-        let values: Vec<f32> = result
-            .value
-            .into_data()
-            .try_to_vec::<f32>()
-            .expect("f32 values");
-        for (b, &draw) in draws.iter().enumerate() {
-            let row = &log_probs[b * nd..(b + 1) * nd];
+        let outputs = forward_observations(&self.net, obs, &self.device);
+        for ((row, value), &draw) in outputs.iter().flat_map(BatchOutput::rows).zip(draws) {
             let probs: Vec<f32> = row.iter().map(|l| l.exp()).collect();
             let depot = sample(&probs, keyed::uniform(draw));
             out.push(ActionChoice {
                 depot: depot as u16,
                 log_prob: row[depot],
-                value: values[b],
+                value,
             });
         }
     }
+}
+
+/// The network's outputs for consecutive observations, read back to the host.
+pub struct BatchOutput {
+    /// Depots per row (the padded depot count of this part of the batch).
+    pub depots: usize,
+    /// [rows * depots] log-probabilities.
+    pub log_probs: Vec<f32>,
+    /// [rows] critic values.
+    pub values: Vec<f32>,
+}
+
+impl BatchOutput {
+    /// (log-probabilities over depots, value) per observation.
+    pub fn rows(&self) -> impl Iterator<Item = (&[f32], f32)> {
+        self.log_probs
+            .chunks(self.depots)
+            .zip(self.values.iter().copied())
+    }
+}
+
+/// A large batch runs as parts of at most this many observations: each
+/// part's tensors then stay in a core's cache, and each is padded only to
+/// its own largest graph.
+const PART_MAX: usize = 128;
+/// Parts are not made smaller than this (each costs a task hand-off and the
+/// fixed cost of a pass's few hundred operations).
+const PART_MIN: usize = 32;
+
+/// Runs `f` on a worker of the rayon pool burn's CPU backend parallelises
+/// its operations on. Its softmax (and a few other operations) always go
+/// through the current pool, whatever their size; called from outside a
+/// pool, each such operation hands its work to a pool thread and sleeps
+/// until it is done, which costs more than a small operation itself. A
+/// training step run inside the pool pays that hand-off once.
+pub fn in_tensor_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    rayon::scope(|_| f())
+}
+
+/// As [`in_tensor_pool`], on a one-thread pool of the calling thread's own:
+/// for a small forward pass, where even waking the other workers of a
+/// larger pool at each operation costs more than the operations.
+fn in_small_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    thread_local! {
+        static POOL: rayon::ThreadPool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .thread_name(|_| "tensor-pool-1".into())
+            .build()
+            .expect("a one-thread pool");
+    }
+    POOL.with(|pool| pool.install(f))
+}
+
+/// Forward passes over `obs` in order. On the CPU a large batch is split
+/// into parts run on all cores: burn's CPU backend parallelises single large
+/// operations only, while these are many and mid-sized, and smaller parts
+/// keep their tensors in cache. A GPU gets one batch.
+pub fn forward_observations(
+    net: &PolicyNet,
+    obs: &[ObsReader<'_>],
+    device: &Device,
+) -> Vec<BatchOutput> {
+    let run = |part: &[ObsReader<'_>]| {
+        let batch = GraphBatch::from_observations(part, device);
+        let depots = batch.nodes[batch::DEPOT];
+        let out = net.forward(&batch);
+        BatchOutput {
+            depots,
+            log_probs: out
+                .log_probs
+                .into_data()
+                .try_to_vec::<f32>()
+                .expect("f32 log-probabilities"),
+            values: out
+                .value
+                .into_data()
+                .try_to_vec::<f32>()
+                .expect("f32 values"),
+        }
+    };
+    let parts = if batch::prefers_edge_lists(device) {
+        let cores = rayon::current_num_threads();
+        obs.len()
+            .div_ceil(PART_MAX)
+            .max((obs.len() / PART_MIN).min(cores))
+            .max(1)
+    } else {
+        1
+    };
+    if parts == 1 {
+        return vec![in_small_pool(|| run(obs))];
+    }
+    // Each part on a worker of the global pool.
+    let size = obs.len().div_ceil(parts);
+    in_tensor_pool(|| obs.par_chunks(size).map(run).collect())
 }
 
 /// Every POSG policy by name: the baselines `random`, `greedy`, and the

@@ -1,10 +1,10 @@
 //! The networks of the paper's appendix table, as SPEC fixes them.
 
-use crate::batch::{DEPOT, GraphBatch, PAYLOAD, RELATIONS, SELF_LOOPS, VEHICLE};
-use crate::layer::{HetLayer, SLOPE};
+use crate::batch::{DEPOT, Edges, GraphBatch, NO_EDGE, PAYLOAD, RELATIONS, SELF_LOOPS, VEHICLE};
+use crate::layer::{HetLayer, leaky};
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
-use burn::tensor::activation::{leaky_relu, log_softmax};
+use burn::tensor::activation::log_softmax;
 use burn::tensor::{Device, Tensor};
 
 /// Which network, and whether the rebalancing mask applies.
@@ -50,6 +50,8 @@ const G: usize = 0;
 const D: usize = 1;
 const VAL: usize = 2;
 const DECODER_RELATIONS: [(usize, usize); 4] = [(G, VAL), (D, G), (D, VAL), (D, D)];
+/// g -> val is one edge: its softmax is 1.
+const DECODER_SELF_LOOPS: [bool; 4] = [true, false, false, false];
 
 #[derive(Module, Debug)]
 struct ValueHead {
@@ -67,8 +69,8 @@ impl ValueHead {
         }
     }
     fn forward(&self, x: Tensor<2>) -> Tensor<2> {
-        let x = leaky_relu(self.l1.forward(x), SLOPE);
-        let x = leaky_relu(self.l2.forward(x), SLOPE);
+        let x = leaky(self.l1.forward(x));
+        let x = leaky(self.l2.forward(x));
         self.out.forward(x)
     }
 }
@@ -112,7 +114,15 @@ impl PolicyNet {
             encoder_layer(&[32, 32, 32], &last, 1),
         ];
         let decoder_layer = |i: &[usize], o: &[usize], heads| {
-            HetLayer::new(i, o, heads, &DECODER_RELATIONS, &[false; 4], true, device)
+            HetLayer::new(
+                i,
+                o,
+                heads,
+                &DECODER_RELATIONS,
+                &DECODER_SELF_LOOPS,
+                true,
+                device,
+            )
         };
         let decoder = if enc_dec {
             vec![
@@ -150,7 +160,7 @@ impl PolicyNet {
     pub fn forward(&self, batch: &GraphBatch) -> PolicyOutput {
         let mut h: Vec<Tensor<3>> = batch.features.to_vec();
         for layer in &self.encoder {
-            h = layer.forward(&h, &batch.adjacency);
+            h = layer.forward(&h, &batch.edges);
         }
         let [b, _] = batch.action_mask.dims();
         let device = batch.action_mask.device();
@@ -175,19 +185,32 @@ impl PolicyNet {
             let d = h[DEPOT].clone(); // [B,Nd,64]
             let val = Tensor::<3>::zeros([b, 1, 32], &device);
             let present_d = batch.present[DEPOT].clone();
-            let adjacency = [
-                Tensor::<3>::ones([b, 1, 1], &device),
-                present_d.clone().unsqueeze_dim::<3>(1),
-                present_d.clone().unsqueeze_dim::<3>(1),
-                present_d.clone().unsqueeze_dim::<3>(2) * present_d.unsqueeze_dim::<3>(1),
+            let no_edge = |adjacency: Tensor<3>| (adjacency - 1.0).unsqueeze_dim::<4>(1) * -NO_EDGE;
+            let to_one = Edges::Dense {
+                bias: no_edge(present_d.clone().unsqueeze_dim::<3>(1)),
+                has_in: Tensor::ones([b, 1, 1], &device),
+            };
+            let edges = [
+                Edges::SelfLoop {
+                    present: Tensor::ones([b, 1, 1], &device),
+                },
+                to_one.clone(),
+                to_one,
+                Edges::Dense {
+                    bias: no_edge(
+                        present_d.clone().unsqueeze_dim::<3>(2)
+                            * present_d.clone().unsqueeze_dim::<3>(1),
+                    ),
+                    has_in: present_d.unsqueeze_dim::<3>(2),
+                },
             ];
             let mut x = vec![g, d, val];
             for layer in &self.decoder {
-                x = layer.forward(&x, &adjacency);
+                x = layer.forward(&x, &edges);
             }
             let q_g = x[G].clone(); // [B,1,64]
             let q_d = x[D].clone(); // [B,Nd,64]
-            let scores = leaky_relu((q_d * q_g).sum_dim(2).squeeze_dim::<2>(2), SLOPE);
+            let scores = leaky((q_d * q_g).sum_dim(2).squeeze_dim::<2>(2));
             let value = self.value.forward(x[VAL].clone().squeeze_dim::<2>(1));
             (scores, value)
         };

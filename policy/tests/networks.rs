@@ -396,3 +396,82 @@ fn cpu_and_wgpu_agree() {
         }
     }
 }
+
+/// Sets every parameter to a fixed pattern, so the network's function does
+/// not depend on the random initialisation (nor on other tests sharing it).
+struct FixedWeights(u32);
+
+impl burn::module::ModuleMapper for FixedWeights {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let t = param.val();
+        let shape = t.shape();
+        let dev = t.device();
+        let scale = 1.5 / (shape[0] as f32).sqrt();
+        let vals: Vec<f32> = (0..shape.num_elements())
+            .map(|_| {
+                self.0 += 1;
+                (self.0 as f32 * 0.754_877_7).sin() * scale
+            })
+            .collect();
+        param.map(|_| Tensor::from_data(burn::tensor::TensorData::new(vals, shape), &dev))
+    }
+}
+
+/// The outputs of each network with fixed weights on fixed observations,
+/// recorded in `golden/outputs.txt` (regenerate with SKYFLEET_WRITE_GOLDEN=1
+/// only when the network's function is meant to change): a faster
+/// implementation must compute the same function.
+#[test]
+fn outputs_match_the_recorded_ones() {
+    let dev = Device::flex();
+    let bufs = observations("table1-row2", 32, |_| {});
+    let obs = readers(&bufs);
+    let mut lines = Vec::new();
+    for arch in all_archs() {
+        let net = PolicyNet::new(arch, &dev).map(&mut FixedWeights(0));
+        let (p, v, _) = probs_of(&net, &obs, &dev);
+        lines.extend(p.iter().chain(&v).map(|x| format!("{} {x}", arch.name())));
+    }
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/golden/outputs.txt");
+    if std::env::var_os("SKYFLEET_WRITE_GOLDEN").is_some() {
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        std::fs::write(&path, lines.join("\n") + "\n").unwrap();
+    }
+    let recorded = std::fs::read_to_string(&path).unwrap();
+    let recorded: Vec<&str> = recorded.lines().collect();
+    assert_eq!(recorded.len(), lines.len(), "number of outputs");
+    for (i, (now, then)) in lines.iter().zip(&recorded).enumerate() {
+        let (arch, now) = now.split_once(' ').unwrap();
+        let (arch_then, then) = then.split_once(' ').unwrap();
+        assert_eq!(arch, arch_then);
+        let (now, then): (f32, f32) = (now.parse().unwrap(), then.parse().unwrap());
+        assert!(
+            (now - then).abs() <= 1e-5 * (1.0 + then.abs()),
+            "{arch}: output {i} is {now}, recorded {then}"
+        );
+    }
+}
+
+/// A large batch split into parts (each padded on its own, run on all
+/// cores) gives what one padded batch gives.
+#[test]
+fn a_split_batch_equals_one_batch() {
+    let dev = Device::flex();
+    let bufs = observations("table1-row2", 300, |_| {});
+    let obs = readers(&bufs);
+    for arch in [Architecture::EncDecMasked, Architecture::HetGat] {
+        let net = PolicyNet::new(arch, &dev).map(&mut FixedWeights(0));
+        let parts = policy::forward_observations(&net, &obs, &dev);
+        assert!(parts.len() > 1, "split into {} parts", parts.len());
+        let (whole, values, nd) = probs_of(&net, &obs, &dev);
+        let rows: Vec<(&[f32], f32)> = parts.iter().flat_map(|p| p.rows()).collect();
+        assert_eq!(rows.len(), obs.len());
+        for (b, (row, value)) in rows.iter().enumerate() {
+            assert!((value - values[b]).abs() < 1e-4, "{arch:?}: value {b}");
+            for (d, lp) in row.iter().enumerate() {
+                let p = whole[b * nd + d];
+                assert!((lp.exp() - p).abs() < 1e-5, "{arch:?}: graph {b} depot {d}");
+            }
+        }
+    }
+}
