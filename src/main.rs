@@ -497,8 +497,12 @@ fn init_weights(args: &InitWeightsArgs) -> Result<(), String> {
     Ok(())
 }
 
+/// burn's CPU backend allocates a buffer for nearly every tensor operation:
+/// mimalloc serves those faster than glibc (see docs/PERFORMANCE.md).
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn main() -> ExitCode {
-    policy::keep_tensor_buffers_in_heap();
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Eval(args) => eval(args),

@@ -61,8 +61,12 @@ struct Args {
     delay_ms: u64,
 }
 
+/// burn's CPU backend allocates a buffer for nearly every tensor operation:
+/// mimalloc serves those faster than glibc (see docs/PERFORMANCE.md).
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn main() -> ExitCode {
-    policy::keep_tensor_buffers_in_heap();
     let args = Args::parse();
     match serve(&args) {
         Ok(_) => ExitCode::SUCCESS,

@@ -4,6 +4,11 @@
 //! `SKYFLEET_BENCH_WGPU=1` the wgpu device is measured too.
 
 use burn::optim::{AdamConfig, GradientsParams};
+
+/// burn's CPU backend allocates a buffer for nearly every operation:
+/// mimalloc serves those about a third faster than glibc here.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 use burn::tensor::Device;
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use policy::{Architecture, GraphBatch, PolicyNet};
@@ -50,7 +55,6 @@ fn devices() -> Vec<(&'static str, Device)> {
 }
 
 fn forward(c: &mut Criterion) {
-    policy::keep_tensor_buffers_in_heap();
     let bufs = observations(1024);
     let obs: Vec<ObsReader<'_>> = bufs.iter().map(|b| b.reader().unwrap()).collect();
     let mut group = c.benchmark_group("forward");
@@ -69,7 +73,6 @@ fn forward(c: &mut Criterion) {
 }
 
 fn update(c: &mut Criterion) {
-    policy::keep_tensor_buffers_in_heap();
     let bufs = observations(48);
     let obs: Vec<ObsReader<'_>> = bufs.iter().map(|b| b.reader().unwrap()).collect();
     let mut group = c.benchmark_group("update");
@@ -92,6 +95,26 @@ fn update(c: &mut Criterion) {
             })
         });
     }
+    // The same minibatch in two halves on the two cores (CPU only).
+    let dev = policy::device("cpu").unwrap().autodiff();
+    let halves: Vec<GraphBatch> = obs
+        .chunks(obs.len() / 2)
+        .map(|part| GraphBatch::from_observations(part, &dev))
+        .collect();
+    let mut net = Some(PolicyNet::new(Architecture::EncDecMasked, &dev));
+    let mut adam = AdamConfig::new().init();
+    group.bench_function("cpu/encdec-masked/minibatch-48-in-2-parts", |b| {
+        b.iter(|| {
+            policy::in_tensor_pool(|| {
+                let model = net.take().unwrap();
+                let grads = policy::train::minibatch_gradients(&model, &halves, |net, part| {
+                    let out = net.forward(part);
+                    out.log_probs.exp().sum() + out.value.powf_scalar(2.0).sum()
+                });
+                net = Some(adam.step(1e-4, model, grads));
+            })
+        })
+    });
     group.finish();
 }
 

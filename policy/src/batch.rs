@@ -115,17 +115,6 @@ impl GraphBatch {
         }
         let edge_lists = prefers_edge_lists(device);
         let relation_edges = |r: usize| -> Edges {
-            let (s, d) = RELATIONS[r];
-            let graphs: Vec<&[Edge]> = obs
-                .iter()
-                .map(|o| match r {
-                    0 => o.communicates(),
-                    1 => o.visits(),
-                    2 => o.has(),
-                    3 => o.assigned_to(),
-                    _ => o.depends(),
-                })
-                .collect();
             if r == 4 {
                 // depends: each present payload's edge to itself.
                 let p = Tensor::<2>::from_data(
@@ -136,6 +125,16 @@ impl GraphBatch {
                     present: p.unsqueeze_dim(2),
                 };
             }
+            let (s, d) = RELATIONS[r];
+            let graphs: Vec<&[Edge]> = obs
+                .iter()
+                .map(|o| match r {
+                    0 => o.communicates(),
+                    1 => o.visits(),
+                    2 => o.has(),
+                    _ => o.assigned_to(),
+                })
+                .collect();
             // has and assigned_to are sparse (a payload has one depot); the
             // complete relations among present nodes stay dense.
             if edge_lists && (r == 2 || r == 3) {

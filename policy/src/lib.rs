@@ -7,6 +7,7 @@
 pub mod batch;
 pub mod layer;
 pub mod nets;
+pub mod train;
 
 pub use batch::GraphBatch;
 pub use nets::{Architecture, PolicyNet, PolicyOutput};
@@ -17,21 +18,6 @@ use rayon::prelude::*;
 use shm_schemas::ObsReader;
 use std::path::Path;
 use world::{ActionChoice, Policy, keyed};
-
-/// Keeps large freed buffers in the process heap. burn's CPU backend
-/// allocates a fresh buffer for nearly every tensor operation; glibc serves
-/// those above its mmap threshold with a new mapping each time, so every
-/// operation page-faults its output in and unmaps it again. Call once at
-/// the start of a program that runs networks (binaries, benches).
-pub fn keep_tensor_buffers_in_heap() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: mallopt only changes glibc's allocation thresholds.
-    unsafe {
-        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
-        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
-        libc::mallopt(libc::M_TOP_PAD, 64 << 20);
-    }
-}
 
 /// `cpu` (burn's flex backend) or `wgpu`.
 pub fn device(name: &str) -> Result<Device, String> {

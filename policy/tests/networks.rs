@@ -413,7 +413,14 @@ impl burn::module::ModuleMapper for FixedWeights {
                 (self.0 as f32 * 0.754_877_7).sin() * scale
             })
             .collect();
-        param.map(|_| Tensor::from_data(burn::tensor::TensorData::new(vals, shape), &dev))
+        let fixed = Tensor::from_data(burn::tensor::TensorData::new(vals, shape), &dev);
+        param.map(|_| {
+            if dev.is_autodiff() {
+                fixed.require_grad()
+            } else {
+                fixed
+            }
+        })
     }
 }
 
@@ -474,4 +481,62 @@ fn a_split_batch_equals_one_batch() {
             }
         }
     }
+}
+
+/// The largest difference between two gradients, over every parameter.
+struct GradDiff<'a> {
+    a: &'a burn::optim::GradientsParams,
+    b: &'a burn::optim::GradientsParams,
+    worst: f32,
+    compared: usize,
+}
+
+impl ModuleVisitor for GradDiff<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if let (Some(a), Some(b)) = (self.a.get::<D>(param.id), self.b.get::<D>(param.id)) {
+            let scale = 1.0 + a.clone().abs().max().into_scalar::<f32>();
+            let d = (a - b).abs().max().into_scalar::<f32>() / scale;
+            self.worst = self.worst.max(d);
+            self.compared += 1;
+        }
+    }
+}
+
+/// A minibatch's gradient from its parts on all cores equals its gradient
+/// from one pass.
+#[test]
+fn gradients_from_parts_equal_the_whole_minibatch() {
+    let dev = Device::flex().autodiff();
+    let bufs = observations("table1-row2", 48, |_| {});
+    let obs = readers(&bufs);
+    let net = PolicyNet::new(Architecture::EncDecMasked, &dev).map(&mut FixedWeights(0));
+    let loss = |net: &PolicyNet, batch: &GraphBatch| {
+        let out = net.forward(batch);
+        (out.log_probs.clone().exp() * out.log_probs).sum() + out.value.powf_scalar(2.0).sum()
+    };
+    let whole = GraphBatch::from_observations(&obs, &dev);
+    let one = burn::optim::GradientsParams::from_grads(loss(&net, &whole).backward(), &net);
+    let parts: Vec<GraphBatch> = obs
+        .chunks(16)
+        .map(|p| GraphBatch::from_observations(p, &dev))
+        .collect();
+    let summed = policy::train::minibatch_gradients(&net, &parts, loss);
+    let mut diff = GradDiff {
+        a: &one,
+        b: &summed,
+        worst: 0.0,
+        compared: 0,
+    };
+    net.visit(&mut diff);
+    assert!(diff.compared > 20, "compared {} parameters", diff.compared);
+    assert_eq!(
+        one.len(),
+        summed.len(),
+        "the same parameters have gradients"
+    );
+    assert!(
+        diff.worst < 1e-4,
+        "largest relative difference {}",
+        diff.worst
+    );
 }
