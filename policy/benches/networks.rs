@@ -9,7 +9,7 @@ use burn::optim::{AdamConfig, GradientsParams};
 /// mimalloc serves those about a third faster than glibc here.
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
-use burn::tensor::Device;
+use burn::tensor::{Device, Tensor};
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use policy::{Architecture, GraphBatch, PolicyNet};
 use shm_schemas::{ObsBuffer, ObsReader};
@@ -72,6 +72,12 @@ fn forward(c: &mut Criterion) {
     group.finish();
 }
 
+/// A loss on every output: the probabilities and the critic's value.
+fn loss(net: &PolicyNet, batch: &GraphBatch) -> Tensor<1> {
+    let out = net.forward(batch);
+    out.log_probs.exp().sum() + out.value.powf_scalar(2.0).sum()
+}
+
 fn update(c: &mut Criterion) {
     let bufs = observations(48);
     let obs: Vec<ObsReader<'_>> = bufs.iter().map(|b| b.reader().unwrap()).collect();
@@ -87,9 +93,8 @@ fn update(c: &mut Criterion) {
             b.iter(|| {
                 policy::in_tensor_pool(|| {
                     let model = net.take().unwrap();
-                    let out = model.forward(&batch);
-                    let loss = out.log_probs.exp().sum() + out.value.powf_scalar(2.0).sum();
-                    let grads = GradientsParams::from_grads(loss.backward(), &model);
+                    let grads =
+                        GradientsParams::from_grads(loss(&model, &batch).backward(), &model);
                     net = Some(adam.step(1e-4, model, grads));
                 })
             })
@@ -107,10 +112,7 @@ fn update(c: &mut Criterion) {
         b.iter(|| {
             policy::in_tensor_pool(|| {
                 let model = net.take().unwrap();
-                let grads = policy::train::minibatch_gradients(&model, &halves, |net, part| {
-                    let out = net.forward(part);
-                    out.log_probs.exp().sum() + out.value.powf_scalar(2.0).sum()
-                });
+                let grads = policy::train::minibatch_gradients(&model, &halves, loss);
                 net = Some(adam.step(1e-4, model, grads));
             })
         })

@@ -62,10 +62,10 @@ pub struct GraphBatch {
     pub action_mask: Tensor<2>,
 }
 
-/// Whether `device` runs on burn's CPU backend, where edge lists (gathers
-/// and scatter-adds over rows) beat dense padded attention; a GPU keeps the
+/// Whether `device` is burn's CPU backend. There edge lists (gathers and
+/// scatter-adds over rows) beat dense padded attention; a GPU keeps the
 /// dense form (its scatter-add runs one thread per column).
-pub fn prefers_edge_lists(device: &Device) -> bool {
+pub fn on_cpu(device: &Device) -> bool {
     matches!(
         device.clone().without_autodiff().as_dispatch(),
         burn_dispatch::DispatchDevice::Flex(_)
@@ -113,7 +113,7 @@ impl GraphBatch {
                 present[PAYLOAD][b * np + i] = 1.0;
             }
         }
-        let edge_lists = prefers_edge_lists(device);
+        let edge_lists = on_cpu(device);
         let relation_edges = |r: usize| -> Edges {
             if r == 4 {
                 // depends: each present payload's edge to itself.

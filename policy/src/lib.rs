@@ -218,7 +218,7 @@ pub fn forward_observations(
                 .expect("f32 values"),
         }
     };
-    let parts = if batch::prefers_edge_lists(device) {
+    let parts = if batch::on_cpu(device) {
         let cores = rayon::current_num_threads();
         obs.len()
             .div_ceil(PART_MAX)
