@@ -41,7 +41,6 @@ pub enum Edges {
     Sparse {
         src: Tensor<1, Int>,
         dst: Tensor<1, Int>,
-        edges: usize,
     },
     /// Only i -> i for present nodes (`present` [B, N, 1]): a softmax over
     /// one edge is 1, so there is no attention to compute.
@@ -152,7 +151,6 @@ impl GraphBatch {
                 return Edges::Sparse {
                     src: ints(src),
                     dst: ints(dst),
-                    edges,
                 };
             }
             let (bias, has_in) = dense(bsz, n[d], n[s], &graphs);

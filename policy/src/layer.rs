@@ -106,7 +106,7 @@ impl HetLayer {
                 // Each present node's one edge to itself.
                 Edges::SelfLoop { present } => values * present.clone(),
                 Edges::Dense { bias, has_in } => self.dense(rel, h, values, bias, has_in),
-                Edges::Sparse { src, dst, edges } => self.sparse(rel, h, values, src, dst, *edges),
+                Edges::Sparse { src, dst } => self.sparse(rel, h, values, src, dst),
             };
             debug_assert!(!rel.self_loop || matches!(edges[r], Edges::SelfLoop { .. }));
             let message = leaky(message);
@@ -185,9 +185,9 @@ impl HetLayer {
         values: Tensor<3>,
         src: &Tensor<1, Int>,
         dst: &Tensor<1, Int>,
-        edges: usize,
     ) -> Tensor<3> {
         let [b, ns, w] = values.dims();
+        let [edges] = src.dims();
         let nd = h[rel.dst].dims()[1];
         let (heads, c) = (self.heads, w / self.heads);
         let device = values.device();
