@@ -4,7 +4,8 @@
 //! loop over graphs. Built straight from observation blocks (in shared
 //! memory or not).
 
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use burn::tensor::{Device, Tensor, TensorData};
+use std::sync::Arc;
 use shm_schemas::{Edge, ObsReader};
 
 /// Node types of the encoder graph, in this order.
@@ -35,16 +36,46 @@ pub enum Edges {
     /// N_src] is 0 on an edge and [`NO_EDGE`] elsewhere; `has_in` [B, N_dst,
     /// 1] is 1 where a destination has at least one incoming edge.
     Dense { bias: Tensor<4>, has_in: Tensor<3> },
-    /// An edge list over the flattened nodes (graph b's node i is b * N + i):
-    /// for relations with few edges per destination (has: one depot per
-    /// payload), where a dense form would be mostly padding.
-    Sparse {
-        src: Tensor<1, Int>,
-        dst: Tensor<1, Int>,
-    },
     /// Only i -> i for present nodes (`present` [B, N, 1]): a softmax over
     /// one edge is 1, so there is no attention to compute.
     SelfLoop { present: Tensor<3> },
+    /// In host memory, for the CPU backend's fused layer ([`crate::fused`]).
+    Host(Arc<HostEdges>),
+}
+
+/// A relation's edges over the flattened padded nodes (graph b's node i is
+/// row b * N + i), in host memory.
+#[derive(Debug)]
+pub enum HostEdges {
+    /// Incoming edges by destination row: row i's sources are
+    /// `src[offsets[i]..offsets[i + 1]]`.
+    Lists { offsets: Vec<u32>, src: Vec<u32> },
+    /// Only i -> i where `present[i]` is 1.
+    SelfLoop { present: Vec<f32> },
+}
+
+impl HostEdges {
+    fn lists(bsz: usize, n_dst: usize, n_src: usize, graphs: &[&[Edge]]) -> HostEdges {
+        let mut count = vec![0u32; bsz * n_dst + 1];
+        for (b, edges) in graphs.iter().enumerate() {
+            for e in *edges {
+                count[b * n_dst + e.dst as usize + 1] += 1;
+            }
+        }
+        for i in 1..count.len() {
+            count[i] += count[i - 1];
+        }
+        let offsets = count.clone();
+        let mut src = vec![0u32; *offsets.last().unwrap() as usize];
+        for (b, edges) in graphs.iter().enumerate() {
+            for e in *edges {
+                let slot = &mut count[b * n_dst + e.dst as usize];
+                src[*slot as usize] = (b * n_src + e.src as usize) as u32;
+                *slot += 1;
+            }
+        }
+        HostEdges::Lists { offsets, src }
+    }
 }
 
 pub struct GraphBatch {
@@ -57,18 +88,30 @@ pub struct GraphBatch {
     pub present: [Tensor<2>; 3],
     /// Per relation of [`RELATIONS`].
     pub edges: [Edges; 5],
+    /// Per relation of the Enc-Dec decoder graph ([`crate::nets`]): g -> val,
+    /// depots -> g, depots -> val, depots -> depots (among present depots).
+    pub decoder_edges: [Edges; 4],
     /// [B, N_d]: 1 where the rebalancing mask lets the depot be chosen.
     pub action_mask: Tensor<2>,
 }
 
-/// Whether `device` is burn's CPU backend. There edge lists (gathers and
-/// scatter-adds over rows) beat dense padded attention; a GPU keeps the
-/// dense form (its scatter-add runs one thread per column).
+/// Whether `device` is burn's CPU backend. There each layer runs fused over
+/// host edge lists ([`crate::fused`]); a GPU gets the dense form, a few
+/// batched matrix products and masked softmaxes per relation.
 pub fn on_cpu(device: &Device) -> bool {
     matches!(
         device.clone().without_autodiff().as_dispatch(),
         burn_dispatch::DispatchDevice::Flex(_)
     )
+}
+
+/// How a batch carries its edges.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum EdgeForm {
+    /// Host edge lists, for the CPU backend's fused layer.
+    Host,
+    /// Dense bias tensors, for a GPU.
+    Dense,
 }
 
 /// 0 on each edge, [`NO_EDGE`] elsewhere, and which destinations have an edge.
@@ -85,8 +128,20 @@ fn dense(bsz: usize, n_dst: usize, n_src: usize, graphs: &[&[Edge]]) -> (Vec<f32
 }
 
 impl GraphBatch {
-    /// Pads to the largest graph of the batch.
+    /// Pads to the largest graph of the batch; edges in the form the device
+    /// runs fastest (host lists on the CPU, dense tensors elsewhere).
     pub fn from_observations(obs: &[ObsReader<'_>], device: &Device) -> GraphBatch {
+        let form = if on_cpu(device) {
+            EdgeForm::Host
+        } else {
+            EdgeForm::Dense
+        };
+        GraphBatch::with_edge_form(obs, device, form)
+    }
+
+    /// As [`GraphBatch::from_observations`], with the edges in `form` (dense
+    /// on the CPU runs the layers composed of burn operations, as on a GPU).
+    pub fn with_edge_form(obs: &[ObsReader<'_>], device: &Device, form: EdgeForm) -> GraphBatch {
         let bsz = obs.len().max(1);
         let max = |f: &dyn Fn(&ObsReader<'_>) -> usize| obs.iter().map(f).max().unwrap_or(0).max(1);
         let nv = max(&|o| o.header().n_vehicles as usize);
@@ -112,17 +167,30 @@ impl GraphBatch {
                 present[PAYLOAD][b * np + i] = 1.0;
             }
         }
-        let edge_lists = on_cpu(device);
+        let build = |n_dst: usize, n_src: usize, graphs: &[&[Edge]]| -> Edges {
+            match form {
+                EdgeForm::Host => Edges::Host(Arc::new(HostEdges::lists(bsz, n_dst, n_src, graphs))),
+                EdgeForm::Dense => {
+                    let (bias, has_in) = dense(bsz, n_dst, n_src, graphs);
+                    Edges::Dense {
+                        bias: Tensor::from_data(TensorData::new(bias, [bsz, 1, n_dst, n_src]), device),
+                        has_in: Tensor::from_data(TensorData::new(has_in, [bsz, n_dst, 1]), device),
+                    }
+                }
+            }
+        };
+        let self_loop = |present: Vec<f32>, n: usize| -> Edges {
+            match form {
+                EdgeForm::Host => Edges::Host(Arc::new(HostEdges::SelfLoop { present })),
+                EdgeForm::Dense => Edges::SelfLoop {
+                    present: Tensor::from_data(TensorData::new(present, [bsz, n, 1]), device),
+                },
+            }
+        };
         let relation_edges = |r: usize| -> Edges {
             if r == 4 {
                 // depends: each present payload's edge to itself.
-                let p = Tensor::<2>::from_data(
-                    TensorData::new(present[PAYLOAD].clone(), [bsz, np]),
-                    device,
-                );
-                return Edges::SelfLoop {
-                    present: p.unsqueeze_dim(2),
-                };
+                return self_loop(present[PAYLOAD].clone(), np);
             }
             let (s, d) = RELATIONS[r];
             let graphs: Vec<&[Edge]> = obs
@@ -134,32 +202,36 @@ impl GraphBatch {
                     _ => o.assigned_to(),
                 })
                 .collect();
-            // has and assigned_to are sparse (a payload has one depot); the
-            // complete relations among present nodes stay dense.
-            if edge_lists && (r == 2 || r == 3) {
-                let edges: usize = graphs.iter().map(|g| g.len()).sum();
-                let mut src = Vec::with_capacity(edges);
-                let mut dst = Vec::with_capacity(edges);
-                for (b, g) in graphs.iter().enumerate() {
-                    for e in *g {
-                        src.push((b * n[s] + e.src as usize) as i64);
-                        dst.push((b * n[d] + e.dst as usize) as i64);
-                    }
-                }
-                let ints =
-                    |v: Vec<i64>| Tensor::<1, Int>::from_data(TensorData::new(v, [edges]), device);
-                return Edges::Sparse {
-                    src: ints(src),
-                    dst: ints(dst),
-                };
-            }
-            let (bias, has_in) = dense(bsz, n[d], n[s], &graphs);
-            Edges::Dense {
-                bias: Tensor::from_data(TensorData::new(bias, [bsz, 1, n[d], n[s]]), device),
-                has_in: Tensor::from_data(TensorData::new(has_in, [bsz, n[d], 1]), device),
-            }
+            build(n[d], n[s], &graphs)
         };
         let edges = [0, 1, 2, 3, 4].map(relation_edges);
+        // The decoder graph: every present depot into g, into val, and into
+        // every present depot; g into val.
+        let depots: Vec<usize> = obs.iter().map(|o| o.header().n_depots as usize).collect();
+        let into_one: Vec<Vec<Edge>> = depots
+            .iter()
+            .map(|&k| (0..k as u16).map(|i| Edge { src: i, dst: 0 }).collect())
+            .collect();
+        let among: Vec<Vec<Edge>> = depots
+            .iter()
+            .map(|&k| {
+                let k = k as u16;
+                (0..k)
+                    .flat_map(|i| (0..k).map(move |j| Edge { src: j, dst: i }))
+                    .collect()
+            })
+            .collect();
+        fn slices(v: &[Vec<Edge>], bsz: usize) -> Vec<&[Edge]> {
+            let mut out: Vec<&[Edge]> = v.iter().map(|g| g.as_slice()).collect();
+            out.resize(bsz, &[]);
+            out
+        }
+        let decoder_edges = [
+            self_loop(vec![1.0; bsz], 1),
+            build(1, nd, &slices(&into_one, bsz)),
+            build(1, nd, &slices(&into_one, bsz)),
+            build(nd, nd, &slices(&among, bsz)),
+        ];
         let t3 = |v: Vec<f32>, a: usize, c: usize| {
             Tensor::<3>::from_data(TensorData::new(v, [bsz, a, c]), device)
         };
@@ -173,6 +245,7 @@ impl GraphBatch {
             features: [t3(fv, nv, 5), t3(fd, nd, 4), t3(fp, np, 4)],
             present: [t2(pv, nv), t2(pd, nd), t2(pp, np)],
             edges,
+            decoder_edges,
             action_mask: t2(mask, nd),
         }
     }

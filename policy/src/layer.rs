@@ -8,11 +8,12 @@
 //! Heads are concatenated, each of width = layer width / heads. HetGCN is the
 //! same layer with the attention replaced by the mean over incoming edges.
 
-use crate::batch::Edges;
+use crate::batch::{Edges, HostEdges};
+use crate::fused;
 use burn::module::{Module, Param};
 use burn::nn::{Initializer, Linear, LinearConfig};
 use burn::tensor::activation::{relu, softmax};
-use burn::tensor::{Device, IndexingUpdateOp, Int, Tensor};
+use burn::tensor::{Device, Tensor};
 
 pub const SLOPE: f64 = 0.2;
 
@@ -98,6 +99,9 @@ impl HetLayer {
 
     /// `h[t]`: [B, N_t, F_t]; `edges[r]`: relation r's edges in the batch.
     pub fn forward(&self, h: &[Tensor<3>], edges: &[Edges]) -> Vec<Tensor<3>> {
+        if edges.iter().all(|e| matches!(e, Edges::Host(_))) {
+            return (0..h.len()).map(|t| self.fused_update(t, h, edges)).collect();
+        }
         let mut sums: Vec<Option<Tensor<3>>> = vec![None; h.len()];
         let mut counts = vec![0usize; h.len()];
         for (r, rel) in self.relations.iter().enumerate() {
@@ -106,7 +110,7 @@ impl HetLayer {
                 // Each present node's one edge to itself.
                 Edges::SelfLoop { present } => values * present.clone(),
                 Edges::Dense { bias, has_in } => self.dense(rel, h, values, bias, has_in),
-                Edges::Sparse { src, dst } => self.sparse(rel, h, values, src, dst),
+                Edges::Host(_) => panic!("a batch mixes host edge lists with device edges"),
             };
             debug_assert!(!rel.self_loop || matches!(edges[r], Edges::SelfLoop { .. }));
             let message = leaky(message);
@@ -128,6 +132,61 @@ impl HetLayer {
                 }
             })
             .collect()
+    }
+
+    /// Type `t`'s output as one fused CPU operation over host edge lists:
+    /// the same function as the composed path above.
+    fn fused_update(&self, t: usize, h: &[Tensor<3>], edges: &[Edges]) -> Tensor<3> {
+        let [b, n, _] = h[t].dims();
+        let width = self.out_widths[t];
+        let into_t: Vec<usize> = (0..self.relations.len())
+            .filter(|&r| self.relations[r].dst == t)
+            .collect();
+        if into_t.is_empty() {
+            return Tensor::zeros([b, n, width], &h[t].device());
+        }
+        let mut inputs = fused::Inputs::default();
+        let mut features: Vec<Option<usize>> = vec![None; h.len()];
+        let mut feature = |inputs: &mut fused::Inputs, s: usize| {
+            *features[s].get_or_insert_with(|| inputs.add(h[s].clone()))
+        };
+        let mut relations = Vec::new();
+        for r in into_t {
+            let rel = &self.relations[r];
+            let Edges::Host(host) = &edges[r] else {
+                unreachable!("checked by the caller")
+            };
+            let src = feature(&mut inputs, rel.src);
+            let project = inputs.add(rel.project.weight.val());
+            let attention = match (&rel.att_src, &rel.att_dst, &**host) {
+                (_, _, HostEdges::SelfLoop { .. }) => None,
+                (Some(a_src), Some(a_dst), _) => {
+                    Some((inputs.add(a_src.val()), inputs.add(a_dst.val())))
+                }
+                _ => None,
+            };
+            relations.push(fused::RelationSpec {
+                src,
+                project,
+                attention,
+                edges: host.clone(),
+            });
+        }
+        let dst = if relations.iter().any(|r| r.attention.is_some()) {
+            let features = feature(&mut inputs, t);
+            Some((features, inputs.add(self.project_dst[t].weight.val())))
+        } else {
+            None
+        };
+        fused::update(
+            inputs,
+            fused::Spec {
+                heads: self.heads,
+                shape: [b, n, width],
+                dst,
+                relations,
+            },
+        )
     }
 
     /// Per-head attention scores of every source and destination node,
@@ -173,65 +232,6 @@ impl HetLayer {
         };
         // A destination without edges got a uniform softmax over non-edges: drop it.
         merge_heads(out) * has_in.clone()
-    }
-
-    /// A relation given as an edge list over the flattened nodes: per-edge
-    /// logits, a softmax within each destination's incoming edges by
-    /// scatter-adds, and the weighted values scatter-added into it.
-    fn sparse(
-        &self,
-        rel: &Relation,
-        h: &[Tensor<3>],
-        values: Tensor<3>,
-        src: &Tensor<1, Int>,
-        dst: &Tensor<1, Int>,
-    ) -> Tensor<3> {
-        let [b, ns, w] = values.dims();
-        let [edges] = src.dims();
-        let nd = h[rel.dst].dims()[1];
-        let (heads, c) = (self.heads, w / self.heads);
-        let device = values.device();
-        if edges == 0 {
-            return Tensor::zeros([b, nd, w], &device);
-        }
-        let weights = match self.scores(rel, h) {
-            Some((s_src, s_dst)) => {
-                let s_src = s_src.reshape([b * ns, heads]).select(0, src.clone());
-                let s_dst = s_dst.reshape([b * nd, heads]).select(0, dst.clone());
-                let logits = leaky(s_src + s_dst); // [E,H]
-                // Shifted by each destination's largest logit: the same softmax, no overflow.
-                let top = Tensor::<2>::full([b * nd, heads], f32::MIN, &device)
-                    .select_assign(
-                        0,
-                        dst.clone(),
-                        logits.clone().detach(),
-                        IndexingUpdateOp::Max,
-                    )
-                    .select(0, dst.clone());
-                (logits - top).exp()
-            }
-            None => Tensor::ones([edges, heads], &device),
-        };
-        let total = Tensor::<2>::zeros([b * nd, heads], &device).select_assign(
-            0,
-            dst.clone(),
-            weights.clone(),
-            IndexingUpdateOp::Add,
-        );
-        let weighted = values
-            .reshape([b * ns, w])
-            .select(0, src.clone())
-            .reshape([edges, heads, c])
-            * weights.unsqueeze_dim::<3>(2);
-        let sum = Tensor::<2>::zeros([b * nd, w], &device).select_assign(
-            0,
-            dst.clone(),
-            weighted.reshape([edges, w]),
-            IndexingUpdateOp::Add,
-        );
-        // A destination without edges has sum 0 and total 0: its message is 0.
-        (sum.reshape([b * nd, heads, c]) / total.clamp_min(1e-30).unsqueeze_dim::<3>(2))
-            .reshape([b, nd, w])
     }
 }
 

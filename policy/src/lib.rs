@@ -5,6 +5,7 @@
 //! device where there is none) is chosen at run time.
 
 pub mod batch;
+mod fused;
 pub mod layer;
 pub mod nets;
 pub mod train;

@@ -1,6 +1,6 @@
 //! The networks of the paper's appendix table, as SPEC fixes them.
 
-use crate::batch::{DEPOT, Edges, GraphBatch, NO_EDGE, PAYLOAD, RELATIONS, SELF_LOOPS, VEHICLE};
+use crate::batch::{DEPOT, GraphBatch, PAYLOAD, RELATIONS, SELF_LOOPS, VEHICLE};
 use crate::layer::{HetLayer, leaky};
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
@@ -184,29 +184,9 @@ impl PolicyNet {
             .unsqueeze_dim::<3>(1); // [B,1,192]
             let d = h[DEPOT].clone(); // [B,Nd,64]
             let val = Tensor::<3>::zeros([b, 1, 32], &device);
-            let present_d = batch.present[DEPOT].clone();
-            let no_edge = |adjacency: Tensor<3>| (adjacency - 1.0).unsqueeze_dim::<4>(1) * -NO_EDGE;
-            let to_one = Edges::Dense {
-                bias: no_edge(present_d.clone().unsqueeze_dim::<3>(1)),
-                has_in: Tensor::ones([b, 1, 1], &device),
-            };
-            let edges = [
-                Edges::SelfLoop {
-                    present: Tensor::ones([b, 1, 1], &device),
-                },
-                to_one.clone(),
-                to_one,
-                Edges::Dense {
-                    bias: no_edge(
-                        present_d.clone().unsqueeze_dim::<3>(2)
-                            * present_d.clone().unsqueeze_dim::<3>(1),
-                    ),
-                    has_in: present_d.unsqueeze_dim::<3>(2),
-                },
-            ];
             let mut x = vec![g, d, val];
             for layer in &self.decoder {
-                x = layer.forward(&x, &edges);
+                x = layer.forward(&x, &batch.decoder_edges);
             }
             let q_g = x[G].clone(); // [B,1,64]
             let q_d = x[D].clone(); // [B,Nd,64]

@@ -540,3 +540,50 @@ fn gradients_from_parts_equal_the_whole_minibatch() {
         diff.worst
     );
 }
+
+/// On the CPU each layer runs as fused operations with a hand-written
+/// backward pass over host edge lists; the dense edges run the layer
+/// composed of burn operations (the GPU's form), differentiated by burn.
+/// Both must give the same outputs and the same gradient for every
+/// parameter, for every network.
+#[test]
+fn the_fused_cpu_layers_match_the_composed_ones() {
+    use policy::batch::EdgeForm;
+    let dev = Device::flex().autodiff();
+    let bufs = observations("table1-row2", 40, |_| {});
+    let obs = readers(&bufs);
+    for arch in all_archs() {
+        let net = PolicyNet::new(arch, &dev).map(&mut FixedWeights(7));
+        let mut outputs = Vec::new();
+        let mut grads = Vec::new();
+        for form in [EdgeForm::Host, EdgeForm::Dense] {
+            let batch = GraphBatch::with_edge_form(&obs, &dev, form);
+            let out = net.forward(&batch);
+            let [b, nd] = batch.action_mask.dims();
+            let weights: Vec<f32> = (0..b * nd)
+                .map(|i| ((i * 7 % 11) as f32 - 5.0) / 5.0)
+                .collect();
+            let weights =
+                Tensor::<2>::from_data(burn::tensor::TensorData::new(weights, [b, nd]), &dev);
+            let loss = (out.log_probs.clone().exp() * weights).sum()
+                + out.value.clone().powf_scalar(2.0).sum();
+            let mut flat: Vec<f32> = out.log_probs.exp().into_data().try_to_vec().unwrap();
+            flat.extend(out.value.into_data().try_to_vec::<f32>().unwrap());
+            outputs.push(flat);
+            grads.push(burn::optim::GradientsParams::from_grads(loss.backward(), &net));
+        }
+        for (i, (a, b)) in outputs[0].iter().zip(&outputs[1]).enumerate() {
+            assert!((a - b).abs() < 1e-5, "{arch:?}: output {i}: fused {a}, composed {b}");
+        }
+        let mut diff = GradDiff {
+            a: &grads[0],
+            b: &grads[1],
+            worst: 0.0,
+            compared: 0,
+        };
+        net.visit(&mut diff);
+        assert_eq!(grads[0].len(), grads[1].len(), "{arch:?}: the same parameters have gradients");
+        assert!(diff.compared > 15, "{arch:?}: compared {} parameters", diff.compared);
+        assert!(diff.worst < 1e-4, "{arch:?}: largest relative gradient difference {}", diff.worst);
+    }
+}
