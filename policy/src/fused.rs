@@ -224,6 +224,12 @@ impl<const N: usize> Backward<Flex, N> for FusedBackward<N> {
     }
 }
 
+/// Destination row i's edges: `lo..hi` into the source list.
+#[inline(always)]
+fn incoming(offsets: &[u32], i: usize) -> (usize, usize) {
+    (offsets[i] as usize, offsets[i + 1] as usize)
+}
+
 fn leaky(x: f32) -> f32 {
     if x > 0.0 { x } else { SLOPE as f32 * x }
 }
@@ -428,7 +434,7 @@ fn forward_loops(views: &[View], spec: &Spec) -> (Vec<f32>, Vec<SavedRelation>) 
                     alpha = vec![0.0; edges * heads];
                     pre = vec![0.0; edges * heads];
                     for i in 0..rows {
-                        let (lo, hi) = (offsets[i] as usize, offsets[i + 1] as usize);
+                        let (lo, hi) = incoming(offsets, i);
                         if lo == hi {
                             continue;
                         }
@@ -465,7 +471,7 @@ fn forward_loops(views: &[View], spec: &Spec) -> (Vec<f32>, Vec<SavedRelation>) 
                 }
                 None => {
                     for i in 0..rows {
-                        let (lo, hi) = (offsets[i] as usize, offsets[i + 1] as usize);
+                        let (lo, hi) = incoming(offsets, i);
                         if lo == hi {
                             continue;
                         }
@@ -546,7 +552,7 @@ fn backward_loops(saved: &Saved, dout: &[f32], wanted: &[bool]) -> Vec<Option<Ve
                     let mut dalpha = vec![0.0; heads];
                     let mut da = Vec::new();
                     for i in 0..rows {
-                        let (lo, hi) = (offsets[i] as usize, offsets[i + 1] as usize);
+                        let (lo, hi) = incoming(offsets, i);
                         if lo == hi {
                             continue;
                         }
@@ -623,7 +629,7 @@ fn backward_loops(saved: &Saved, dout: &[f32], wanted: &[bool]) -> Vec<Option<Ve
                 }
                 None => {
                     for i in 0..rows {
-                        let (lo, hi) = (offsets[i] as usize, offsets[i + 1] as usize);
+                        let (lo, hi) = incoming(offsets, i);
                         if lo == hi {
                             continue;
                         }
