@@ -226,10 +226,12 @@ impl GraphBatch {
             out.resize(bsz, &[]);
             out
         }
+        // depots -> g and depots -> val are the same edges: built once.
+        let to_one = build(1, nd, &slices(&into_one, bsz));
         let decoder_edges = [
             self_loop(vec![1.0; bsz], 1),
-            build(1, nd, &slices(&into_one, bsz)),
-            build(1, nd, &slices(&into_one, bsz)),
+            to_one.clone(),
+            to_one,
             build(nd, nd, &slices(&among, bsz)),
         ];
         let t3 = |v: Vec<f32>, a: usize, c: usize| {
