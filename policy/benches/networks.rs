@@ -3,7 +3,7 @@
 //! Run: `cargo bench -p policy --bench networks`; with
 //! `SKYFLEET_BENCH_WGPU=1` the wgpu device is measured too.
 
-use burn::optim::{AdamConfig, GradientsParams};
+use burn::optim::GradientsParams;
 
 /// burn's CPU backend allocates a buffer for nearly every operation:
 /// mimalloc serves those about a third faster than glibc here.
@@ -86,12 +86,12 @@ fn update(c: &mut Criterion) {
     for (name, dev) in devices() {
         let dev = dev.autodiff();
         let mut net = Some(PolicyNet::new(Architecture::EncDecMasked, &dev));
-        let mut adam = AdamConfig::new().init();
+        let mut adam = policy::optim::adam(Default::default());
         let batch = GraphBatch::from_observations(&obs, &dev);
         group.throughput(Throughput::Elements(1));
         group.bench_function(format!("{name}/encdec-masked/minibatch-48"), |b| {
             b.iter(|| {
-                policy::in_tensor_pool(|| {
+                policy::in_small_pool(|| {
                     let model = net.take().unwrap();
                     let grads =
                         GradientsParams::from_grads(loss(&model, &batch).backward(), &model);
@@ -107,10 +107,10 @@ fn update(c: &mut Criterion) {
         .map(|part| GraphBatch::from_observations(part, &dev))
         .collect();
     let mut net = Some(PolicyNet::new(Architecture::EncDecMasked, &dev));
-    let mut adam = AdamConfig::new().init();
+    let mut adam = policy::optim::adam(Default::default());
     group.bench_function("cpu/encdec-masked/minibatch-48-in-2-parts", |b| {
         b.iter(|| {
-            policy::in_tensor_pool(|| {
+            policy::in_small_pool(|| {
                 let model = net.take().unwrap();
                 let grads = policy::train::minibatch_gradients(&model, &halves, loss);
                 net = Some(adam.step(1e-4, model, grads));

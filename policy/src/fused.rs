@@ -71,10 +71,9 @@ impl Inputs {
     /// batch gives host edge lists only there).
     pub fn add<const D: usize>(&mut self, t: Tensor<D>) -> usize {
         let input = if t.device().is_autodiff() {
-            Input::Tracked(
-                t.try_into_primitive::<Autodiff<Flex>>()
-                    .expect("the fused layer runs on burn's CPU backend without gradient checkpointing"),
-            )
+            Input::Tracked(t.try_into_primitive::<Autodiff<Flex>>().expect(
+                "the fused layer runs on burn's CPU backend without gradient checkpointing",
+            ))
         } else {
             Input::Plain(
                 t.try_into_primitive::<Flex>()
@@ -176,7 +175,12 @@ fn register(nodes: Vec<NodeGuard>, state: Arc<Saved>, out: FlexTensor) -> Autodi
 }
 
 /// What the backward pass reads of one relation's forward pass.
+/// Rows of the layer's width are in the kernels' interleaved layout ([`Heads`]).
 struct SavedRelation {
+    /// W_phi with its columns interleaved, [F_s, width].
+    project: Vec<f32>,
+    /// a_src interleaved, [width] (empty without attention).
+    a_src: Vec<f32>,
     /// Projected sources V = h_s W, [rows_s, width].
     values: Vec<f32>,
     /// The aggregate before the outer LeakyReLU, [rows, width].
@@ -238,46 +242,86 @@ fn leaky_slope(x: f32) -> f32 {
     if x > 0.0 { 1.0 } else { SLOPE as f32 }
 }
 
-/// c [m, n] (+)= a [m, k] b [k, n]; `ta` / `tb`: a is stored as [k, m] / b
-/// as [n, k] (row-major throughout), so transposes cost nothing.
-#[allow(clippy::too_many_arguments)]
-fn matmul(c: &mut [f32], a: &[f32], b: &[f32], m: usize, k: usize, n: usize, ta: bool, tb: bool, acc: bool) {
-    if m == 0 || n == 0 {
-        return;
+/// Where gemm writes c [m, n] = a [m, k] b [k, n] (or adds to it, `acc`);
+/// `ta` / `tb`: a is stored as [k, m] / b as [n, k] (row-major throughout),
+/// so transposes cost nothing.
+#[derive(Clone, Copy)]
+struct Product {
+    m: usize,
+    k: usize,
+    n: usize,
+    ta: bool,
+    tb: bool,
+}
+
+impl Product {
+    /// c += a b
+    fn add_to(self, c: &mut [f32], a: &[f32], b: &[f32]) {
+        assert!(c.len() >= self.m * self.n);
+        // SAFETY: c holds the m*n elements (checked above).
+        unsafe { self.run(c.as_mut_ptr(), a, b, true) }
     }
-    if k == 0 {
-        if !acc {
-            c[..m * n].fill(0.0);
+
+    /// a b in a new buffer, written once (not zeroed first).
+    fn of(self, a: &[f32], b: &[f32]) -> Vec<f32> {
+        let len = self.m * self.n;
+        let mut c = Vec::with_capacity(len);
+        // SAFETY: the buffer has room for m*n elements, and gemm (which does
+        // not read c when not accumulating) writes every one of them.
+        unsafe {
+            self.run(c.as_mut_ptr(), a, b, false);
+            c.set_len(len);
         }
-        return;
+        c
     }
-    debug_assert!(c.len() >= m * n && a.len() >= m * k && b.len() >= k * n);
-    let (a_rs, a_cs) = if ta { (1, m as isize) } else { (k as isize, 1) };
-    let (b_rs, b_cs) = if tb { (1, k as isize) } else { (n as isize, 1) };
-    // SAFETY: the slices hold the m*k, k*n and m*n elements these strides reach.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            c.as_mut_ptr(),
-            1,
-            n as isize,
-            acc,
-            a.as_ptr(),
-            a_cs,
-            a_rs,
-            b.as_ptr(),
-            b_cs,
-            b_rs,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
-        );
+
+    /// SAFETY: c points to m*n writable elements (initialised where `acc`).
+    unsafe fn run(self, c: *mut f32, a: &[f32], b: &[f32], acc: bool) {
+        let Product { m, k, n, ta, tb } = self;
+        if m == 0 || n == 0 {
+            return;
+        }
+        if k == 0 {
+            if !acc {
+                // SAFETY: as the caller promises.
+                unsafe { std::ptr::write_bytes(c, 0, m * n) };
+            }
+            return;
+        }
+        assert!(a.len() >= m * k && b.len() >= k * n);
+        let (a_rs, a_cs) = if ta { (1, m as isize) } else { (k as isize, 1) };
+        let (b_rs, b_cs) = if tb { (1, k as isize) } else { (n as isize, 1) };
+        // SAFETY: a and b hold the m*k and k*n elements these strides reach
+        // (checked above), c the m*n the caller promises.
+        unsafe {
+            gemm::gemm(
+                m,
+                n,
+                k,
+                c,
+                1,
+                n as isize,
+                acc,
+                a.as_ptr(),
+                a_cs,
+                a_rs,
+                b.as_ptr(),
+                b_cs,
+                b_rs,
+                1.0,
+                1.0,
+                false,
+                false,
+                false,
+                gemm::Parallelism::None,
+            );
+        }
     }
+}
+
+/// The product of a [m, k] and b [k, n], with a or b stored transposed.
+fn product(m: usize, k: usize, n: usize, ta: bool, tb: bool) -> Product {
+    Product { m, k, n, ta, tb }
 }
 
 /// y += w x
@@ -288,81 +332,193 @@ fn axpy(y: &mut [f32], w: f32, x: &[f32]) {
     }
 }
 
-/// dst += alpha_h v_h per head of width `c` (known widths get unrolled code).
-#[inline(always)]
-fn heads_axpy(dst: &mut [f32], v: &[f32], alpha: &[f32], c: usize) {
+/// The most lanes a run of interleaved columns has (the most heads a layer may have).
+pub const MAX_HEADS: usize = 64;
+
+/// How the kernels lay out a layer's width: heads interleaved, column
+/// k * heads + h holding head h's k-th feature (burn's tensors hold each
+/// head's columns together). Then a run of `lanes` columns holds features of
+/// every head, one per-head weight spread over the run scales it, and a
+/// per-head dot product is a sum of lanes: every loop over the width is a
+/// loop over whole vectors, whatever the head count.
+#[derive(Clone, Copy)]
+struct Heads<const L: usize> {
+    heads: usize,
+    /// Features per head.
+    c: usize,
+    /// Columns per run (at most L): 8 (a vector of AVX) where the heads
+    /// divide it, else the heads.
+    lanes: usize,
+}
+
+impl Heads<MAX_HEADS> {
+    fn new(heads: usize, width: usize) -> Heads<MAX_HEADS> {
+        assert!(
+            (1..=MAX_HEADS).contains(&heads) && width.is_multiple_of(heads),
+            "a layer of width {width} with {heads} heads: 1..={MAX_HEADS} heads that divide the width"
+        );
+        let lanes = if 8 % heads == 0 && width.is_multiple_of(8) {
+            8
+        } else {
+            heads
+        };
+        Heads {
+            heads,
+            c: width / heads,
+            lanes,
+        }
+    }
+
+    /// The networks' head counts as constants the compiler sees (with
+    /// lanes of one vector), so that their loops become vector code.
     #[inline(always)]
-    fn fixed<const C: usize>(dst: &mut [f32], v: &[f32], alpha: &[f32]) {
-        for ((d, x), &w) in dst.chunks_exact_mut(C).zip(v.chunks_exact(C)).zip(alpha) {
-            for k in 0..C {
-                d[k] += w * x[k];
-            }
-        }
-    }
-    match c {
-        4 => fixed::<4>(dst, v, alpha),
-        6 => fixed::<6>(dst, v, alpha),
-        8 => fixed::<8>(dst, v, alpha),
-        _ => {
-            for ((d, x), &w) in dst.chunks_exact_mut(c).zip(v.chunks_exact(c)).zip(alpha) {
-                axpy(d, w, x);
-            }
+    fn one_vector(self, heads: usize) -> Heads<8> {
+        Heads {
+            heads,
+            c: self.c,
+            lanes: 8,
         }
     }
 }
 
-/// Per head of width `c`: dv += alpha_h di_h, and da_h = di_h . v_h.
-#[inline(always)]
-fn heads_back(dv: &mut [f32], di: &[f32], v: &[f32], alpha: &[f32], da: &mut [f32], c: usize) {
+impl<const L: usize> Heads<L> {
+    /// x [rows, heads * c], each head's columns together, interleaved.
     #[inline(always)]
-    fn fixed<const C: usize>(dv: &mut [f32], di: &[f32], v: &[f32], alpha: &[f32], da: &mut [f32]) {
-        let chunks = dv.chunks_exact_mut(C).zip(di.chunks_exact(C)).zip(v.chunks_exact(C));
-        for (((d, x), y), (&w, g)) in chunks.zip(alpha.iter().zip(da.iter_mut())) {
-            let mut acc = 0.0;
-            for k in 0..C {
-                d[k] += w * x[k];
-                acc += x[k] * y[k];
+    fn interleave(self, x: &[f32]) -> Vec<f32> {
+        let (heads, c) = (self.heads, self.c);
+        if heads == 1 {
+            return x.to_vec();
+        }
+        let width = heads * c;
+        let mut out = vec![0.0; x.len()];
+        for (o, x) in out.chunks_exact_mut(width).zip(x.chunks_exact(width)) {
+            for h in 0..heads {
+                for k in 0..c {
+                    o[k * heads + h] = x[h * c + k];
+                }
             }
-            *g = acc;
+        }
+        out
+    }
+
+    /// Interleaved rows back in burn's layout.
+    #[inline(always)]
+    fn deinterleave(self, x: Vec<f32>) -> Vec<f32> {
+        let (heads, c) = (self.heads, self.c);
+        if heads == 1 {
+            return x;
+        }
+        let width = heads * c;
+        let mut out = vec![0.0; x.len()];
+        for (o, x) in out.chunks_exact_mut(width).zip(x.chunks_exact(width)) {
+            for k in 0..c {
+                for h in 0..heads {
+                    o[h * c + k] = x[k * heads + h];
+                }
+            }
+        }
+        out
+    }
+
+    /// One weight per head spread over a run: lane l gets head l % heads.
+    #[inline(always)]
+    fn spread(self, w: &[f32]) -> [f32; L] {
+        let mut s = [0.0; L];
+        for l in 0..self.lanes {
+            s[l] = w[l % self.heads];
+        }
+        s
+    }
+
+    /// y += w_h x per head, over an interleaved row.
+    #[inline(always)]
+    fn axpy(self, y: &mut [f32], w: &[f32], x: &[f32]) {
+        let lanes = self.lanes;
+        let s = self.spread(w);
+        for (y, x) in y.chunks_exact_mut(lanes).zip(x.chunks_exact(lanes)) {
+            // A run's loads before its stores: the compiler cannot tell that
+            // y and x never overlap, and this way it need not.
+            let (mut t, mut v) = ([0.0f32; L], [0.0f32; L]);
+            t[..lanes].copy_from_slice(y);
+            v[..lanes].copy_from_slice(x);
+            for l in 0..lanes {
+                t[l] += s[l] * v[l];
+            }
+            y.copy_from_slice(&t[..lanes]);
         }
     }
-    match c {
-        4 => fixed::<4>(dv, di, v, alpha, da),
-        6 => fixed::<6>(dv, di, v, alpha, da),
-        8 => fixed::<8>(dv, di, v, alpha, da),
-        _ => {
-            let chunks = dv.chunks_exact_mut(c).zip(di.chunks_exact(c)).zip(v.chunks_exact(c));
-            for (((d, x), y), (&w, g)) in chunks.zip(alpha.iter().zip(da.iter_mut())) {
-                axpy(d, w, x);
-                *g = dot(x, y);
+
+    /// dst = sum over k of w_k x_{rows_k}, per head (w: [k, heads]; x: rows
+    /// of the width). Run by run, so that each run's sum stays in a register
+    /// across the rows; the rows are added in order.
+    #[inline(always)]
+    fn weighted_sum(
+        self,
+        dst: &mut [f32],
+        w: &[f32],
+        rows: impl Iterator<Item = usize> + Clone,
+        x: &[f32],
+    ) {
+        let (lanes, heads) = (self.lanes, self.heads);
+        let width = dst.len();
+        for (m, d) in dst.chunks_exact_mut(lanes).enumerate() {
+            let mut acc = [0.0f32; L];
+            for (w, j) in w.chunks_exact(heads).zip(rows.clone()) {
+                let s = self.spread(w);
+                let v = &x[j * width + m * lanes..][..lanes];
+                for l in 0..lanes {
+                    acc[l] += s[l] * v[l];
+                }
             }
+            d.copy_from_slice(&acc[..lanes]);
+        }
+    }
+
+    /// out_h = x_h . y_h per head of two interleaved rows, summed in a
+    /// fixed order (lane sums, then the lanes of each head in turn).
+    #[inline(always)]
+    fn dots(self, x: &[f32], y: &[f32], out: &mut [f32]) {
+        let lanes = self.lanes;
+        let mut acc = [0.0f32; L];
+        for (x, y) in x.chunks_exact(lanes).zip(y.chunks_exact(lanes)) {
+            for l in 0..lanes {
+                acc[l] += x[l] * y[l];
+            }
+        }
+        for (h, o) in out.iter_mut().enumerate().take(self.heads) {
+            *o = acc[h..lanes].iter().step_by(self.heads).sum();
         }
     }
 }
 
-/// x . y with eight running sums (a fixed order: the same result on every
-/// run), so the compiler can keep them in one vector register.
+/// e^x for x <= 88 (0 below -87.3), within 2 ulp: Cephes' expf, written
+/// as plain arithmetic so that a loop of it becomes vector code (libm's
+/// `expf` is one call per number) and gives the same bits in every build.
 #[inline(always)]
-fn dot(x: &[f32], y: &[f32]) -> f32 {
-    let mut acc = [0.0f32; 8];
-    let (xc, yc) = (x.chunks_exact(8), y.chunks_exact(8));
-    let tail: f32 = xc.remainder().iter().zip(yc.remainder()).map(|(a, b)| a * b).sum();
-    for (a, b) in xc.zip(yc) {
-        for k in 0..8 {
-            acc[k] += a[k] * b[k];
-        }
-    }
-    acc.iter().sum::<f32>() + tail
-}
-
-/// a [heads, C] as the block-diagonal [heads*C, heads] matrix whose product
-/// with a row of V gives a_h . V_h per head.
-fn block_diagonal(a: &[f32], heads: usize, c: usize) -> Vec<f32> {
-    let mut m = vec![0.0; heads * c * heads];
-    for k in 0..heads * c {
-        m[k * heads + k / c] = a[k];
-    }
-    m
+fn exp(x: f32) -> f32 {
+    const LO: f32 = -87.33654;
+    let x = if x > 88.0 { 88.0 } else { x };
+    let clamped = if x < LO { LO } else { x };
+    // n = round(x / ln 2): adding 1.5 * 2^23 rounds to an integer, and
+    // leaves n in the low bits of the sum.
+    const MAGIC: f32 = 12_582_912.0;
+    let shifted = clamped * std::f32::consts::LOG2_E + MAGIC;
+    let n = shifted - MAGIC;
+    // x - n ln 2, with ln 2 in two parts so the product is exact.
+    let r = clamped - n * 0.693_359_4 - n * -2.121_944_4e-4;
+    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
+        + 1.666_666_5e-1)
+        * r
+        + 0.5;
+    let e = p * (r * r) + r + 1.0;
+    // 2^n: n + 127 into the exponent field.
+    let scale = f32::from_bits(
+        shifted
+            .to_bits()
+            .wrapping_add(127u32.wrapping_sub(0x4B40_0000))
+            << 23,
+    );
+    if x < LO { 0.0 } else { e * scale }
 }
 
 /// W [F, heads*C] with a [heads, C] gives [F, heads]: (W_h a_h) per head.
@@ -370,7 +526,9 @@ fn fold(w: &[f32], a: &[f32], f: usize, heads: usize, c: usize) -> Vec<f32> {
     let mut out = vec![0.0; f * heads];
     for i in 0..f {
         for h in 0..heads {
-            out[i * heads + h] = (0..c).map(|k| w[i * heads * c + h * c + k] * a[h * c + k]).sum();
+            out[i * heads + h] = (0..c)
+                .map(|k| w[i * heads * c + h * c + k] * a[h * c + k])
+                .sum();
         }
     }
     out
@@ -380,93 +538,137 @@ fn fold(w: &[f32], a: &[f32], f: usize, heads: usize, c: usize) -> Vec<f32> {
 /// AVX2 they are compiled a second time for it (the build targets baseline
 /// x86-64). No FMA contraction happens, so both give the same bits.
 fn forward(views: &[View], spec: &Spec) -> (Vec<f32>, Vec<SavedRelation>) {
+    let hw = Heads::new(spec.heads, spec.shape[2]);
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         #[target_feature(enable = "avx2")]
-        unsafe fn wide(views: &[View], spec: &Spec) -> (Vec<f32>, Vec<SavedRelation>) {
-            forward_loops(views, spec)
+        unsafe fn wide(
+            views: &[View],
+            spec: &Spec,
+            hw: Heads<MAX_HEADS>,
+        ) -> (Vec<f32>, Vec<SavedRelation>) {
+            forward_any(views, spec, hw)
         }
         // SAFETY: the CPU has AVX2.
-        return unsafe { wide(views, spec) };
+        return unsafe { wide(views, spec, hw) };
     }
-    forward_loops(views, spec)
+    forward_any(views, spec, hw)
+}
+
+/// The networks' head counts (eight, and one) get code of their own.
+#[inline(always)]
+fn forward_any(
+    views: &[View],
+    spec: &Spec,
+    hw: Heads<MAX_HEADS>,
+) -> (Vec<f32>, Vec<SavedRelation>) {
+    match (hw.heads, hw.lanes) {
+        (8, 8) => forward_loops(views, spec, hw.one_vector(8)),
+        (1, 8) => forward_loops(views, spec, hw.one_vector(1)),
+        _ => forward_loops(views, spec, hw),
+    }
 }
 
 #[inline(always)]
-fn forward_loops(views: &[View], spec: &Spec) -> (Vec<f32>, Vec<SavedRelation>) {
+fn forward_loops<const L: usize>(
+    views: &[View],
+    spec: &Spec,
+    hw: Heads<L>,
+) -> (Vec<f32>, Vec<SavedRelation>) {
     let [b, n, width] = spec.shape;
     let rows = b * n;
-    let heads = spec.heads;
-    let c = width / heads;
+    let heads = hw.heads;
     let share = 1.0 / spec.relations.len() as f32;
+    // Interleaved until the end.
     let mut out = vec![0.0; rows * width];
     let mut saved = Vec::with_capacity(spec.relations.len());
     for rel in &spec.relations {
         let hs = &views[rel.src];
         let (rs, fs) = (hs.rows(), hs.cols());
-        let mut values = vec![0.0; rs * width];
-        matmul(&mut values, hs.s(), views[rel.project].s(), rs, fs, width, false, false, false);
+        let project = hw.interleave(views[rel.project].s());
+        let values = product(rs, fs, width, false, false).of(hs.s(), &project);
         let mut agg = vec![0.0; rows * width];
-        let (mut alpha, mut pre, mut fold_dst) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut alpha, mut pre, mut fold_dst, mut a_src) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         match &*rel.edges {
             HostEdges::SelfLoop { present } => {
-                for i in 0..rows {
-                    let p = present[i];
-                    for k in 0..width {
-                        agg[i * width + k] = values[i * width + k] * p;
+                for ((a, v), &p) in agg
+                    .chunks_exact_mut(width)
+                    .zip(values.chunks_exact(width))
+                    .zip(present)
+                {
+                    for (a, v) in a.iter_mut().zip(v) {
+                        *a = v * p;
                     }
                 }
             }
             HostEdges::Lists { offsets, src } => match rel.attention {
-                Some((a_src, a_dst)) => {
+                Some((a_src_slot, a_dst_slot)) => {
                     let (hd_slot, wd_slot) = spec.dst.expect("attention needs the destination");
                     let (hd, wd) = (&views[hd_slot], &views[wd_slot]);
-                    let a_src = views[a_src].s();
                     // a_src . (W h_j) per head, from the projected values.
+                    a_src = hw.interleave(views[a_src_slot].s());
                     let mut s_src = vec![0.0; rs * heads];
-                    let a_src = block_diagonal(a_src, heads, c);
-                    matmul(&mut s_src, &values, &a_src, rs, width, heads, false, false, false);
-                    fold_dst = fold(wd.s(), views[a_dst].s(), hd.cols(), heads, c);
-                    let mut s_dst = vec![0.0; rows * heads];
-                    matmul(&mut s_dst, hd.s(), &fold_dst, rows, hd.cols(), heads, false, false, false);
+                    for (s, v) in s_src
+                        .chunks_exact_mut(heads)
+                        .zip(values.chunks_exact(width))
+                    {
+                        hw.dots(v, &a_src, s);
+                    }
+                    fold_dst = fold(wd.s(), views[a_dst_slot].s(), hd.cols(), heads, hw.c);
+                    let s_dst = product(rows, hd.cols(), heads, false, false).of(hd.s(), &fold_dst);
                     let edges = src.len();
-                    let (mut top, mut total) = (vec![0.0; heads], vec![0.0; heads]);
+                    let mut top = [0.0f32; MAX_HEADS];
                     alpha = vec![0.0; edges * heads];
                     pre = vec![0.0; edges * heads];
+                    // Logits, each destination's shifted by its largest per
+                    // head: the same softmax, no overflow.
                     for i in 0..rows {
                         let (lo, hi) = incoming(offsets, i);
-                        if lo == hi {
-                            continue;
-                        }
-                        // Per head, shifted by its largest logit: the same softmax, no overflow.
                         let sd = &s_dst[i * heads..][..heads];
+                        let top = &mut top[..heads];
                         top.fill(f32::MIN);
                         for e in lo..hi {
                             let ss = &s_src[src[e] as usize * heads..][..heads];
                             let p = &mut pre[e * heads..][..heads];
                             for h in 0..heads {
                                 p[h] = ss[h] + sd[h];
-                                top[h] = top[h].max(leaky(p[h]));
+                                let l = leaky(p[h]);
+                                top[h] = if l > top[h] { l } else { top[h] };
                             }
                         }
+                        for e in lo..hi {
+                            let (p, a) =
+                                (&pre[e * heads..][..heads], &mut alpha[e * heads..][..heads]);
+                            for h in 0..heads {
+                                a[h] = leaky(p[h]) - top[h];
+                            }
+                        }
+                    }
+                    // One loop over every edge and head: vector code for any head count.
+                    for a in alpha.iter_mut() {
+                        *a = exp(*a);
+                    }
+                    for i in 0..rows {
+                        let (lo, hi) = incoming(offsets, i);
+                        let total = &mut top[..heads];
                         total.fill(0.0);
                         for e in lo..hi {
-                            let (p, a) = (&pre[e * heads..][..heads], &mut alpha[e * heads..][..heads]);
-                            for h in 0..heads {
-                                a[h] = (leaky(p[h]) - top[h]).exp();
-                                total[h] += a[h];
+                            for (t, a) in total.iter_mut().zip(&alpha[e * heads..][..heads]) {
+                                *t += a;
                             }
                         }
-                        for e in lo..hi {
-                            for (a, t) in alpha[e * heads..][..heads].iter_mut().zip(&total) {
+                        for a in alpha[lo * heads..hi * heads].chunks_exact_mut(heads) {
+                            for (a, t) in a.iter_mut().zip(total.iter()) {
                                 *a /= t;
                             }
                         }
-                        let dst = &mut agg[i * width..][..width];
-                        for e in lo..hi {
-                            let v = &values[src[e] as usize * width..][..width];
-                            heads_axpy(dst, v, &alpha[e * heads..][..heads], c);
-                        }
+                        hw.weighted_sum(
+                            &mut agg[i * width..][..width],
+                            &alpha[lo * heads..hi * heads],
+                            src[lo..hi].iter().map(|&j| j as usize),
+                            &values,
+                        );
                     }
                 }
                 None => {
@@ -488,6 +690,8 @@ fn forward_loops(views: &[View], spec: &Spec) -> (Vec<f32>, Vec<SavedRelation>) 
             *o += leaky(*a) * share;
         }
         saved.push(SavedRelation {
+            project,
+            a_src,
             values,
             agg,
             alpha,
@@ -495,37 +699,64 @@ fn forward_loops(views: &[View], spec: &Spec) -> (Vec<f32>, Vec<SavedRelation>) 
             fold_dst,
         });
     }
-    (out, saved)
+    (hw.deinterleave(out), saved)
 }
 
 /// Gradients per input slot (None where not wanted).
 fn backward(saved: &Saved, dout: &[f32], wanted: &[bool]) -> Vec<Option<Vec<f32>>> {
+    let hw = Heads::new(saved.spec.heads, saved.spec.shape[2]);
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         #[target_feature(enable = "avx2")]
-        unsafe fn wide(saved: &Saved, dout: &[f32], wanted: &[bool]) -> Vec<Option<Vec<f32>>> {
-            backward_loops(saved, dout, wanted)
+        unsafe fn wide(
+            saved: &Saved,
+            dout: &[f32],
+            wanted: &[bool],
+            hw: Heads<MAX_HEADS>,
+        ) -> Vec<Option<Vec<f32>>> {
+            backward_any(saved, dout, wanted, hw)
         }
         // SAFETY: the CPU has AVX2.
-        return unsafe { wide(saved, dout, wanted) };
+        return unsafe { wide(saved, dout, wanted, hw) };
     }
-    backward_loops(saved, dout, wanted)
+    backward_any(saved, dout, wanted, hw)
+}
+
+/// As [`forward_any`].
+#[inline(always)]
+fn backward_any(
+    saved: &Saved,
+    dout: &[f32],
+    wanted: &[bool],
+    hw: Heads<MAX_HEADS>,
+) -> Vec<Option<Vec<f32>>> {
+    match (hw.heads, hw.lanes) {
+        (8, 8) => backward_loops(saved, dout, wanted, hw.one_vector(8)),
+        (1, 8) => backward_loops(saved, dout, wanted, hw.one_vector(1)),
+        _ => backward_loops(saved, dout, wanted, hw),
+    }
 }
 
 #[inline(always)]
-fn backward_loops(saved: &Saved, dout: &[f32], wanted: &[bool]) -> Vec<Option<Vec<f32>>> {
+fn backward_loops<const L: usize>(
+    saved: &Saved,
+    dout: &[f32],
+    wanted: &[bool],
+    hw: Heads<L>,
+) -> Vec<Option<Vec<f32>>> {
     let views = &saved.views;
     let spec = &saved.spec;
     let [b, n, width] = spec.shape;
     let rows = b * n;
-    let heads = spec.heads;
-    let c = width / heads;
+    let heads = hw.heads;
+    let c = hw.c;
     let share = 1.0 / spec.relations.len() as f32;
     let mut g: Vec<Option<Vec<f32>>> = views
         .iter()
         .zip(wanted)
         .map(|(v, &w)| w.then(|| vec![0.0; v.rows() * v.cols()]))
         .collect();
+    let dout = hw.interleave(dout);
     for (rel, s) in spec.relations.iter().zip(&saved.relations) {
         let hs = &views[rel.src];
         let (rs, fs) = (hs.rows(), hs.cols());
@@ -537,19 +768,22 @@ fn backward_loops(saved: &Saved, dout: &[f32], wanted: &[bool]) -> Vec<Option<Ve
         let mut dv = vec![0.0; rs * width];
         match &*rel.edges {
             HostEdges::SelfLoop { present } => {
-                for i in 0..rows {
-                    for k in 0..width {
-                        dv[i * width + k] = dagg[i * width + k] * present[i];
+                for ((d, a), &p) in dv
+                    .chunks_exact_mut(width)
+                    .zip(dagg.chunks_exact(width))
+                    .zip(present)
+                {
+                    for (d, a) in d.iter_mut().zip(a) {
+                        *d = a * p;
                     }
                 }
             }
             HostEdges::Lists { offsets, src } => match rel.attention {
                 Some((a_src_slot, a_dst_slot)) => {
                     let (hd_slot, wd_slot) = spec.dst.expect("attention needs the destination");
-                    let a_src = views[a_src_slot].s();
                     let mut ds_src = vec![0.0; rs * heads];
                     let mut ds_dst = vec![0.0; rows * heads];
-                    let mut dalpha = vec![0.0; heads];
+                    let mut dalpha = [0.0f32; MAX_HEADS];
                     let mut da = Vec::new();
                     for i in 0..rows {
                         let (lo, hi) = incoming(offsets, i);
@@ -562,16 +796,22 @@ fn backward_loops(saved: &Saved, dout: &[f32], wanted: &[bool]) -> Vec<Option<Ve
                         da.resize((hi - lo) * heads, 0.0);
                         for e in lo..hi {
                             let j = src[e] as usize;
-                            let v = &s.values[j * width..][..width];
-                            let dvj = &mut dv[j * width..][..width];
                             let a = &s.alpha[e * heads..][..heads];
-                            let dae = &mut da[(e - lo) * heads..][..heads];
-                            heads_back(dvj, di, v, a, dae, c);
+                            hw.axpy(&mut dv[j * width..][..width], a, di);
+                            hw.dots(
+                                di,
+                                &s.values[j * width..][..width],
+                                &mut da[(e - lo) * heads..][..heads],
+                            );
                         }
                         // Through the softmax and the logits' LeakyReLU.
+                        let dalpha = &mut dalpha[..heads];
                         dalpha.fill(0.0);
                         for e in lo..hi {
-                            let (a, d) = (&s.alpha[e * heads..][..heads], &da[(e - lo) * heads..][..heads]);
+                            let (a, d) = (
+                                &s.alpha[e * heads..][..heads],
+                                &da[(e - lo) * heads..][..heads],
+                            );
                             for h in 0..heads {
                                 dalpha[h] += a[h] * d[h];
                             }
@@ -579,7 +819,10 @@ fn backward_loops(saved: &Saved, dout: &[f32], wanted: &[bool]) -> Vec<Option<Ve
                         let dsd = &mut ds_dst[i * heads..][..heads];
                         for e in lo..hi {
                             let dss = &mut ds_src[src[e] as usize * heads..][..heads];
-                            let (a, d) = (&s.alpha[e * heads..][..heads], &da[(e - lo) * heads..][..heads]);
+                            let (a, d) = (
+                                &s.alpha[e * heads..][..heads],
+                                &da[(e - lo) * heads..][..heads],
+                            );
                             let p = &s.pre[e * heads..][..heads];
                             for h in 0..heads {
                                 let dp = a[h] * (d[h] - dalpha[h]) * leaky_slope(p[h]);
@@ -589,21 +832,20 @@ fn backward_loops(saved: &Saved, dout: &[f32], wanted: &[bool]) -> Vec<Option<Ve
                         }
                     }
                     // s_src = V a_src per head.
-                    let a_block = block_diagonal(a_src, heads, c);
-                    matmul(&mut dv, &ds_src, &a_block, rs, heads, width, false, true, true);
-                    let mut dblock = vec![0.0; width * heads];
-                    matmul(&mut dblock, &s.values, &ds_src, width, rs, heads, true, false, false);
-                    let da_src: Vec<f32> = (0..width).map(|k| dblock[k * heads + k / c]).collect();
-                    add(&mut g[a_src_slot], &da_src);
+                    for (dv, d) in dv.chunks_exact_mut(width).zip(ds_src.chunks_exact(heads)) {
+                        hw.axpy(dv, d, &s.a_src);
+                    }
+                    let mut da_src = vec![0.0; width];
+                    hw.weighted_sum(&mut da_src, &ds_src, 0..rs, &s.values);
+                    add(&mut g[a_src_slot], &hw.deinterleave(da_src));
                     // s_dst = h_d (W_d a_dst) per head.
                     let (hd, wd) = (&views[hd_slot], &views[wd_slot]);
                     let fd = hd.cols();
                     if let Some(gh) = g[hd_slot].as_mut() {
-                        matmul(gh, &ds_dst, &s.fold_dst, rows, heads, fd, false, true, true);
+                        product(rows, heads, fd, false, true).add_to(gh, &ds_dst, &s.fold_dst);
                     }
                     if wanted[wd_slot] || wanted[a_dst_slot] {
-                        let mut dfold = vec![0.0; fd * heads];
-                        matmul(&mut dfold, hd.s(), &ds_dst, fd, rows, heads, true, false, false);
+                        let dfold = product(fd, rows, heads, true, false).of(hd.s(), &ds_dst);
                         let (w, a) = (wd.s(), views[a_dst_slot].s());
                         if let Some(gw) = g[wd_slot].as_mut() {
                             for f in 0..fd {
@@ -634,20 +876,27 @@ fn backward_loops(saved: &Saved, dout: &[f32], wanted: &[bool]) -> Vec<Option<Ve
                             continue;
                         }
                         let w = 1.0 / (hi - lo) as f32;
-                        for e in lo..hi {
-                            let j = src[e] as usize;
-                            axpy(&mut dv[j * width..][..width], w, &dagg[i * width..][..width]);
+                        for &j in &src[lo..hi] {
+                            let j = j as usize;
+                            axpy(
+                                &mut dv[j * width..][..width],
+                                w,
+                                &dagg[i * width..][..width],
+                            );
                         }
                     }
                 }
             },
         }
-        // V = h_s W.
+        // V = h_s W (W's columns interleaved).
         if let Some(gw) = g[rel.project].as_mut() {
-            matmul(gw, hs.s(), &dv, fs, rs, width, true, false, true);
+            let d = product(fs, rs, width, true, false).of(hs.s(), &dv);
+            for (g, d) in gw.iter_mut().zip(hw.deinterleave(d)) {
+                *g += d;
+            }
         }
         if let Some(gh) = g[rel.src].as_mut() {
-            matmul(gh, &dv, views[rel.project].s(), rs, width, fs, false, true, true);
+            product(rs, width, fs, false, true).add_to(gh, &dv, &s.project);
         }
     }
     g

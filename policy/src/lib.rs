@@ -8,6 +8,7 @@ pub mod batch;
 mod fused;
 pub mod layer;
 pub mod nets;
+pub mod optim;
 pub mod train;
 
 pub use batch::GraphBatch;
@@ -172,16 +173,20 @@ const PART_MIN: usize = 32;
 /// its operations on. Its softmax (and a few other operations) always go
 /// through the current pool, whatever their size; called from outside a
 /// pool, each such operation hands its work to a pool thread and sleeps
-/// until it is done, which costs more than a small operation itself. A
-/// training step run inside the pool pays that hand-off once.
+/// until it is done, which costs more than a small operation itself. Work
+/// run inside the pool pays that hand-off once.
 pub fn in_tensor_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     rayon::scope(|_| f())
 }
 
 /// As [`in_tensor_pool`], on a one-thread pool of the calling thread's own:
 /// for a small forward pass, where even waking the other workers of a
-/// larger pool at each operation costs more than the operations.
-fn in_small_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+/// larger pool at each operation costs more than the operations, and for a
+/// training step (see [`train::minibatch_gradients`] for its parts). The
+/// same thread then runs it every time, so the parameters, the optimiser's
+/// state and the batch stay in one core's cache; run on whichever worker of
+/// a larger pool is free, an update took a third longer one time in two.
+pub fn in_small_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     thread_local! {
         static POOL: rayon::ThreadPool = rayon::ThreadPoolBuilder::new()
             .num_threads(1)

@@ -570,10 +570,16 @@ fn the_fused_cpu_layers_match_the_composed_ones() {
             let mut flat: Vec<f32> = out.log_probs.exp().into_data().try_to_vec().unwrap();
             flat.extend(out.value.into_data().try_to_vec::<f32>().unwrap());
             outputs.push(flat);
-            grads.push(burn::optim::GradientsParams::from_grads(loss.backward(), &net));
+            grads.push(burn::optim::GradientsParams::from_grads(
+                loss.backward(),
+                &net,
+            ));
         }
         for (i, (a, b)) in outputs[0].iter().zip(&outputs[1]).enumerate() {
-            assert!((a - b).abs() < 1e-5, "{arch:?}: output {i}: fused {a}, composed {b}");
+            assert!(
+                (a - b).abs() < 1e-5,
+                "{arch:?}: output {i}: fused {a}, composed {b}"
+            );
         }
         let mut diff = GradDiff {
             a: &grads[0],
@@ -582,8 +588,152 @@ fn the_fused_cpu_layers_match_the_composed_ones() {
             compared: 0,
         };
         net.visit(&mut diff);
-        assert_eq!(grads[0].len(), grads[1].len(), "{arch:?}: the same parameters have gradients");
-        assert!(diff.compared > 15, "{arch:?}: compared {} parameters", diff.compared);
-        assert!(diff.worst < 1e-4, "{arch:?}: largest relative gradient difference {}", diff.worst);
+        assert_eq!(
+            grads[0].len(),
+            grads[1].len(),
+            "{arch:?}: the same parameters have gradients"
+        );
+        assert!(
+            diff.compared > 15,
+            "{arch:?}: compared {} parameters",
+            diff.compared
+        );
+        assert!(
+            diff.worst < 1e-4,
+            "{arch:?}: largest relative gradient difference {}",
+            diff.worst
+        );
+    }
+}
+
+/// The fused CPU kernels have a vector path for one and eight heads and a
+/// general one for the rest: a layer with other head counts (and widths
+/// that are not whole vectors) gives the composed layer's outputs and
+/// gradients, for its parameters and its inputs.
+#[test]
+fn fused_layers_of_any_head_count_match_the_composed_ones() {
+    use policy::batch::{EdgeForm, RELATIONS, SELF_LOOPS};
+    use policy::layer::HetLayer;
+    let dev = Device::flex().autodiff();
+    let bufs = observations("table1-row2", 12, |_| {});
+    let obs = readers(&bufs);
+    for (heads, width) in [(2, 16), (3, 12), (4, 20), (16, 32), (2, 6)] {
+        let layer = HetLayer::new(
+            &[5, 4, 4],
+            &[width; 3],
+            heads,
+            &RELATIONS,
+            &SELF_LOOPS,
+            true,
+            &dev,
+        )
+        .map(&mut FixedWeights(3));
+        let mut outputs = Vec::new();
+        let mut grads = Vec::new();
+        let mut input_grads: Vec<Vec<f32>> = Vec::new();
+        for form in [EdgeForm::Host, EdgeForm::Dense] {
+            let batch = GraphBatch::with_edge_form(&obs, &dev, form);
+            let inputs: Vec<Tensor<3>> = batch
+                .features
+                .iter()
+                .map(|f| f.clone().require_grad())
+                .collect();
+            let out = layer.forward(&inputs, &batch.edges);
+            let mut loss = Tensor::<1>::zeros([1], &dev);
+            let mut flat = Vec::new();
+            for (t, o) in out.iter().enumerate() {
+                let n = o.shape().num_elements();
+                let w: Vec<f32> = (0..n).map(|i| ((i * 5 + t) % 7) as f32 - 3.0).collect();
+                let w = Tensor::<3>::from_data(burn::tensor::TensorData::new(w, o.shape()), &dev);
+                loss = loss + (o.clone() * w).sum();
+                flat.extend(o.clone().into_data().try_to_vec::<f32>().unwrap());
+            }
+            outputs.push(flat);
+            let g = loss.backward();
+            input_grads.push(
+                inputs
+                    .iter()
+                    .flat_map(|x| x.grad(&g).unwrap().into_data().try_to_vec::<f32>().unwrap())
+                    .collect(),
+            );
+            grads.push(burn::optim::GradientsParams::from_grads(g, &layer));
+        }
+        for (i, (a, b)) in outputs[0].iter().zip(&outputs[1]).enumerate() {
+            assert!(
+                (a - b).abs() < 1e-5,
+                "{heads} heads: output {i}: fused {a}, composed {b}"
+            );
+        }
+        for (i, (a, b)) in input_grads[0].iter().zip(&input_grads[1]).enumerate() {
+            assert!(
+                (a - b).abs() < 1e-4 * (1.0 + b.abs()),
+                "{heads} heads: input gradient {i}: {a} vs {b}"
+            );
+        }
+        let mut diff = GradDiff {
+            a: &grads[0],
+            b: &grads[1],
+            worst: 0.0,
+            compared: 0,
+        };
+        layer.visit(&mut diff);
+        assert!(
+            diff.compared >= 15,
+            "{heads} heads: compared {} parameters",
+            diff.compared
+        );
+        assert!(
+            diff.worst < 1e-4,
+            "{heads} heads: largest relative gradient difference {}",
+            diff.worst
+        );
+    }
+}
+
+/// The policy's Adam (one host pass per parameter on the CPU) takes the
+/// steps burn's Adam takes.
+#[test]
+fn the_host_adam_steps_as_burns_adam() {
+    use burn::optim::{AdamConfig, GradientsParams};
+    let dev = Device::flex().autodiff();
+    let bufs = observations("table1-row2", 16, |_| {});
+    let obs = readers(&bufs);
+    let batch = GraphBatch::from_observations(&obs, &dev);
+    let start = PolicyNet::new(Architecture::EncDecMasked, &dev).map(&mut FixedWeights(11));
+    let loss = |net: &PolicyNet| {
+        let out = net.forward(&batch);
+        (out.log_probs.clone().exp() * out.log_probs).sum() + out.value.powf_scalar(2.0).sum()
+    };
+    let settings = policy::optim::AdamSettings::default();
+    let mut ours = policy::optim::adam(settings);
+    let mut burns = settings.burn_config().init();
+    assert_eq!(
+        settings.burn_config().to_string(),
+        AdamConfig::new().to_string()
+    );
+    let (mut a, mut b) = (start.clone(), start);
+    for _ in 0..3 {
+        let ga = GradientsParams::from_grads(loss(&a).backward(), &a);
+        a = ours.step(1e-3, a, ga);
+        let gb = GradientsParams::from_grads(loss(&b).backward(), &b);
+        b = burns.step(1e-3, b, gb);
+    }
+    struct Params(Vec<Vec<f32>>);
+    impl ModuleVisitor for Params {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            self.0.push(param.val().into_data().try_to_vec().unwrap());
+        }
+    }
+    let (mut pa, mut pb) = (Params(Vec::new()), Params(Vec::new()));
+    a.visit(&mut pa);
+    b.visit(&mut pb);
+    assert_eq!(pa.0.len(), pb.0.len());
+    for (k, (x, y)) in pa.0.iter().zip(&pb.0).enumerate() {
+        for (i, (x, y)) in x.iter().zip(y).enumerate() {
+            assert!(
+                (x - y).abs() <= 1e-6 * (1.0 + y.abs()),
+                "parameter {k}[{i}]: ours {x}, burn's {y}"
+            );
+        }
     }
 }

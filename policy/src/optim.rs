@@ -1,0 +1,129 @@
+//! Adam for the policy's parameters: burn's Adam, the same arithmetic in the
+//! same order, but on the CPU backend one pass over host memory per
+//! parameter. burn's takes some fifteen tensor operations per parameter,
+//! which at this network's size (some ninety small parameters) was a sixth
+//! of a minibatch update. The state is burn's `AdamState`, so optimiser
+//! records are burn's too; off the CPU burn's Adam runs unchanged.
+
+use crate::batch::on_cpu;
+use burn::optim::{
+    Adam, AdamConfig, AdamState, AdaptiveMomentumState, LearningRate, ModuleOptimizer, Optimizer,
+};
+use burn::tensor::{Device, Tensor, TensorData};
+
+/// Adam's constants; the defaults are burn's `AdamConfig`'s.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct AdamSettings {
+    pub beta_1: f32,
+    pub beta_2: f32,
+    pub epsilon: f32,
+}
+
+impl Default for AdamSettings {
+    fn default() -> AdamSettings {
+        AdamSettings {
+            beta_1: 0.9,
+            beta_2: 0.999,
+            epsilon: 1e-5,
+        }
+    }
+}
+
+impl AdamSettings {
+    /// burn's `AdamConfig` with the same constants.
+    pub fn burn_config(self) -> AdamConfig {
+        AdamConfig::new()
+            .with_beta_1(self.beta_1)
+            .with_beta_2(self.beta_2)
+            .with_epsilon(self.epsilon)
+    }
+}
+
+/// The optimiser for a whole module (`step(lr, module, grads)`).
+pub fn adam(settings: AdamSettings) -> ModuleOptimizer {
+    ModuleOptimizer::from(HostAdam {
+        settings,
+        burn: settings.burn_config().build(),
+    })
+}
+
+#[derive(Clone)]
+struct HostAdam {
+    settings: AdamSettings,
+    /// For tensors off the CPU backend.
+    burn: Adam,
+}
+
+/// A tensor's values, without a copy where the tensor holds the only reference.
+fn host<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data()
+        .try_into_vec::<f32>()
+        .expect("the policy's parameters are f32")
+}
+
+impl Optimizer for HostAdam {
+    type State<const D: usize> = AdamState<D>;
+
+    fn step<const D: usize>(
+        &self,
+        lr: LearningRate,
+        tensor: Tensor<D>,
+        grad: Tensor<D>,
+        state: Option<AdamState<D>>,
+    ) -> (Tensor<D>, Option<AdamState<D>>) {
+        let device = tensor.device();
+        if !on_cpu(&device) {
+            return self.burn.step(lr, tensor, grad, state);
+        }
+        let AdamSettings {
+            beta_1,
+            beta_2,
+            epsilon,
+        } = self.settings;
+        let shape = tensor.shape();
+        let mut theta = host(tensor);
+        let g = host(grad);
+        let (f1, f2) = (1.0 - beta_1, 1.0 - beta_2);
+        let (time, m1, m2) = match state {
+            Some(s) => {
+                let AdaptiveMomentumState {
+                    time,
+                    moment_1,
+                    moment_2,
+                    ..
+                } = s.momentum;
+                let mut m1 = host(moment_1);
+                let mut m2 = host(moment_2);
+                for ((m1, m2), g) in m1.iter_mut().zip(m2.iter_mut()).zip(&g) {
+                    *m1 = *m1 * beta_1 + g * f1;
+                    *m2 = *m2 * beta_2 + g * g * f2;
+                }
+                (time + 1, m1, m2)
+            }
+            None => (
+                1,
+                g.iter().map(|g| g * f1).collect(),
+                g.iter().map(|g| g * g * f2).collect(),
+            ),
+        };
+        let bias_correction_2 = (1.0 - beta_2.powi(time as i32)).sqrt();
+        let factor = bias_correction_2 / (1.0 - beta_1.powi(time as i32));
+        let eps = epsilon * bias_correction_2;
+        let lr = lr as f32;
+        for ((theta, m1), m2) in theta.iter_mut().zip(&m1).zip(&m2) {
+            *theta -= m1 * factor / (m2.sqrt() + eps) * lr;
+        }
+        let tensor_of =
+            |v: Vec<f32>| Tensor::<D>::from_data(TensorData::new(v, shape.clone()), &device);
+        let state = AdamState::new(AdaptiveMomentumState::new(
+            time,
+            tensor_of(m1),
+            tensor_of(m2),
+        ));
+        (tensor_of(theta), Some(state))
+    }
+
+    fn to_device<const D: usize>(state: AdamState<D>, device: &Device) -> AdamState<D> {
+        <Adam as Optimizer>::to_device(state, device)
+    }
+}
