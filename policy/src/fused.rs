@@ -324,6 +324,23 @@ fn product(m: usize, k: usize, n: usize, ta: bool, tb: bool) -> Product {
     Product { m, k, n, ta, tb }
 }
 
+/// Row i of x times present[i] (a self loop's message, and its gradient).
+#[inline(always)]
+fn present_rows(x: &[f32], present: &[f32]) -> Vec<f32> {
+    let width = x.len() / present.len().max(1);
+    let mut out = vec![0.0; x.len()];
+    for ((o, x), &p) in out
+        .chunks_exact_mut(width)
+        .zip(x.chunks_exact(width))
+        .zip(present)
+    {
+        for (o, x) in o.iter_mut().zip(x) {
+            *o = x * p;
+        }
+    }
+    out
+}
+
 /// y += w x
 #[inline(always)]
 fn axpy(y: &mut [f32], w: f32, x: &[f32]) {
@@ -591,17 +608,7 @@ fn forward_loops<const L: usize>(
         let (mut alpha, mut pre, mut fold_dst, mut a_src) =
             (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         match &*rel.edges {
-            HostEdges::SelfLoop { present } => {
-                for ((a, v), &p) in agg
-                    .chunks_exact_mut(width)
-                    .zip(values.chunks_exact(width))
-                    .zip(present)
-                {
-                    for (a, v) in a.iter_mut().zip(v) {
-                        *a = v * p;
-                    }
-                }
-            }
+            HostEdges::SelfLoop { present } => agg = present_rows(&values, present),
             HostEdges::Lists { offsets, src } => match rel.attention {
                 Some((a_src_slot, a_dst_slot)) => {
                     let (hd_slot, wd_slot) = spec.dst.expect("attention needs the destination");
@@ -767,17 +774,7 @@ fn backward_loops<const L: usize>(
             .collect();
         let mut dv = vec![0.0; rs * width];
         match &*rel.edges {
-            HostEdges::SelfLoop { present } => {
-                for ((d, a), &p) in dv
-                    .chunks_exact_mut(width)
-                    .zip(dagg.chunks_exact(width))
-                    .zip(present)
-                {
-                    for (d, a) in d.iter_mut().zip(a) {
-                        *d = a * p;
-                    }
-                }
-            }
+            HostEdges::SelfLoop { present } => dv = present_rows(&dagg, present),
             HostEdges::Lists { offsets, src } => match rel.attention {
                 Some((a_src_slot, a_dst_slot)) => {
                     let (hd_slot, wd_slot) = spec.dst.expect("attention needs the destination");
