@@ -758,11 +758,7 @@ fn backward_loops<const L: usize>(
     let heads = hw.heads;
     let c = hw.c;
     let share = 1.0 / spec.relations.len() as f32;
-    let mut g: Vec<Option<Vec<f32>>> = views
-        .iter()
-        .zip(wanted)
-        .map(|(v, &w)| w.then(|| vec![0.0; v.rows() * v.cols()]))
-        .collect();
+    let mut g = Grads::new(views, wanted);
     let dout = hw.interleave(dout);
     for (rel, s) in spec.relations.iter().zip(&saved.relations) {
         let hs = &views[rel.src];
@@ -834,17 +830,22 @@ fn backward_loops<const L: usize>(
                     }
                     let mut da_src = vec![0.0; width];
                     hw.weighted_sum(&mut da_src, &ds_src, 0..rs, &s.values);
-                    add(&mut g[a_src_slot], &hw.deinterleave(da_src));
+                    if let Some(ga) = g.slot(a_src_slot) {
+                        add(ga, &hw.deinterleave(da_src));
+                    }
                     // s_dst = h_d (W_d a_dst) per head.
                     let (hd, wd) = (&views[hd_slot], &views[wd_slot]);
                     let fd = hd.cols();
-                    if let Some(gh) = g[hd_slot].as_mut() {
-                        product(rows, heads, fd, false, true).add_to(gh, &ds_dst, &s.fold_dst);
-                    }
+                    g.add_product(
+                        hd_slot,
+                        product(rows, heads, fd, false, true),
+                        &ds_dst,
+                        &s.fold_dst,
+                    );
                     if wanted[wd_slot] || wanted[a_dst_slot] {
                         let dfold = product(fd, rows, heads, true, false).of(hd.s(), &ds_dst);
                         let (w, a) = (wd.s(), views[a_dst_slot].s());
-                        if let Some(gw) = g[wd_slot].as_mut() {
+                        if let Some(gw) = g.slot(wd_slot) {
                             for f in 0..fd {
                                 for h in 0..heads {
                                     let d = dfold[f * heads + h];
@@ -854,7 +855,7 @@ fn backward_loops<const L: usize>(
                                 }
                             }
                         }
-                        if let Some(ga) = g[a_dst_slot].as_mut() {
+                        if let Some(ga) = g.slot(a_dst_slot) {
                             for f in 0..fd {
                                 for h in 0..heads {
                                     let d = dfold[f * heads + h];
@@ -886,23 +887,72 @@ fn backward_loops<const L: usize>(
             },
         }
         // V = h_s W (W's columns interleaved).
-        if let Some(gw) = g[rel.project].as_mut() {
+        if let Some(gw) = g.slot(rel.project) {
             let d = product(fs, rs, width, true, false).of(hs.s(), &dv);
-            for (g, d) in gw.iter_mut().zip(hw.deinterleave(d)) {
-                *g += d;
-            }
+            add(gw, &hw.deinterleave(d));
         }
-        if let Some(gh) = g[rel.src].as_mut() {
-            product(rs, width, fs, false, true).add_to(gh, &dv, &s.project);
-        }
+        g.add_product(
+            rel.src,
+            product(rs, width, fs, false, true),
+            &dv,
+            &s.project,
+        );
     }
-    g
+    g.finish()
 }
 
-fn add(into: &mut Option<Vec<f32>>, grad: &[f32]) {
-    if let Some(into) = into.as_mut() {
-        for (a, b) in into.iter_mut().zip(grad) {
-            *a += b;
+fn add(into: &mut [f32], grad: &[f32]) {
+    for (a, b) in into.iter_mut().zip(grad) {
+        *a += b;
+    }
+}
+
+/// One fused step's input gradients as they are summed. A gradient is
+/// allocated at its first contribution, and a product that comes first is
+/// written rather than added to zeros (the large ones, the features', are
+/// gemm products: zeroing them first was a tenth of the backward pass).
+struct Grads {
+    sizes: Vec<usize>,
+    wanted: Vec<bool>,
+    g: Vec<Option<Vec<f32>>>,
+}
+
+impl Grads {
+    fn new(views: &[View], wanted: &[bool]) -> Grads {
+        Grads {
+            sizes: views.iter().map(|v| v.rows() * v.cols()).collect(),
+            wanted: wanted.to_vec(),
+            g: vec![None; views.len()],
         }
+    }
+
+    /// Input k's gradient to add to, None where it is not wanted.
+    fn slot(&mut self, k: usize) -> Option<&mut [f32]> {
+        let size = self.sizes[k];
+        self.wanted[k].then(|| {
+            self.g[k]
+                .get_or_insert_with(|| vec![0.0; size])
+                .as_mut_slice()
+        })
+    }
+
+    /// Input k's gradient += a b.
+    fn add_product(&mut self, k: usize, p: Product, a: &[f32], b: &[f32]) {
+        if !self.wanted[k] {
+            return;
+        }
+        match &mut self.g[k] {
+            Some(g) => p.add_to(g, a, b),
+            None => self.g[k] = Some(p.of(a, b)),
+        }
+    }
+
+    /// Every wanted gradient (zeros where nothing reached it).
+    fn finish(self) -> Vec<Option<Vec<f32>>> {
+        let Grads { sizes, wanted, g } = self;
+        g.into_iter()
+            .zip(wanted.iter().zip(sizes))
+            .map(|(g, (&w, size))| w.then(|| g.unwrap_or_else(|| vec![0.0; size])))
+            .collect()
     }
 }

@@ -47,6 +47,51 @@ pub fn adam(settings: AdamSettings) -> ModuleOptimizer {
     })
 }
 
+/// One step's constants.
+#[derive(Clone, Copy)]
+struct Step {
+    beta_1: f32,
+    beta_2: f32,
+    /// sqrt(1 - beta_2^t) / (1 - beta_1^t)
+    factor: f32,
+    /// epsilon sqrt(1 - beta_2^t)
+    eps: f32,
+    lr: f32,
+}
+
+impl Step {
+    /// The moments and the parameter, in place, in burn's order of operations.
+    fn apply(self, theta: &mut [f32], g: &[f32], m1: &mut [f32], m2: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            #[target_feature(enable = "avx2")]
+            unsafe fn wide(s: Step, theta: &mut [f32], g: &[f32], m1: &mut [f32], m2: &mut [f32]) {
+                s.pass(theta, g, m1, m2)
+            }
+            // SAFETY: the CPU has AVX2.
+            return unsafe { wide(self, theta, g, m1, m2) };
+        }
+        self.pass(theta, g, m1, m2)
+    }
+
+    /// Plain loops that vectorise (AVX2 where the CPU has it; no FMA
+    /// contraction, so the same bits either way).
+    #[inline(always)]
+    fn pass(self, theta: &mut [f32], g: &[f32], m1: &mut [f32], m2: &mut [f32]) {
+        let (f1, f2) = (1.0 - self.beta_1, 1.0 - self.beta_2);
+        for (((theta, g), m1), m2) in theta
+            .iter_mut()
+            .zip(g)
+            .zip(m1.iter_mut())
+            .zip(m2.iter_mut())
+        {
+            *m1 = *m1 * self.beta_1 + g * f1;
+            *m2 = *m2 * self.beta_2 + g * g * f2;
+            *theta -= *m1 * self.factor / (m2.sqrt() + self.eps) * self.lr;
+        }
+    }
+}
+
 #[derive(Clone)]
 struct HostAdam {
     settings: AdamSettings,
@@ -83,8 +128,9 @@ impl Optimizer for HostAdam {
         let shape = tensor.shape();
         let mut theta = host(tensor);
         let g = host(grad);
-        let (f1, f2) = (1.0 - beta_1, 1.0 - beta_2);
-        let (time, m1, m2) = match state {
+        // The first step's moments start from zeros: 0 * beta + g * (1 - beta)
+        // is burn's first step, g * (1 - beta).
+        let (time, mut m1, mut m2) = match state {
             Some(s) => {
                 let AdaptiveMomentumState {
                     time,
@@ -92,27 +138,19 @@ impl Optimizer for HostAdam {
                     moment_2,
                     ..
                 } = s.momentum;
-                let mut m1 = host(moment_1);
-                let mut m2 = host(moment_2);
-                for ((m1, m2), g) in m1.iter_mut().zip(m2.iter_mut()).zip(&g) {
-                    *m1 = *m1 * beta_1 + g * f1;
-                    *m2 = *m2 * beta_2 + g * g * f2;
-                }
-                (time + 1, m1, m2)
+                (time + 1, host(moment_1), host(moment_2))
             }
-            None => (
-                1,
-                g.iter().map(|g| g * f1).collect(),
-                g.iter().map(|g| g * g * f2).collect(),
-            ),
+            None => (1, vec![0.0; g.len()], vec![0.0; g.len()]),
         };
         let bias_correction_2 = (1.0 - beta_2.powi(time as i32)).sqrt();
-        let factor = bias_correction_2 / (1.0 - beta_1.powi(time as i32));
-        let eps = epsilon * bias_correction_2;
-        let lr = lr as f32;
-        for ((theta, m1), m2) in theta.iter_mut().zip(&m1).zip(&m2) {
-            *theta -= m1 * factor / (m2.sqrt() + eps) * lr;
-        }
+        let step = Step {
+            beta_1,
+            beta_2,
+            factor: bias_correction_2 / (1.0 - beta_1.powi(time as i32)),
+            eps: epsilon * bias_correction_2,
+            lr: lr as f32,
+        };
+        step.apply(&mut theta, &g, &mut m1, &mut m2);
         let tensor_of =
             |v: Vec<f32>| Tensor::<D>::from_data(TensorData::new(v, shape.clone()), &device);
         let state = AdamState::new(AdaptiveMomentumState::new(

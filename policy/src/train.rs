@@ -6,7 +6,7 @@
 //! share a parameter tensor and runs a graph's backward pass under one lock,
 //! so passes over the same parameters would take turns.
 
-use crate::{GraphBatch, PolicyNet, in_small_pool};
+use crate::{GraphBatch, PolicyNet};
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::optim::GradientsParams;
 use burn::tensor::Tensor;
@@ -39,14 +39,16 @@ impl ModuleVisitor for AddInto<'_> {
     }
 }
 
-/// One thread per core for the parts, whatever pool the caller runs in.
-fn parts_pool() -> &'static rayon::ThreadPool {
+/// Helper threads for the parts: one per core beside the caller's.
+fn helpers() -> &'static rayon::ThreadPool {
     static POOL: OnceLock<rayon::ThreadPool> = OnceLock::new();
     POOL.get_or_init(|| {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         rayon::ThreadPoolBuilder::new()
+            .num_threads(cores.saturating_sub(1).max(1))
             .thread_name(|i| format!("minibatch-part-{i}"))
             .build()
-            .expect("a thread pool for minibatch parts")
+            .expect("threads for minibatch parts")
     })
 }
 
@@ -59,30 +61,38 @@ pub fn minibatch_gradients<L>(net: &PolicyNet, parts: &[GraphBatch], loss: L) ->
 where
     L: Fn(&PolicyNet, &GraphBatch) -> Tensor<1> + Sync,
 {
-    // Part k always runs on the same thread (k modulo the threads), each
-    // with a one-thread tensor pool of its own: a part's tensors then stay
-    // in one core's cache from one update to the next.
-    let mut done: Vec<(usize, GradientsParams)> = parts_pool()
-        .broadcast(|ctx| {
-            let (thread, threads) = (ctx.index(), ctx.num_threads());
-            in_small_pool(|| {
-                (thread..parts.len())
-                    .step_by(threads)
-                    .map(|k| {
-                        let own = net.clone().map(&mut OwnLeaves);
-                        let grads = loss(&own, &parts[k]).backward();
-                        (k, GradientsParams::from_grads(grads, &own))
-                    })
-                    .collect::<Vec<_>>()
-            })
-        })
-        .into_iter()
-        .flatten()
-        .collect();
-    done.sort_by_key(|(k, _)| *k);
-    let mut parts = done.into_iter().map(|(_, g)| g);
-    let mut sum = parts.next().unwrap_or_default();
-    for mut from in parts {
+    let part_gradients = |k: usize| {
+        let own = net.clone().map(&mut OwnLeaves);
+        let grads = loss(&own, &parts[k]).backward();
+        GradientsParams::from_grads(grads, &own)
+    };
+    // The calling thread runs every `threads`-th part itself and the helper
+    // threads the others; with two cores, part 1 is always the helper's,
+    // so each part's tensors stay in one core's cache from one update to
+    // the next. The caller waits for the helpers asleep: rayon's own
+    // waiting (a pool thread waiting on another pool) yields the processor
+    // in a loop, and with as many threads as cores the yielding took a
+    // third of the workers' time.
+    let pool = helpers();
+    let threads = pool.current_num_threads() + 1;
+    let mut done: Vec<Option<GradientsParams>> = (0..parts.len()).map(|_| None).collect();
+    pool.in_place_scope(|scope| {
+        let mut mine = Vec::new();
+        for (k, slot) in done.iter_mut().enumerate() {
+            if k % threads == 0 {
+                mine.push((k, slot));
+            } else {
+                let part_gradients = &part_gradients;
+                scope.spawn(move |_| *slot = Some(part_gradients(k)));
+            }
+        }
+        for (k, slot) in mine {
+            *slot = Some(part_gradients(k));
+        }
+    });
+    let mut done = done.into_iter().map(|g| g.expect("every part ran"));
+    let mut sum = done.next().unwrap_or_default();
+    for mut from in done {
         net.visit(&mut AddInto {
             into: &mut sum,
             from: &mut from,
