@@ -69,10 +69,10 @@ where
     // The calling thread runs every `threads`-th part itself and the helper
     // threads the others; with two cores, part 1 is always the helper's,
     // so each part's tensors stay in one core's cache from one update to
-    // the next. The caller waits for the helpers asleep: rayon's own
-    // waiting (a pool thread waiting on another pool) yields the processor
-    // in a loop, and with as many threads as cores the yielding took a
-    // third of the workers' time.
+    // the next. No thread waits on another pool's work while it has its own
+    // part to run: rayon's waiting yields the processor in a loop, and the
+    // earlier form (every part handed from a pool thread to a one-thread
+    // pool) made some 230 context switches an update, against 10 now.
     let pool = helpers();
     let threads = pool.current_num_threads() + 1;
     let mut done: Vec<Option<GradientsParams>> = (0..parts.len()).map(|_| None).collect();
