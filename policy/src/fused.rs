@@ -6,8 +6,9 @@
 //! which is most of a minibatch update's time at PPO's minibatch sizes. Here
 //! the projections are three matrix products (gemm, the crate burn's CPU
 //! backend uses) and the attention is a pass over each destination's
-//! incoming edges. The math is [`crate::layer`]'s, term for term; the tests
-//! compare outputs and gradients with the composed form.
+//! incoming edges, in a layout with the heads interleaved ([`Heads`]) so
+//! that its loops are vector code. The math is [`crate::layer`]'s, term for
+//! term; the tests compare outputs and gradients with the composed form.
 
 use crate::batch::HostEdges;
 use crate::layer::SLOPE;
@@ -350,7 +351,7 @@ fn axpy(y: &mut [f32], w: f32, x: &[f32]) {
 }
 
 /// The most lanes a run of interleaved columns has (the most heads a layer may have).
-pub const MAX_HEADS: usize = 64;
+const MAX_HEADS: usize = 64;
 
 /// How the kernels lay out a layer's width: heads interleaved, column
 /// k * heads + h holding head h's k-th feature (burn's tensors hold each
@@ -954,5 +955,27 @@ impl Grads {
             .zip(wanted.iter().zip(sizes))
             .map(|(g, (&w, size))| w.then(|| g.unwrap_or_else(|| vec![0.0; size])))
             .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    /// The softmax's exp against the standard library's, over the range a
+    /// shifted logit takes and beyond.
+    #[test]
+    fn exp_is_within_two_ulp_and_zero_far_below() {
+        let mut worst = 0.0f64;
+        for i in -88_000..=88_000 {
+            let x = i as f32 / 1000.0;
+            let (got, want) = (super::exp(x) as f64, (x as f64).exp());
+            if x < -87.3 {
+                continue;
+            }
+            worst = worst.max((got - want).abs() / want);
+        }
+        assert!(worst < 2.5e-7, "largest relative error {worst}");
+        assert_eq!(super::exp(-87.5), 0.0);
+        assert_eq!(super::exp(-1e30), 0.0);
+        assert_eq!(super::exp(0.0), 1.0);
     }
 }
