@@ -605,94 +605,98 @@ fn forward_loops<const L: usize>(
         let (rs, fs) = (hs.rows(), hs.cols());
         let project = hw.interleave(views[rel.project].s());
         let values = product(rs, fs, width, false, false).of(hs.s(), &project);
-        let mut agg = vec![0.0; rows * width];
+        let mut agg;
         let (mut alpha, mut pre, mut fold_dst, mut a_src) =
             (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         match &*rel.edges {
             HostEdges::SelfLoop { present } => agg = present_rows(&values, present),
-            HostEdges::Lists { offsets, src } => match rel.attention {
-                Some((a_src_slot, a_dst_slot)) => {
-                    let (hd_slot, wd_slot) = spec.dst.expect("attention needs the destination");
-                    let (hd, wd) = (&views[hd_slot], &views[wd_slot]);
-                    // a_src . (W h_j) per head, from the projected values.
-                    a_src = hw.interleave(views[a_src_slot].s());
-                    let mut s_src = vec![0.0; rs * heads];
-                    for (s, v) in s_src
-                        .chunks_exact_mut(heads)
-                        .zip(values.chunks_exact(width))
-                    {
-                        hw.dots(v, &a_src, s);
+            HostEdges::Lists { offsets, src } => {
+                agg = vec![0.0; rows * width];
+                match rel.attention {
+                    Some((a_src_slot, a_dst_slot)) => {
+                        let (hd_slot, wd_slot) = spec.dst.expect("attention needs the destination");
+                        let (hd, wd) = (&views[hd_slot], &views[wd_slot]);
+                        // a_src . (W h_j) per head, from the projected values.
+                        a_src = hw.interleave(views[a_src_slot].s());
+                        let mut s_src = vec![0.0; rs * heads];
+                        for (s, v) in s_src
+                            .chunks_exact_mut(heads)
+                            .zip(values.chunks_exact(width))
+                        {
+                            hw.dots(v, &a_src, s);
+                        }
+                        fold_dst = fold(wd.s(), views[a_dst_slot].s(), hd.cols(), heads, hw.c);
+                        let s_dst =
+                            product(rows, hd.cols(), heads, false, false).of(hd.s(), &fold_dst);
+                        let edges = src.len();
+                        let mut top = [0.0f32; MAX_HEADS];
+                        alpha = vec![0.0; edges * heads];
+                        pre = vec![0.0; edges * heads];
+                        // Logits, each destination's shifted by its largest per
+                        // head: the same softmax, no overflow.
+                        for i in 0..rows {
+                            let (lo, hi) = incoming(offsets, i);
+                            let sd = &s_dst[i * heads..][..heads];
+                            let top = &mut top[..heads];
+                            top.fill(f32::MIN);
+                            for e in lo..hi {
+                                let ss = &s_src[src[e] as usize * heads..][..heads];
+                                let p = &mut pre[e * heads..][..heads];
+                                for h in 0..heads {
+                                    p[h] = ss[h] + sd[h];
+                                    let l = leaky(p[h]);
+                                    top[h] = if l > top[h] { l } else { top[h] };
+                                }
+                            }
+                            for e in lo..hi {
+                                let (p, a) =
+                                    (&pre[e * heads..][..heads], &mut alpha[e * heads..][..heads]);
+                                for h in 0..heads {
+                                    a[h] = leaky(p[h]) - top[h];
+                                }
+                            }
+                        }
+                        // One loop over every edge and head: vector code for any head count.
+                        for a in alpha.iter_mut() {
+                            *a = exp(*a);
+                        }
+                        for i in 0..rows {
+                            let (lo, hi) = incoming(offsets, i);
+                            let total = &mut top[..heads];
+                            total.fill(0.0);
+                            for e in lo..hi {
+                                for (t, a) in total.iter_mut().zip(&alpha[e * heads..][..heads]) {
+                                    *t += a;
+                                }
+                            }
+                            for a in alpha[lo * heads..hi * heads].chunks_exact_mut(heads) {
+                                for (a, t) in a.iter_mut().zip(total.iter()) {
+                                    *a /= t;
+                                }
+                            }
+                            hw.weighted_sum(
+                                &mut agg[i * width..][..width],
+                                &alpha[lo * heads..hi * heads],
+                                src[lo..hi].iter().map(|&j| j as usize),
+                                &values,
+                            );
+                        }
                     }
-                    fold_dst = fold(wd.s(), views[a_dst_slot].s(), hd.cols(), heads, hw.c);
-                    let s_dst = product(rows, hd.cols(), heads, false, false).of(hd.s(), &fold_dst);
-                    let edges = src.len();
-                    let mut top = [0.0f32; MAX_HEADS];
-                    alpha = vec![0.0; edges * heads];
-                    pre = vec![0.0; edges * heads];
-                    // Logits, each destination's shifted by its largest per
-                    // head: the same softmax, no overflow.
-                    for i in 0..rows {
-                        let (lo, hi) = incoming(offsets, i);
-                        let sd = &s_dst[i * heads..][..heads];
-                        let top = &mut top[..heads];
-                        top.fill(f32::MIN);
-                        for e in lo..hi {
-                            let ss = &s_src[src[e] as usize * heads..][..heads];
-                            let p = &mut pre[e * heads..][..heads];
-                            for h in 0..heads {
-                                p[h] = ss[h] + sd[h];
-                                let l = leaky(p[h]);
-                                top[h] = if l > top[h] { l } else { top[h] };
+                    None => {
+                        for i in 0..rows {
+                            let (lo, hi) = incoming(offsets, i);
+                            if lo == hi {
+                                continue;
+                            }
+                            let w = 1.0 / (hi - lo) as f32;
+                            let dst = &mut agg[i * width..][..width];
+                            for e in lo..hi {
+                                axpy(dst, w, &values[src[e] as usize * width..][..width]);
                             }
                         }
-                        for e in lo..hi {
-                            let (p, a) =
-                                (&pre[e * heads..][..heads], &mut alpha[e * heads..][..heads]);
-                            for h in 0..heads {
-                                a[h] = leaky(p[h]) - top[h];
-                            }
-                        }
-                    }
-                    // One loop over every edge and head: vector code for any head count.
-                    for a in alpha.iter_mut() {
-                        *a = exp(*a);
-                    }
-                    for i in 0..rows {
-                        let (lo, hi) = incoming(offsets, i);
-                        let total = &mut top[..heads];
-                        total.fill(0.0);
-                        for e in lo..hi {
-                            for (t, a) in total.iter_mut().zip(&alpha[e * heads..][..heads]) {
-                                *t += a;
-                            }
-                        }
-                        for a in alpha[lo * heads..hi * heads].chunks_exact_mut(heads) {
-                            for (a, t) in a.iter_mut().zip(total.iter()) {
-                                *a /= t;
-                            }
-                        }
-                        hw.weighted_sum(
-                            &mut agg[i * width..][..width],
-                            &alpha[lo * heads..hi * heads],
-                            src[lo..hi].iter().map(|&j| j as usize),
-                            &values,
-                        );
                     }
                 }
-                None => {
-                    for i in 0..rows {
-                        let (lo, hi) = incoming(offsets, i);
-                        if lo == hi {
-                            continue;
-                        }
-                        let w = 1.0 / (hi - lo) as f32;
-                        let dst = &mut agg[i * width..][..width];
-                        for e in lo..hi {
-                            axpy(dst, w, &values[src[e] as usize * width..][..width]);
-                        }
-                    }
-                }
-            },
+            }
         }
         for (o, a) in out.iter_mut().zip(&agg) {
             *o += leaky(*a) * share;
@@ -769,123 +773,126 @@ fn backward_loops<const L: usize>(
             .zip(&s.agg)
             .map(|(d, a)| d * share * leaky_slope(*a))
             .collect();
-        let mut dv = vec![0.0; rs * width];
+        let mut dv;
         match &*rel.edges {
             HostEdges::SelfLoop { present } => dv = present_rows(&dagg, present),
-            HostEdges::Lists { offsets, src } => match rel.attention {
-                Some((a_src_slot, a_dst_slot)) => {
-                    let (hd_slot, wd_slot) = spec.dst.expect("attention needs the destination");
-                    let mut ds_src = vec![0.0; rs * heads];
-                    let mut ds_dst = vec![0.0; rows * heads];
-                    let mut dalpha = [0.0f32; MAX_HEADS];
-                    let mut da = Vec::new();
-                    for i in 0..rows {
-                        let (lo, hi) = incoming(offsets, i);
-                        if lo == hi {
-                            continue;
-                        }
-                        let di = &dagg[i * width..][..width];
-                        // Through the weighted sum: to the values and to each weight.
-                        da.clear();
-                        da.resize((hi - lo) * heads, 0.0);
-                        for e in lo..hi {
-                            let j = src[e] as usize;
-                            let a = &s.alpha[e * heads..][..heads];
-                            hw.axpy(&mut dv[j * width..][..width], a, di);
-                            hw.dots(
-                                di,
-                                &s.values[j * width..][..width],
-                                &mut da[(e - lo) * heads..][..heads],
-                            );
-                        }
-                        // Through the softmax and the logits' LeakyReLU.
-                        let dalpha = &mut dalpha[..heads];
-                        dalpha.fill(0.0);
-                        for e in lo..hi {
-                            let (a, d) = (
-                                &s.alpha[e * heads..][..heads],
-                                &da[(e - lo) * heads..][..heads],
-                            );
-                            for h in 0..heads {
-                                dalpha[h] += a[h] * d[h];
+            HostEdges::Lists { offsets, src } => {
+                dv = vec![0.0; rs * width];
+                match rel.attention {
+                    Some((a_src_slot, a_dst_slot)) => {
+                        let (hd_slot, wd_slot) = spec.dst.expect("attention needs the destination");
+                        let mut ds_src = vec![0.0; rs * heads];
+                        let mut ds_dst = vec![0.0; rows * heads];
+                        let mut dalpha = [0.0f32; MAX_HEADS];
+                        let mut da = Vec::new();
+                        for i in 0..rows {
+                            let (lo, hi) = incoming(offsets, i);
+                            if lo == hi {
+                                continue;
                             }
-                        }
-                        let dsd = &mut ds_dst[i * heads..][..heads];
-                        for e in lo..hi {
-                            let dss = &mut ds_src[src[e] as usize * heads..][..heads];
-                            let (a, d) = (
-                                &s.alpha[e * heads..][..heads],
-                                &da[(e - lo) * heads..][..heads],
-                            );
-                            let p = &s.pre[e * heads..][..heads];
-                            for h in 0..heads {
-                                let dp = a[h] * (d[h] - dalpha[h]) * leaky_slope(p[h]);
-                                dss[h] += dp;
-                                dsd[h] += dp;
+                            let di = &dagg[i * width..][..width];
+                            // Through the weighted sum: to the values and to each weight.
+                            da.clear();
+                            da.resize((hi - lo) * heads, 0.0);
+                            for e in lo..hi {
+                                let j = src[e] as usize;
+                                let a = &s.alpha[e * heads..][..heads];
+                                hw.axpy(&mut dv[j * width..][..width], a, di);
+                                hw.dots(
+                                    di,
+                                    &s.values[j * width..][..width],
+                                    &mut da[(e - lo) * heads..][..heads],
+                                );
                             }
-                        }
-                    }
-                    // s_src = V a_src per head.
-                    for (dv, d) in dv.chunks_exact_mut(width).zip(ds_src.chunks_exact(heads)) {
-                        hw.axpy(dv, d, &s.a_src);
-                    }
-                    let mut da_src = vec![0.0; width];
-                    hw.weighted_sum(&mut da_src, &ds_src, 0..rs, &s.values);
-                    if let Some(ga) = g.slot(a_src_slot) {
-                        add(ga, &hw.deinterleave(da_src));
-                    }
-                    // s_dst = h_d (W_d a_dst) per head.
-                    let (hd, wd) = (&views[hd_slot], &views[wd_slot]);
-                    let fd = hd.cols();
-                    g.add_product(
-                        hd_slot,
-                        product(rows, heads, fd, false, true),
-                        &ds_dst,
-                        &s.fold_dst,
-                    );
-                    if wanted[wd_slot] || wanted[a_dst_slot] {
-                        let dfold = product(fd, rows, heads, true, false).of(hd.s(), &ds_dst);
-                        let (w, a) = (wd.s(), views[a_dst_slot].s());
-                        if let Some(gw) = g.slot(wd_slot) {
-                            for f in 0..fd {
+                            // Through the softmax and the logits' LeakyReLU.
+                            let dalpha = &mut dalpha[..heads];
+                            dalpha.fill(0.0);
+                            for e in lo..hi {
+                                let (a, d) = (
+                                    &s.alpha[e * heads..][..heads],
+                                    &da[(e - lo) * heads..][..heads],
+                                );
                                 for h in 0..heads {
-                                    let d = dfold[f * heads + h];
-                                    for k in h * c..(h + 1) * c {
-                                        gw[f * width + k] += d * a[k];
+                                    dalpha[h] += a[h] * d[h];
+                                }
+                            }
+                            let dsd = &mut ds_dst[i * heads..][..heads];
+                            for e in lo..hi {
+                                let dss = &mut ds_src[src[e] as usize * heads..][..heads];
+                                let (a, d) = (
+                                    &s.alpha[e * heads..][..heads],
+                                    &da[(e - lo) * heads..][..heads],
+                                );
+                                let p = &s.pre[e * heads..][..heads];
+                                for h in 0..heads {
+                                    let dp = a[h] * (d[h] - dalpha[h]) * leaky_slope(p[h]);
+                                    dss[h] += dp;
+                                    dsd[h] += dp;
+                                }
+                            }
+                        }
+                        // s_src = V a_src per head.
+                        for (dv, d) in dv.chunks_exact_mut(width).zip(ds_src.chunks_exact(heads)) {
+                            hw.axpy(dv, d, &s.a_src);
+                        }
+                        let mut da_src = vec![0.0; width];
+                        hw.weighted_sum(&mut da_src, &ds_src, 0..rs, &s.values);
+                        if let Some(ga) = g.slot(a_src_slot) {
+                            add(ga, &hw.deinterleave(da_src));
+                        }
+                        // s_dst = h_d (W_d a_dst) per head.
+                        let (hd, wd) = (&views[hd_slot], &views[wd_slot]);
+                        let fd = hd.cols();
+                        g.add_product(
+                            hd_slot,
+                            product(rows, heads, fd, false, true),
+                            &ds_dst,
+                            &s.fold_dst,
+                        );
+                        if wanted[wd_slot] || wanted[a_dst_slot] {
+                            let dfold = product(fd, rows, heads, true, false).of(hd.s(), &ds_dst);
+                            let (w, a) = (wd.s(), views[a_dst_slot].s());
+                            if let Some(gw) = g.slot(wd_slot) {
+                                for f in 0..fd {
+                                    for h in 0..heads {
+                                        let d = dfold[f * heads + h];
+                                        for k in h * c..(h + 1) * c {
+                                            gw[f * width + k] += d * a[k];
+                                        }
+                                    }
+                                }
+                            }
+                            if let Some(ga) = g.slot(a_dst_slot) {
+                                for f in 0..fd {
+                                    for h in 0..heads {
+                                        let d = dfold[f * heads + h];
+                                        for k in h * c..(h + 1) * c {
+                                            ga[k] += d * w[f * width + k];
+                                        }
                                     }
                                 }
                             }
                         }
-                        if let Some(ga) = g.slot(a_dst_slot) {
-                            for f in 0..fd {
-                                for h in 0..heads {
-                                    let d = dfold[f * heads + h];
-                                    for k in h * c..(h + 1) * c {
-                                        ga[k] += d * w[f * width + k];
-                                    }
-                                }
+                    }
+                    None => {
+                        for i in 0..rows {
+                            let (lo, hi) = incoming(offsets, i);
+                            if lo == hi {
+                                continue;
+                            }
+                            let w = 1.0 / (hi - lo) as f32;
+                            for &j in &src[lo..hi] {
+                                let j = j as usize;
+                                axpy(
+                                    &mut dv[j * width..][..width],
+                                    w,
+                                    &dagg[i * width..][..width],
+                                );
                             }
                         }
                     }
                 }
-                None => {
-                    for i in 0..rows {
-                        let (lo, hi) = incoming(offsets, i);
-                        if lo == hi {
-                            continue;
-                        }
-                        let w = 1.0 / (hi - lo) as f32;
-                        for &j in &src[lo..hi] {
-                            let j = j as usize;
-                            axpy(
-                                &mut dv[j * width..][..width],
-                                w,
-                                &dagg[i * width..][..width],
-                            );
-                        }
-                    }
-                }
-            },
+            }
         }
         // V = h_s W (W's columns interleaved).
         if let Some(gw) = g.slot(rel.project) {
