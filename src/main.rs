@@ -1,7 +1,9 @@
 //! `skyfleet`: the launcher and command line of the simulator-and-trainer.
 
+mod curve;
 mod render;
 mod rollout;
+mod train;
 
 use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -36,6 +38,60 @@ enum Command {
     Schema(WorldArgs),
     /// Write a network's seeded random initialisation as a weights file.
     InitWeights(InitWeightsArgs),
+    /// Train a network with PPO over shared memory: env-daemon, W agent
+    /// processes and the learner.
+    Train(TrainArgs),
+    /// Draw the training curves of one or more runs into one SVG.
+    Curves(CurvesArgs),
+}
+
+#[derive(Args)]
+struct TrainArgs {
+    /// The training world: a named preset.
+    #[arg(long, default_value = "train-oneshot", conflicts_with = "world")]
+    preset: String,
+    /// The training world: a TOML world config file instead of a preset.
+    #[arg(long)]
+    world: Option<PathBuf>,
+    /// hetgat-encdec-masked | hetgat-encdec | hetgat | hetgcn
+    #[arg(long, default_value = "hetgat-encdec-masked")]
+    policy: String,
+    /// Train until this many decisions were used (SPEC: 300,000).
+    #[arg(long, default_value_t = 300_000)]
+    decisions: u64,
+    /// Agent processes, one shard of the worlds each.
+    #[arg(long, default_value_t = 1)]
+    workers: u32,
+    /// Worlds played at once.
+    #[arg(long, default_value_t = 16)]
+    envs: u32,
+    /// Where the learner's update runs: cpu | wgpu (agents stay on the CPU).
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Seeds the episodes and the minibatch shuffles.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Seeds the network's initialisation.
+    #[arg(long, default_value_t = 0)]
+    init_seed: u64,
+    /// The training config (TOML; see `skyfleet train-config`); SPEC's settings where left out.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Where metrics, the curve, checkpoints and weights go.
+    #[arg(long, default_value = "runs/train")]
+    out: PathBuf,
+    /// Print exactly one JSON object on stdout.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+struct CurvesArgs {
+    /// NAME=DIR pairs: each DIR holds a run's metrics.jsonl.
+    #[arg(required = true)]
+    runs: Vec<String>,
+    #[arg(long, default_value = "curves.svg")]
+    out: PathBuf,
 }
 
 #[derive(Args)]
@@ -442,6 +498,94 @@ fn rollout(args: &RolloutArgs) -> Result<(), String> {
     Ok(())
 }
 
+fn train(args: &TrainArgs) -> Result<(), String> {
+    let world_args = match &args.world {
+        Some(f) => {
+            Config::from_file(f).map_err(|e| e.to_string())?;
+            vec!["--config".to_string(), f.display().to_string()]
+        }
+        None => {
+            Config::preset(&args.preset).map_err(|e| e.to_string())?;
+            vec!["--preset".to_string(), args.preset.clone()]
+        }
+    };
+    if policy::Architecture::from_name(&args.policy).is_none() {
+        return Err(format!(
+            "--policy {} is not a network; known: {}",
+            args.policy,
+            policy::Architecture::NAMES.join(", ")
+        ));
+    }
+    policy::device(&args.device)?;
+    let config = match &args.config {
+        Some(p) => learner::TrainConfig::from_file(p).map_err(|e| e.to_string())?,
+        None => learner::TrainConfig::default(),
+    };
+    if args.envs < args.workers || args.workers == 0 {
+        return Err(format!(
+            "--envs = {} is out of range: allowed {}..=65536 (at least one world per worker)",
+            args.envs, args.workers.max(1)
+        ));
+    }
+    let plan = train::Training {
+        world_args,
+        policy: args.policy.clone(),
+        decisions: args.decisions,
+        batch: config.batch_decisions,
+        workers: args.workers,
+        envs: args.envs,
+        device: args.device.clone(),
+        seed: args.seed,
+        init_seed: args.init_seed,
+        out: args.out.clone(),
+        train_config: args.config.clone(),
+    };
+    let bar = progress_bar(args.decisions, "decisions", args.json);
+    let result = train::run(&plan, |p| train::show(&bar, p));
+    bar.finish_and_clear();
+    let result = result?;
+    let rows = curve::read_metrics(&args.out.join("metrics.jsonl"))?;
+    curve::draw(&[(args.policy.clone(), rows)], &args.out.join("curve.svg"))?;
+    if args.json {
+        println!("{result}");
+        return Ok(());
+    }
+    let f = |k: &str| result[k].as_f64().unwrap_or(f64::NAN);
+    println!("policy             {}", args.policy);
+    println!("decisions          {} in {} updates", result["decisions"], result["updates"]);
+    println!("episodes           {}", result["episodes"]);
+    println!("wall               {:.1} s ({:.0} decisions/s, {:.2} updates/s)", f("wall_s"), f("decisions_per_s"), f("updates_per_s"));
+    println!(
+        "time               collect {:.0} %, update {:.0} %, publish {:.0} %",
+        100.0 * f("collect_share"),
+        100.0 * f("update_share"),
+        100.0 * f("publish_share")
+    );
+    println!("samples            published {} = used {} + dropped {}", result["published"], result["used"], result["dropped"]);
+    println!("last window reward {:.1}; best evaluation {:.1}", f("last_fleet_reward"), f("best_eval_fleet_reward"));
+    println!("wrote              {} (metrics.csv, metrics.jsonl, curve.svg, final.bpk, best.bpk, checkpoints/)", args.out.display());
+    println!(
+        "evaluate with      skyfleet eval --preset {} --policy {} --weights {}",
+        args.world.as_ref().map_or(args.preset.clone(), |_| "NAME".into()),
+        args.policy,
+        args.out.join("final.bpk").display()
+    );
+    Ok(())
+}
+
+fn curves(args: &CurvesArgs) -> Result<(), String> {
+    let mut runs = Vec::new();
+    for r in &args.runs {
+        let (name, dir) = r
+            .split_once('=')
+            .ok_or_else(|| format!("`{r}` is not NAME=DIR"))?;
+        runs.push((name.to_string(), curve::read_metrics(&PathBuf::from(dir).join("metrics.jsonl"))?));
+    }
+    curve::draw(&runs, &args.out)?;
+    println!("wrote {}", args.out.display());
+    Ok(())
+}
+
 fn schema(args: &WorldArgs) -> Result<(), String> {
     let cfg = load(&args.world)?;
     let layout = world::observation::layout_for(&cfg);
@@ -512,6 +656,8 @@ fn main() -> ExitCode {
         Command::Rollout(args) => rollout(args),
         Command::Schema(args) => schema(args),
         Command::InitWeights(args) => init_weights(args),
+        Command::Train(args) => train(args),
+        Command::Curves(args) => curves(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -12,7 +12,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-static INTERRUPTED: AtomicBool = AtomicBool::new(false);
+pub(crate) static INTERRUPTED: AtomicBool = AtomicBool::new(false);
 
 pub struct Rollout {
     /// `--preset NAME` or `--config FILE`, passed on to the daemon.
@@ -44,7 +44,7 @@ fn bin_dir() -> PathBuf {
         .unwrap_or_else(|| PathBuf::from("."))
 }
 
-fn binary(name: &str) -> Result<PathBuf, String> {
+pub(crate) fn binary(name: &str) -> Result<PathBuf, String> {
     let p = bin_dir().join(name);
     if p.is_file() {
         Ok(p)
@@ -56,7 +56,7 @@ fn binary(name: &str) -> Result<PathBuf, String> {
     }
 }
 
-fn fresh_run_id() -> String {
+pub(crate) fn fresh_run_id() -> String {
     let nanos = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map(|d| d.subsec_nanos())
@@ -72,7 +72,7 @@ fn signal(child: &Child, sig: i32) {
 }
 
 /// Asks every live child to stop (SIGINT), then kills what is left after 3 s.
-fn stop_all(children: &mut [(String, Child)]) {
+pub(crate) fn stop_all(children: &mut [(String, Child)]) {
     for (_, c) in children.iter_mut() {
         if matches!(c.try_wait(), Ok(None)) {
             signal(c, libc::SIGINT);
@@ -97,7 +97,7 @@ fn stop_all(children: &mut [(String, Child)]) {
     }
 }
 
-fn describe(status: ExitStatus) -> String {
+pub(crate) fn describe(status: ExitStatus) -> String {
     use std::os::unix::process::ExitStatusExt;
     match (status.code(), status.signal()) {
         (Some(c), _) => format!("exit code {c}"),

@@ -247,15 +247,26 @@ fn network_policies_with_weights_and_devices() {
     let from_file = with(&["--policy", "hetgat", "--weights", file.to_str().unwrap()]);
     assert_eq!(from_file, with(&["--policy", "hetgat", "--init-seed", "7"]));
     // And on the GPU path (a software Vulkan device where there is no GPU).
-    let on_wgpu = with(&[
+    let wgpu_args = [
         "--policy",
         "hetgat",
         "--weights",
         file.to_str().unwrap(),
         "--device",
         "wgpu",
-    ]);
-    assert_eq!(on_wgpu["episodes"], 2);
+    ];
+    #[cfg(feature = "gpu")]
+    assert_eq!(with(&wgpu_args)["episodes"], 2);
+    // A build without the GPU backend names the command that builds it.
+    #[cfg(not(feature = "gpu"))]
+    {
+        let mut a = base.to_vec();
+        a.extend_from_slice(&wgpu_args);
+        let out = skyfleet(&a);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{err}");
+        assert!(err.contains("--features gpu"), "{err}");
+    }
     // Weights of another network, or no file at all, are refused clearly.
     let out = skyfleet(&[
         "eval",

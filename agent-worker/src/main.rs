@@ -107,15 +107,119 @@ fn read_meta(node: &Node<transport::Ipc>, run_id: &str) -> Result<RunMeta, Strin
     }
 }
 
+/// A network whose weights can change (a new policy version), or any other policy.
+enum Acting {
+    Net(policy::NetPolicy),
+    Fixed(Box<dyn world::Policy>),
+}
+
+impl Acting {
+    fn new(args: &Args) -> Result<Acting, String> {
+        match policy::Architecture::from_name(&args.policy) {
+            Some(arch) => {
+                let device = policy::device(&args.device)?;
+                policy::NetPolicy::new(arch, args.weights.as_deref(), device, args.init_seed)
+                    .map(Acting::Net)
+                    .map_err(|e| e.to_string())
+            }
+            None => policy::posg_policy(&args.policy, None, &args.device, args.init_seed)
+                .map(Acting::Fixed),
+        }
+    }
+    fn policy(&mut self) -> &mut dyn world::Policy {
+        match self {
+            Acting::Net(n) => n,
+            Acting::Fixed(p) => p.as_mut(),
+        }
+    }
+}
+
+/// In a training run: the learner's weights, swapped in as each
+/// observation asks for its version.
+struct WeightsFollower {
+    _service: transport::BytesService,
+    sub: transport::BytesSubscriber,
+    learner: [String; 1],
+    version: Option<u64>,
+}
+
+impl WeightsFollower {
+    fn open(node: &Node<transport::Ipc>, run_id: &str) -> Result<WeightsFollower, String> {
+        let learner = [run::learner_node(run_id)];
+        let service = transport::open_bytes_waiting(
+            node,
+            &run::weights_service(run_id),
+            Duration::from_secs(60),
+            || transport::liveness(&learner)[0] == Liveness::Alive,
+        )?;
+        let sub = service
+            .subscriber_builder()
+            .create()
+            .map_err(transport::ctx("weights subscriber"))?;
+        Ok(WeightsFollower {
+            _service: service,
+            sub,
+            learner,
+            version: None,
+        })
+    }
+
+    /// Makes `net` version `wanted`, waiting for the learner to publish it.
+    fn ensure(
+        &mut self,
+        node: &Node<transport::Ipc>,
+        net: &mut policy::NetPolicy,
+        wanted: u64,
+    ) -> Result<(), String> {
+        let t0 = Instant::now();
+        let mut last_look = Instant::now();
+        while self.version != Some(wanted) {
+            if let Some(sample) = self.sub.receive().map_err(transport::ctx("receiving weights"))? {
+                let (h, flat) = shm_schemas::training::decode_weights(sample.payload())
+                    .map_err(|e| format!("the learner's weights: {e}"))?;
+                if h.version > wanted {
+                    return Err(format!(
+                        "observations ask for policy version {wanted}, the learner is at {}",
+                        h.version
+                    ));
+                }
+                if h.version == wanted {
+                    net.load_flat(h.arch, &flat)?;
+                    self.version = Some(wanted);
+                }
+                continue;
+            }
+            if last_look.elapsed() > Duration::from_millis(250) {
+                last_look = Instant::now();
+                if transport::liveness(&self.learner)[0] != Liveness::Alive {
+                    return Err(format!("the learner is gone while version {wanted} was awaited"));
+                }
+            }
+            if t0.elapsed() > Duration::from_secs(120) {
+                return Err(format!("policy version {wanted} did not come within 120 s"));
+            }
+            node.wait(Duration::from_micros(200))
+                .map_err(|_| "interrupted (SIGINT or SIGTERM)".to_string())?;
+        }
+        Ok(())
+    }
+}
+
 fn serve(args: &Args) -> Result<u64, String> {
-    let mut policy = policy::posg_policy(
-        &args.policy,
-        args.weights.as_deref(),
-        &args.device,
-        args.init_seed,
-    )?;
+    let mut acting = Acting::new(args)?;
     let node = transport::node(&run::agent_node(&args.run_id, args.shard))?;
     let meta = read_meta(&node, &args.run_id)?;
+    let mut follower = if meta.trains {
+        if !matches!(acting, Acting::Net(_)) {
+            return Err(format!(
+                "run {} trains a network, but this agent plays `{}`",
+                meta.run_id, args.policy
+            ));
+        }
+        Some(WeightsFollower::open(&node, &args.run_id)?)
+    } else {
+        None
+    };
     let our_hash = args.pretend_layout_hash.unwrap_or(LAYOUT_HASH);
     if args.pretend_layout_hash.is_none() {
         if let Some(why) = run::check_schema(
@@ -238,7 +342,14 @@ fn serve(args: &Args) -> Result<u64, String> {
             let h = r.header();
             decision_key(meta.seed, h.episode, h.vehicle, h.decision)
         }));
-        policy.act_batch(&readers, &draws, &mut choices);
+        let mut version = 0u32;
+        if let (Some(f), Acting::Net(net)) = (&mut follower, &mut acting) {
+            if let Some(r) = readers.first() {
+                version = r.header().policy_version;
+                f.ensure(&node, net, version as u64)?;
+            }
+        }
+        acting.policy().act_batch(&readers, &draws, &mut choices);
         let mut records: Vec<ActionRecord> = readers
             .iter()
             .zip(&choices)
@@ -252,7 +363,7 @@ fn serve(args: &Args) -> Result<u64, String> {
                     depot: c.depot as u32,
                     log_prob: c.log_prob,
                     value: c.value,
-                    policy_version: 0,
+                    policy_version: version,
                     _reserved: 0,
                 }
             })

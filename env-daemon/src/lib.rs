@@ -15,6 +15,7 @@ use shm_schemas::transport::{self, Liveness};
 use shm_schemas::{LAYOUT_HASH, ObsLayout, SCHEMA_VERSION};
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+
 use std::time::{Duration, Instant};
 use world::observation::layout_for;
 use world::{Config, EpisodeStats, EvalReport};
@@ -36,6 +37,9 @@ pub struct RunPlan {
     pub busy_poll: bool,
     /// Test hook: stamp this layout hash into the metadata and every block.
     pub pretend_layout_hash: Option<u64>,
+    /// A training run: decisions per window (synchronous PPO's batch). The
+    /// daemon then plays episodes until the learner's last version.
+    pub train_batch: Option<u64>,
 }
 
 impl RunPlan {
@@ -55,6 +59,7 @@ impl RunPlan {
             seed: self.seed,
             episodes: self.episodes,
             config_toml: self.config.to_toml(),
+            trains: self.train_batch.is_some(),
         }
     }
 }
@@ -70,9 +75,30 @@ pub struct SharedRun {
     reason: Mutex<Option<String>>,
     /// When the handshake ended and play began.
     started: Mutex<Option<Instant>>,
+    /// Training: the open window (= policy version), [`NO_WINDOW`] before the first.
+    pub window: AtomicU64,
+    /// Training: observations published for acting in the open window.
+    pub window_published: AtomicU64,
+    /// Training: threads whose worlds all wait at the open window's boundary.
+    pub threads_closed: AtomicUsize,
+    pub window_boundary: AtomicU64,
+    pub window_episodes: AtomicU64,
+    pub window_fallbacks: AtomicU64,
+    /// Training: the learner's last version came; threads end.
+    pub finish: AtomicBool,
 }
 
+/// No training window has opened yet.
+pub const NO_WINDOW: u64 = u64::MAX;
+
 impl SharedRun {
+    pub fn new() -> SharedRun {
+        SharedRun {
+            window: AtomicU64::new(NO_WINDOW),
+            ..SharedRun::default()
+        }
+    }
+
     pub fn abort(&self, why: String) {
         let mut r = self.reason.lock().expect("no thread panics holding it");
         if r.is_none() {
@@ -208,6 +234,7 @@ impl RunPlan {
             hello_timeout: Duration::from_secs(30),
             busy_poll: false,
             pretend_layout_hash: None,
+            train_batch: None,
         })
     }
 }
@@ -219,7 +246,7 @@ pub fn run(plan: &RunPlan, mut progress: impl FnMut(u64)) -> Result<RunResult, S
     if cleaned > 0 {
         eprintln!("env-daemon: removed what {cleaned} dead node(s) left in shared memory");
     }
-    let shared = SharedRun::default();
+    let shared = SharedRun::new();
     let threads = plan.threads.clamp(1, plan.shards);
     let outcome = std::thread::scope(|scope| -> Result<Vec<shard::ThreadResult>, String> {
         let handles: Vec<_> = (0..threads)
@@ -308,6 +335,10 @@ fn conduct(
             Err(_) => Err(format!("interrupted (SIGINT or SIGTERM) {what}")),
         }
     };
+    let window_service = match plan.train_batch {
+        Some(_) => Some(transport::create_stream(node, &run::window_service(&plan.run_id), 4)?),
+        None => None,
+    };
     let t0 = Instant::now();
     while shared
         .services_ready
@@ -359,10 +390,16 @@ fn conduct(
     *shared.started.lock().expect("no thread panics holding it") = Some(Instant::now());
     shared.go.store(true, std::sync::atomic::Ordering::SeqCst);
 
-    // Play: report progress, and notice a dead agent within a second.
+    // Play: report progress, and notice a dead agent (or learner) within a second.
+    let mut trainer = plan.train_batch.map(|_| Trainer::Connecting { since: Instant::now() });
+    let window_pub = match &window_service {
+        Some(w) => Some(transport::stream_publisher(w, shm_schemas::training::WINDOW_END_WORDS)?),
+        None => None,
+    };
+    let mut watched = agent_nodes.clone();
     let mut last_check = Instant::now();
-    // A shard counts as lost after two looks in a row (200 ms apart) without it.
-    let mut unseen = vec![0u32; agents];
+    // A process counts as lost after two looks in a row (200 ms apart) without it.
+    let mut unseen = vec![0u32; agents + 1];
     let mut reported = 0;
     loop {
         let done = shared
@@ -372,12 +409,19 @@ fn conduct(
             reported = done;
             progress(done);
         }
-        if shared.aborted() || done >= plan.episodes {
+        if shared.aborted() || done >= plan.episodes || shared.finish.load(Ordering::SeqCst) {
             return Ok(());
+        }
+        if let (Some(t), Some(w)) = (&mut trainer, &window_pub) {
+            let was_connecting = matches!(t, Trainer::Connecting { .. });
+            t.advance(plan, node, shared, threads, w)?;
+            if was_connecting && !matches!(t, Trainer::Connecting { .. }) {
+                watched.push(run::learner_node(&plan.run_id));
+            }
         }
         if last_check.elapsed() >= Duration::from_millis(200) {
             last_check = Instant::now();
-            for (s, state) in transport::liveness(&agent_nodes).into_iter().enumerate() {
+            for (s, state) in transport::liveness(&watched).into_iter().enumerate() {
                 unseen[s] = if state == Liveness::Alive {
                     0
                 } else {
@@ -389,6 +433,9 @@ fn conduct(
                     } else {
                         "is gone"
                     };
+                    if s == agents {
+                        return Err(format!("the learner {what}; stopping the run"));
+                    }
                     return Err(format!(
                         "the agent of shard {s} {what}; stopping the run (its worlds are not moved to other agents)"
                     ));
@@ -396,5 +443,114 @@ fn conduct(
             }
         }
         wait("while playing")?;
+    }
+}
+
+/// The conductor's side of synchronous training: open window k when the
+/// learner's version k arrives, and close it when every thread's worlds
+/// wait at its boundary.
+enum Trainer {
+    Connecting {
+        since: Instant,
+    },
+    AwaitVersion {
+        weights: transport::BytesSubscriber,
+        _service: transport::BytesService,
+        next: u64,
+    },
+    Open {
+        weights: transport::BytesSubscriber,
+        _service: transport::BytesService,
+        version: u64,
+    },
+}
+
+impl Trainer {
+    fn advance(
+        &mut self,
+        plan: &RunPlan,
+        node: &iceoryx2::node::Node<transport::Ipc>,
+        shared: &SharedRun,
+        threads: usize,
+        window_pub: &transport::WordsPublisher,
+    ) -> Result<(), String> {
+        use shm_schemas::training::{WEIGHTS_HEADER_BYTES, WEIGHTS_LAST, WEIGHTS_MAGIC, WindowEnd, WeightsHeader};
+        let state = std::mem::replace(self, Trainer::Connecting { since: Instant::now() });
+        *self = match state {
+            Trainer::Connecting { since } => {
+                match transport::open_bytes(node, &run::weights_service(&plan.run_id)) {
+                    Ok(service) => {
+                        let weights = service
+                            .subscriber_builder()
+                            .create()
+                            .map_err(transport::ctx("creating the weights subscriber"))?;
+                        Trainer::AwaitVersion { weights, _service: service, next: 0 }
+                    }
+                    Err(_) if since.elapsed() > plan.hello_timeout => {
+                        return Err(format!(
+                            "no learner opened {} within {:?}",
+                            run::weights_service(&plan.run_id),
+                            plan.hello_timeout
+                        ));
+                    }
+                    Err(_) => Trainer::Connecting { since },
+                }
+            }
+            Trainer::AwaitVersion { weights, _service, next } => {
+                let mut arrived = None;
+                while let Some(sample) = weights
+                    .receive()
+                    .map_err(transport::ctx("receiving weights"))?
+                {
+                    let bytes = sample.payload();
+                    if bytes.len() < WEIGHTS_HEADER_BYTES {
+                        return Err("the learner sent a weights sample shorter than its header".into());
+                    }
+                    let h: WeightsHeader = bytemuck::pod_read_unaligned(&bytes[..WEIGHTS_HEADER_BYTES]);
+                    if h.magic != WEIGHTS_MAGIC {
+                        return Err("the learner sent a weights sample without its magic".into());
+                    }
+                    arrived = Some(h);
+                }
+                match arrived {
+                    Some(h) if h.version == next && h.flags & WEIGHTS_LAST != 0 => {
+                        shared.finish.store(true, Ordering::SeqCst);
+                        Trainer::AwaitVersion { weights, _service, next }
+                    }
+                    Some(h) if h.version == next => {
+                        shared.window_published.store(0, Ordering::SeqCst);
+                        shared.threads_closed.store(0, Ordering::SeqCst);
+                        shared.window_boundary.store(0, Ordering::SeqCst);
+                        shared.window_episodes.store(0, Ordering::SeqCst);
+                        shared.window_fallbacks.store(0, Ordering::SeqCst);
+                        shared.window.store(next, Ordering::SeqCst);
+                        Trainer::Open { weights, _service, version: next }
+                    }
+                    Some(h) if h.version > next => {
+                        return Err(format!(
+                            "the learner published version {} while window {next} was awaited",
+                            h.version
+                        ));
+                    }
+                    _ => Trainer::AwaitVersion { weights, _service, next },
+                }
+            }
+            Trainer::Open { weights, _service, version } => {
+                if shared.threads_closed.load(Ordering::SeqCst) >= threads {
+                    let end = WindowEnd {
+                        version,
+                        decisions: shared.window_published.load(Ordering::SeqCst),
+                        boundary: shared.window_boundary.load(Ordering::SeqCst),
+                        episodes: shared.window_episodes.load(Ordering::SeqCst),
+                        fallbacks: shared.window_fallbacks.load(Ordering::SeqCst),
+                    };
+                    transport::send_words(window_pub, bytemuck::cast_slice(std::slice::from_ref(&end)))?;
+                    Trainer::AwaitVersion { weights, _service, next: version + 1 }
+                } else {
+                    Trainer::Open { weights, _service, version }
+                }
+            }
+        };
+        Ok(())
     }
 }

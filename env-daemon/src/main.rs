@@ -47,6 +47,10 @@ struct Args {
     /// Spin instead of sleeping on events (benchmarks only).
     #[arg(long)]
     busy_poll: bool,
+    /// A training run: decisions per synchronous PPO window. Episodes are
+    /// then played until the learner publishes its last version.
+    #[arg(long)]
+    train_batch: Option<u64>,
     /// Test hook: announce a different layout hash.
     #[arg(long, hide = true)]
     pretend_layout_hash: Option<u64>,
@@ -81,6 +85,14 @@ fn main() -> ExitCode {
     plan.hello_timeout = Duration::from_millis(a.hello_timeout_ms);
     plan.busy_poll = a.busy_poll;
     plan.pretend_layout_hash = a.pretend_layout_hash;
+    if let Some(batch) = a.train_batch {
+        if batch == 0 {
+            eprintln!("env-daemon: --train-batch = 0 is out of range: allowed 1..");
+            return ExitCode::from(2);
+        }
+        plan.train_batch = Some(batch);
+        plan.episodes = u64::MAX;
+    }
     let result = env_daemon::run(&plan, |done| println!("progress {done}"));
     match result {
         Ok(r) => {

@@ -9,7 +9,8 @@ use shm_schemas::run::{self, ACTION_WORDS, EVENT_OBS_READY, EVENT_STOP};
 use shm_schemas::transport::{
     self, EventListener, EventNotifier, ShardSizes, WordsPublisher, WordsSubscriber,
 };
-use shm_schemas::{ActionRecord, ObsLayout, ObsWriter};
+use shm_schemas::training::{EPISODE_END_WORDS, EpisodeEnd};
+use shm_schemas::{ActionRecord, FLAG_BOUNDARY, ObsLayout, ObsWriter};
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 use world::observation::ObsScratch;
@@ -33,11 +34,28 @@ struct Slot {
     sent_at: Instant,
     /// Needs `next_deciders` (fresh, or its decisions were just applied).
     ready: bool,
+    /// Its deciders are known but their observations not yet sent
+    /// (training: the open window is full).
+    unsent: bool,
+    /// Training: the window at whose boundary this world waits (its
+    /// boundary observations sent).
+    held_in: Option<u64>,
+    /// Training: episodes this world has started.
+    played: u64,
+    /// Training: (window, decisions this world published in it).
+    in_window: (u64, u64),
+}
+
+/// Training only: a shard's streams to the learner.
+struct TrainingPorts {
+    boundary: WordsPublisher,
+    outcomes: WordsPublisher,
 }
 
 struct ShardPorts {
     shard: u32,
     obs: WordsPublisher,
+    training: Option<TrainingPorts>,
     obs_ready: EventNotifier,
     actions: WordsSubscriber,
     slots: Vec<Slot>,
@@ -66,6 +84,7 @@ pub fn run_thread(
     let mut listeners: Vec<EventListener> = Vec::new();
     // The services must outlive the ports made from them.
     let mut services = Vec::new();
+    let mut training_services = Vec::new();
     for &shard in &shards {
         let worlds: Vec<u32> = (0..plan.worlds)
             .filter(|w| w % plan.shards == shard)
@@ -79,9 +98,31 @@ pub fn run_thread(
         let obs_ready = transport::create_event(&node, &run::obs_ready_event(&plan.run_id, shard))?;
         let actions_ready =
             transport::create_event(&node, &run::actions_ready_event(&plan.run_id, shard))?;
+        let training = match plan.train_batch {
+            Some(_) => {
+                let boundary = transport::create_stream(
+                    &node,
+                    &run::boundary_service(&plan.run_id, shard),
+                    sizes.max_outstanding,
+                )?;
+                let outcomes =
+                    transport::create_stream(&node, &run::outcomes_service(&plan.run_id, shard), 64)?;
+                let ports = TrainingPorts {
+                    boundary: transport::stream_publisher(&boundary, sizes.obs_words)?,
+                    outcomes: transport::stream_publisher(
+                        &outcomes,
+                        EPISODE_END_WORDS * plan.config.n_vehicles() as usize,
+                    )?,
+                };
+                training_services.push((boundary, outcomes));
+                Some(ports)
+            }
+            None => None,
+        };
         let p = ShardPorts {
             shard,
             obs: transport::obs_publisher(&obs, sizes)?,
+            training,
             obs_ready: obs_ready
                 .notifier_builder()
                 .create()
@@ -100,6 +141,10 @@ pub fn run_thread(
                     answered: 0,
                     sent_at: Instant::now(),
                     ready: true,
+                    unsent: false,
+                    held_in: None,
+                    played: 0,
+                    in_window: (crate::NO_WINDOW, 0),
                 })
                 .collect(),
         };
@@ -144,19 +189,28 @@ pub fn run_thread(
     let mut scratch = ObsScratch::default();
     let mut decisions: Vec<(VehicleId, Decision)> = Vec::new();
     let tick = Duration::from_millis(20);
+    // Training: the window this thread has reported closed.
+    let mut closed_for: Option<u64> = None;
     loop {
-        if shared.aborted() {
+        if shared.aborted() || shared.finish.load(Ordering::SeqCst) {
             break;
         }
+        let window = plan.train_batch.map(|_| shared.window.load(Ordering::SeqCst));
         // Step every world whose decisions were applied; send observations.
         let mut busy = false;
+        let mut all_held = true;
         for p in &mut ports {
             let mut sent = 0usize;
             for slot in &mut p.slots {
                 if slot.ready {
-                    sent += step_slot(plan, shared, slot, &p.obs, &mut scratch, &mut result)?;
+                    slot.ready = false;
+                    slot.unsent = advance(plan, shared, slot, p.training.as_ref(), &mut result)?;
+                }
+                if slot.unsent {
+                    sent += offer(plan, shared, slot, &p.obs, p.training.as_ref(), window, &mut scratch)?;
                 }
                 busy |= slot.episode.is_some();
+                all_held &= slot.episode.is_none() || (slot.unsent && slot.held_in.is_some() && slot.held_in == window);
             }
             if sent > 0 {
                 p.obs_ready
@@ -166,6 +220,17 @@ pub fn run_thread(
         }
         if !busy {
             break;
+        }
+        if let Some(w) = window {
+            if w == crate::NO_WINDOW || all_held {
+                if all_held && closed_for != Some(w) {
+                    closed_for = Some(w);
+                    shared.threads_closed.fetch_add(1, Ordering::SeqCst);
+                }
+                // Waiting for the learner's next version: look again shortly.
+                std::thread::sleep(Duration::from_micros(500));
+                continue;
+            }
         }
         // Wait for actions (or a tick, to check timeouts and the abort flag).
         if plan.busy_poll {
@@ -194,9 +259,9 @@ pub fn run_thread(
         }
         let now = Instant::now();
         for p in &mut ports {
-            receive_actions(plan, p, &mut result.rejections)?;
+            receive_actions(plan, shared, p, &mut result.rejections)?;
             for slot in &mut p.slots {
-                if slot.episode.is_none() || slot.ready {
+                if slot.episode.is_none() || slot.ready || slot.unsent {
                     continue;
                 }
                 if slot.answered < slot.outstanding.len()
@@ -212,6 +277,7 @@ pub fn run_thread(
                             ),
                         );
                         o.answer = Some(fallback(&mut slot.world, o.vehicle));
+                        shared.window_fallbacks.fetch_add(1, Ordering::SeqCst);
                     }
                     slot.answered = slot.outstanding.len();
                 }
@@ -248,23 +314,28 @@ pub fn fallback(world: &mut World, vehicle: VehicleId) -> NodeId {
     world.depots_by_distance(node)[0]
 }
 
-/// Advances one world to its next active timestep (starting the next
-/// episode when one ends) and publishes an observation per decider.
-fn step_slot(
+/// Advances one world to its next active timestep, finishing episodes (and
+/// starting the next) on the way. Returns whether deciders wait there; false
+/// once no episode is left.
+fn advance(
     plan: &RunPlan,
     shared: &SharedRun,
     slot: &mut Slot,
-    obs: &WordsPublisher,
-    scratch: &mut ObsScratch,
+    training: Option<&TrainingPorts>,
     result: &mut ThreadResult,
-) -> Result<usize, String> {
+) -> Result<bool, String> {
     loop {
         if slot.episode.is_none() {
-            let next = shared.next_episode.fetch_add(1, Ordering::SeqCst);
+            // Training gives each world a fixed series of episodes (w, w + N,
+            // ...), so a window's contents do not depend on timing.
+            let next = match plan.train_batch {
+                Some(_) => slot.id as u64 + plan.worlds as u64 * slot.played,
+                None => shared.next_episode.fetch_add(1, Ordering::SeqCst),
+            };
             if next >= plan.episodes {
-                slot.ready = false;
-                return Ok(0);
+                return Ok(false);
             }
+            slot.played += 1;
             slot.world.reset(plan.seed, next, slot.id);
             slot.episode = Some(next);
         }
@@ -278,32 +349,14 @@ fn step_slot(
                         decision: 0,
                         answer: None,
                     }));
-                for i in 0..slot.outstanding.len() {
-                    let v = slot.outstanding[i].vehicle;
-                    let sample = obs
-                        .loan_slice_uninit(plan.layout.words())
-                        .map_err(transport::ctx("loaning an observation"))?;
-                    let mut sample = sample.write_from_fn(|_| 0u64);
-                    let bytes: &mut [u8] = bytemuck::cast_slice_mut(sample.payload_mut());
-                    let mut writer =
-                        ObsWriter::new(&plan.layout, bytes).map_err(|e| e.to_string())?;
-                    slot.world.observe(v, &mut writer, scratch);
-                    if let Some(h) = plan.pretend_layout_hash {
-                        let (header, _) = writer.sections();
-                        header.layout_hash = h;
-                    }
-                    sample
-                        .send()
-                        .map_err(transport::ctx("sending an observation"))?;
-                    slot.outstanding[i].decision = slot.world.vehicles()[v as usize].decisions;
-                }
-                slot.answered = 0;
-                slot.sent_at = Instant::now();
-                slot.ready = false;
-                return Ok(slot.outstanding.len());
+                return Ok(true);
             }
             None => {
                 let episode = slot.episode.take().expect("an episode was playing");
+                if let Some(t) = training {
+                    send_episode_end(&slot.world, episode, slot.id, &t.outcomes)?;
+                    shared.window_episodes.fetch_add(1, Ordering::SeqCst);
+                }
                 result.episodes.push((episode, slot.world.stats().clone()));
                 shared.episodes_done.fetch_add(1, Ordering::SeqCst);
             }
@@ -311,9 +364,137 @@ fn step_slot(
     }
 }
 
+/// Every vehicle's close of an episode, one sample.
+fn send_episode_end(
+    world: &World,
+    episode: u64,
+    slot: u32,
+    outcomes: &WordsPublisher,
+) -> Result<(), String> {
+    let stats = world.stats();
+    let n = world.vehicles().len() as u32;
+    let records: Vec<EpisodeEnd> = world
+        .final_rewards()
+        .zip(world.vehicles())
+        .enumerate()
+        .map(|(v, (final_reward, veh))| EpisodeEnd {
+            episode,
+            world: slot,
+            vehicle: v as u32,
+            decisions: veh.decisions,
+            final_reward: final_reward as f32,
+            requests: stats.requests as u32,
+            delivered: stats.delivered as u32,
+            fleet_reward: stats.fleet_reward as f32,
+            n_vehicles: n,
+        })
+        .collect();
+    transport::send_words(outcomes, bytemuck::cast_slice(&records))
+}
+
+/// Sends a world's waiting deciders their observations, if the run is not
+/// training or the open window has room; otherwise (once per window) sends
+/// the learner every vehicle's boundary observation. Returns how many
+/// observations went to the agent.
+fn offer(
+    plan: &RunPlan,
+    shared: &SharedRun,
+    slot: &mut Slot,
+    obs: &WordsPublisher,
+    training: Option<&TrainingPorts>,
+    window: Option<u64>,
+    scratch: &mut ObsScratch,
+) -> Result<usize, String> {
+    let version = match (window, plan.train_batch) {
+        (None, _) | (_, None) => 0,
+        (Some(crate::NO_WINDOW), _) => return Ok(0),
+        (Some(w), Some(batch)) => {
+            // Each world takes an equal share of the window, so which
+            // decisions fall in it does not depend on timing.
+            let quota = batch.div_ceil(plan.worlds as u64);
+            if slot.in_window.0 != w {
+                slot.in_window = (w, 0);
+            }
+            if slot.in_window.1 >= quota {
+                if slot.held_in != Some(w) {
+                    slot.held_in = Some(w);
+                    let t = training.expect("a training run has its streams");
+                    send_boundary(plan, slot, &t.boundary, w, scratch)?;
+                    shared
+                        .window_boundary
+                        .fetch_add(slot.world.vehicles().len() as u64, Ordering::SeqCst);
+                }
+                return Ok(0);
+            }
+            slot.in_window.1 += slot.outstanding.len() as u64;
+            shared
+                .window_published
+                .fetch_add(slot.outstanding.len() as u64, Ordering::SeqCst);
+            w as u32
+        }
+    };
+    for i in 0..slot.outstanding.len() {
+        let v = slot.outstanding[i].vehicle;
+        let sample = obs
+            .loan_slice_uninit(plan.layout.words())
+            .map_err(transport::ctx("loaning an observation"))?;
+        let mut sample = sample.write_from_fn(|_| 0u64);
+        let bytes: &mut [u8] = bytemuck::cast_slice_mut(sample.payload_mut());
+        let mut writer = ObsWriter::new(&plan.layout, bytes).map_err(|e| e.to_string())?;
+        slot.world.observe(v, &mut writer, scratch);
+        let (header, _) = writer.sections();
+        header.policy_version = version;
+        if let Some(h) = plan.pretend_layout_hash {
+            header.layout_hash = h;
+        }
+        sample
+            .send()
+            .map_err(transport::ctx("sending an observation"))?;
+        slot.outstanding[i].decision = slot.world.vehicles()[v as usize].decisions;
+    }
+    slot.answered = 0;
+    slot.sent_at = Instant::now();
+    slot.unsent = false;
+    slot.held_in = None;
+    Ok(slot.outstanding.len())
+}
+
+/// Every vehicle's observation at the window's boundary, its `prev_reward`
+/// the reward its last decision earns (realised or in flight).
+fn send_boundary(
+    plan: &RunPlan,
+    slot: &mut Slot,
+    boundary: &WordsPublisher,
+    window: u64,
+    scratch: &mut ObsScratch,
+) -> Result<(), String> {
+    for v in 0..slot.world.vehicles().len() {
+        let sample = boundary
+            .loan_slice_uninit(plan.layout.words())
+            .map_err(transport::ctx("loaning a boundary observation"))?;
+        let mut sample = sample.write_from_fn(|_| 0u64);
+        let bytes: &mut [u8] = bytemuck::cast_slice_mut(sample.payload_mut());
+        let mut writer = ObsWriter::new(&plan.layout, bytes).map_err(|e| e.to_string())?;
+        slot.world.observe(v as VehicleId, &mut writer, scratch);
+        let (header, _) = writer.sections();
+        header.flags |= FLAG_BOUNDARY;
+        header.prev_reward = slot.world.reward_to_come(v) as f32;
+        header.policy_version = window as u32;
+        sample
+            .send()
+            .map_err(transport::ctx("sending a boundary observation"))?;
+    }
+    Ok(())
+}
+
 /// Drains the shard's action batches, refusing (and counting) every record
 /// that does not answer an outstanding observation exactly.
-fn receive_actions(plan: &RunPlan, p: &mut ShardPorts, rej: &mut Rejections) -> Result<(), String> {
+fn receive_actions(
+    plan: &RunPlan,
+    shared: &SharedRun,
+    p: &mut ShardPorts,
+    rej: &mut Rejections,
+) -> Result<(), String> {
     let n_depots = plan.config.world.depots;
     let n_vehicles = plan.config.n_vehicles();
     while let Some(sample) = p
@@ -389,6 +570,7 @@ fn receive_actions(plan: &RunPlan, p: &mut ShardPorts, rej: &mut Rejections) -> 
                     ),
                 );
                 o.answer = Some(fallback(&mut slot.world, r.vehicle));
+                shared.window_fallbacks.fetch_add(1, Ordering::SeqCst);
             } else {
                 o.answer = Some(r.depot as NodeId);
             }

@@ -25,6 +25,16 @@ pub const RELATIONS: [(usize, usize); 5] = [
 /// Relations whose edges are only self loops (depends).
 pub const SELF_LOOPS: [bool; 5] = [false, false, false, false, true];
 
+/// Relations the `-dself` networks add to [`RELATIONS`]: a node's own
+/// features reach its embedding (vehicle and depot self loops), and every
+/// depot hears the ego vehicle (the one that decides) on its own.
+pub const EXTRA_RELATIONS: [(usize, usize); 3] = [
+    (VEHICLE, VEHICLE), // self
+    (DEPOT, DEPOT),     // self
+    (VEHICLE, DEPOT),   // ego visits
+];
+pub const EXTRA_SELF_LOOPS: [bool; 3] = [true, true, false];
+
 /// Logit added where a dense relation has no edge: far below any real logit,
 /// so those entries weigh exactly 0 after the softmax.
 pub const NO_EDGE: f32 = -1e9;
@@ -88,6 +98,10 @@ pub struct GraphBatch {
     pub present: [Tensor<2>; 3],
     /// Per relation of [`RELATIONS`].
     pub edges: [Edges; 5],
+    /// The `-dself` networks' added encoder relations ([`EXTRA_RELATIONS`]):
+    /// each vehicle to itself, each depot to itself, the ego vehicle to
+    /// every depot. The depot self loop serves their decoder too.
+    pub extra_edges: [Edges; 3],
     /// Per relation of the Enc-Dec decoder graph ([`crate::nets`]): g -> val,
     /// depots -> g, depots -> val, depots -> depots (among present depots).
     pub decoder_edges: [Edges; 4],
@@ -205,6 +219,15 @@ impl GraphBatch {
             build(n[d], n[s], &graphs)
         };
         let edges = [0, 1, 2, 3, 4].map(relation_edges);
+        let ego: Vec<Vec<Edge>> = obs
+            .iter()
+            .map(|o| (0..o.header().n_depots).map(|d| Edge { src: 0, dst: d }).collect())
+            .collect();
+        let extra_edges = [
+            self_loop(present[VEHICLE].clone(), nv),
+            self_loop(present[DEPOT].clone(), nd),
+            build(nd, nv, &ego.iter().map(|g| g.as_slice()).collect::<Vec<_>>()),
+        ];
         // The decoder graph: every present depot into g, into val, and into
         // every present depot; g into val.
         let depots: Vec<usize> = obs.iter().map(|o| o.header().n_depots as usize).collect();
@@ -247,6 +270,7 @@ impl GraphBatch {
             features: [t3(fv, nv, 5), t3(fd, nd, 4), t3(fp, np, 4)],
             present: [t2(pv, nv), t2(pd, nd), t2(pp, np)],
             edges,
+            extra_edges,
             decoder_edges,
             action_mask: t2(mask, nd),
         }

@@ -171,7 +171,11 @@ fn register(nodes: Vec<NodeGuard>, state: Arc<Saved>, out: FlexTensor) -> Autodi
         10 => with::<10>(nodes, state, out),
         11 => with::<11>(nodes, state, out),
         12 => with::<12>(nodes, state, out),
-        n => panic!("a fused update with {n} inputs: at most 12 are wired"),
+        13 => with::<13>(nodes, state, out),
+        14 => with::<14>(nodes, state, out),
+        15 => with::<15>(nodes, state, out),
+        16 => with::<16>(nodes, state, out),
+        n => panic!("a fused update with {n} inputs: at most 16 are wired"),
     }
 }
 

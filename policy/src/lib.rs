@@ -10,22 +10,31 @@ pub mod layer;
 pub mod nets;
 pub mod optim;
 pub mod train;
+pub mod weights;
 
 pub use batch::GraphBatch;
 pub use nets::{Architecture, PolicyNet, PolicyOutput};
 
 use burn::module::Module;
-use burn::tensor::{Device, DeviceKind};
+use burn::tensor::Device;
 use rayon::prelude::*;
 use shm_schemas::ObsReader;
 use std::path::Path;
 use world::{ActionChoice, Policy, keyed};
 
-/// `cpu` (burn's flex backend) or `wgpu`.
+/// The command that builds skyfleet with the GPU backend.
+pub const GPU_BUILD: &str = "cargo build --release --workspace --features gpu";
+
+/// `cpu` (burn's flex backend) or `wgpu` (in a build with the `gpu` feature).
 pub fn device(name: &str) -> Result<Device, String> {
     match name {
         "cpu" => Ok(Device::flex()),
-        "wgpu" => Ok(Device::wgpu(DeviceKind::DefaultDevice)),
+        #[cfg(feature = "gpu")]
+        "wgpu" => Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)),
+        #[cfg(not(feature = "gpu"))]
+        "wgpu" => Err(format!(
+            "this build has no GPU backend (wgpu); build it with `{GPU_BUILD}`"
+        )),
         other => Err(format!("unknown device `{other}`; known: cpu, wgpu")),
     }
 }
@@ -62,6 +71,22 @@ impl NetPolicy {
             device,
             name: arch.name(),
         })
+    }
+}
+
+impl NetPolicy {
+    /// Swaps in new parameters (a new policy version), refusing a vector
+    /// of another network or length.
+    pub fn load_flat(&mut self, arch: u32, flat: &[f32]) -> Result<(), String> {
+        let ours = self.net.architecture();
+        if Architecture::from_index(arch) != Some(ours) {
+            return Err(format!(
+                "weights of network {arch} offered to a {} policy",
+                ours.name()
+            ));
+        }
+        self.net = weights::load_flat(self.net.clone(), flat)?;
+        Ok(())
     }
 }
 

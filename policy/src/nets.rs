@@ -1,8 +1,11 @@
 //! The networks of the paper's appendix table, as SPEC fixes them.
 
-use crate::batch::{DEPOT, GraphBatch, PAYLOAD, RELATIONS, SELF_LOOPS, VEHICLE};
+use crate::batch::{
+    DEPOT, EXTRA_RELATIONS, EXTRA_SELF_LOOPS, Edges, GraphBatch, PAYLOAD, RELATIONS, SELF_LOOPS,
+    VEHICLE,
+};
 use crate::layer::{HetLayer, leaky};
-use burn::module::Module;
+use burn::module::{Module, Param};
 use burn::nn::{Linear, LinearConfig};
 use burn::tensor::activation::log_softmax;
 use burn::tensor::{Device, Tensor};
@@ -14,34 +17,61 @@ pub enum Architecture {
     EncDecMasked,
     HetGat,
     HetGcn,
+    /// Enc-Dec with self-loop relations and an ego -> depot relation
+    /// ([`crate::batch::EXTRA_RELATIONS`]), not the paper's architecture.
+    EncDecSelf,
+    EncDecMaskedSelf,
 }
 
 impl Architecture {
-    pub const NAMES: [&'static str; 4] =
-        ["hetgat-encdec", "hetgat-encdec-masked", "hetgat", "hetgcn"];
+    /// Every network, in wire-index order.
+    pub const ALL: [Architecture; 6] = [
+        Architecture::EncDec,
+        Architecture::EncDecMasked,
+        Architecture::HetGat,
+        Architecture::HetGcn,
+        Architecture::EncDecSelf,
+        Architecture::EncDecMaskedSelf,
+    ];
+    pub const NAMES: [&'static str; 6] = [
+        "hetgat-encdec",
+        "hetgat-encdec-masked",
+        "hetgat",
+        "hetgcn",
+        "hetgat-encdec-dself",
+        "hetgat-encdec-masked-dself",
+    ];
 
     pub fn from_name(name: &str) -> Option<Architecture> {
-        match name {
-            "hetgat-encdec" => Some(Architecture::EncDec),
-            "hetgat-encdec-masked" => Some(Architecture::EncDecMasked),
-            "hetgat" => Some(Architecture::HetGat),
-            "hetgcn" => Some(Architecture::HetGcn),
-            _ => None,
-        }
+        Self::NAMES.iter().position(|n| *n == name).map(|i| Self::ALL[i])
     }
 
     pub fn name(self) -> &'static str {
-        match self {
-            Architecture::EncDec => "hetgat-encdec",
-            Architecture::EncDecMasked => "hetgat-encdec-masked",
-            Architecture::HetGat => "hetgat",
-            Architecture::HetGcn => "hetgcn",
-        }
+        Self::NAMES[self as usize]
+    }
+
+    /// The Enc-Dec family (decoder, value on the val node).
+    pub fn enc_dec(self) -> bool {
+        !matches!(self, Architecture::HetGat | Architecture::HetGcn)
+    }
+
+    /// With the `-dself` relations.
+    pub fn self_relations(self) -> bool {
+        matches!(self, Architecture::EncDecSelf | Architecture::EncDecMaskedSelf)
+    }
+
+    /// The index that names the network on the wire (`WeightsHeader::arch`).
+    pub fn index(self) -> u32 {
+        self as u32
+    }
+
+    pub fn from_index(i: u32) -> Option<Architecture> {
+        Self::ALL.get(i as usize).copied()
     }
 
     /// HetGAT and HetGCN are trained (and so act) with the mask, as the paper's baselines.
     pub fn masked(self) -> bool {
-        !matches!(self, Architecture::EncDec)
+        !matches!(self, Architecture::EncDec | Architecture::EncDecSelf)
     }
 }
 
@@ -81,7 +111,11 @@ pub struct PolicyNet {
     encoder: Vec<HetLayer>,
     decoder: Vec<HetLayer>,
     value: ValueHead,
-    /// 0 Enc-Dec, 1 Enc-Dec masked, 2 HetGAT, 3 HetGCN.
+    /// `-dself` only: the depot score is the cosine of q_d and q_g times
+    /// this learnt temperature (the paper's raw dot product starts some
+    /// 1e-5 apart between depots, too flat to learn from).
+    score_scale: Option<Param<Tensor<1>>>,
+    /// The index of its [`Architecture`].
     kind: usize,
 }
 
@@ -103,10 +137,20 @@ fn masked_mean(x: Tensor<3>, present: Tensor<2>) -> Tensor<2> {
 impl PolicyNet {
     pub fn new(arch: Architecture, device: &Device) -> PolicyNet {
         let attention = arch != Architecture::HetGcn;
-        let enc_dec = matches!(arch, Architecture::EncDec | Architecture::EncDecMasked);
+        let enc_dec = arch.enc_dec();
         let last = if enc_dec { [64, 64, 64] } else { [64, 1, 64] };
+        let mut relations = RELATIONS.to_vec();
+        let mut self_loops = SELF_LOOPS.to_vec();
+        let mut decoder_relations = DECODER_RELATIONS.to_vec();
+        let mut decoder_self_loops = DECODER_SELF_LOOPS.to_vec();
+        if arch.self_relations() {
+            relations.extend(EXTRA_RELATIONS);
+            self_loops.extend(EXTRA_SELF_LOOPS);
+            decoder_relations.push((D, D));
+            decoder_self_loops.push(true);
+        }
         let encoder_layer = |i: &[usize], o: &[usize], heads| {
-            HetLayer::new(i, o, heads, &RELATIONS, &SELF_LOOPS, attention, device)
+            HetLayer::new(i, o, heads, &relations, &self_loops, attention, device)
         };
         let encoder = vec![
             encoder_layer(&[5, 4, 4], &[32, 32, 32], 8),
@@ -118,8 +162,8 @@ impl PolicyNet {
                 i,
                 o,
                 heads,
-                &DECODER_RELATIONS,
-                &DECODER_SELF_LOOPS,
+                &decoder_relations,
+                &decoder_self_loops,
                 true,
                 device,
             )
@@ -134,13 +178,12 @@ impl PolicyNet {
         };
         // Enc-Dec: fc_val on the val node (64); baselines: on [mean v, mean p] (128).
         let value = ValueHead::new(if enc_dec { 64 } else { 128 }, device);
-        let kind = match arch {
-            Architecture::EncDec => 0,
-            Architecture::EncDecMasked => 1,
-            Architecture::HetGat => 2,
-            Architecture::HetGcn => 3,
-        };
+        let kind = arch as usize;
+        let score_scale = arch
+            .self_relations()
+            .then(|| Param::from_tensor(Tensor::<1>::from_floats([10.0], device)));
         PolicyNet {
+            score_scale,
             encoder,
             decoder,
             value,
@@ -149,18 +192,24 @@ impl PolicyNet {
     }
 
     pub fn architecture(&self) -> Architecture {
-        [
-            Architecture::EncDec,
-            Architecture::EncDecMasked,
-            Architecture::HetGat,
-            Architecture::HetGcn,
-        ][self.kind]
+        Architecture::ALL[self.kind]
     }
 
     pub fn forward(&self, batch: &GraphBatch) -> PolicyOutput {
+        let extra = self.architecture().self_relations();
+        let encoder_edges: Vec<Edges> = if extra {
+            batch.edges.iter().chain(&batch.extra_edges).cloned().collect()
+        } else {
+            batch.edges.to_vec()
+        };
+        let decoder_edges: Vec<Edges> = if extra {
+            batch.decoder_edges.iter().chain([&batch.extra_edges[1]]).cloned().collect()
+        } else {
+            batch.decoder_edges.to_vec()
+        };
         let mut h: Vec<Tensor<3>> = batch.features.to_vec();
         for layer in &self.encoder {
-            h = layer.forward(&h, &batch.edges);
+            h = layer.forward(&h, &encoder_edges);
         }
         let [b, _] = batch.action_mask.dims();
         let device = batch.action_mask.device();
@@ -186,11 +235,18 @@ impl PolicyNet {
             let val = Tensor::<3>::zeros([b, 1, 32], &device);
             let mut x = vec![g, d, val];
             for layer in &self.decoder {
-                x = layer.forward(&x, &batch.decoder_edges);
+                x = layer.forward(&x, &decoder_edges);
             }
             let q_g = x[G].clone(); // [B,1,64]
             let q_d = x[D].clone(); // [B,Nd,64]
-            let scores = leaky((q_d * q_g).sum_dim(2).squeeze_dim::<2>(2));
+            let scores = match &self.score_scale {
+                None => leaky((q_d * q_g).sum_dim(2).squeeze_dim::<2>(2)),
+                Some(tau) => {
+                    let norm = |q: Tensor<3>| q.clone().powf_scalar(2.0).sum_dim(2).sqrt().clamp_min(1e-6);
+                    let cos = (q_d.clone() * q_g.clone()).sum_dim(2) / (norm(q_d) * norm(q_g));
+                    leaky(cos.squeeze_dim::<2>(2) * tau.val().unsqueeze_dim::<2>(0))
+                }
+            };
             let value = self.value.forward(x[VAL].clone().squeeze_dim::<2>(1));
             (scores, value)
         };

@@ -61,10 +61,27 @@ pub fn minibatch_gradients<L>(net: &PolicyNet, parts: &[GraphBatch], loss: L) ->
 where
     L: Fn(&PolicyNet, &GraphBatch) -> Tensor<1> + Sync,
 {
+    minibatch_gradients_with(net, parts, |n, p| (loss(n, p), ())).0
+}
+
+/// As [`minibatch_gradients`] over parts of any kind (a graph batch with
+/// its per-sample targets, say), `loss` also handing back something of its
+/// own per part (diagnostics), returned in part order.
+pub fn minibatch_gradients_with<P, X, L>(
+    net: &PolicyNet,
+    parts: &[P],
+    loss: L,
+) -> (GradientsParams, Vec<X>)
+where
+    P: Sync,
+    X: Send,
+    L: Fn(&PolicyNet, &P) -> (Tensor<1>, X) + Sync,
+{
     let part_gradients = |k: usize| {
         let own = net.clone().map(&mut OwnLeaves);
-        let grads = loss(&own, &parts[k]).backward();
-        GradientsParams::from_grads(grads, &own)
+        let (l, extra) = loss(&own, &parts[k]);
+        let grads = l.backward();
+        (GradientsParams::from_grads(grads, &own), extra)
     };
     // The calling thread runs every `threads`-th part itself and the helper
     // threads the others; with two cores, part 1 is always the helper's,
@@ -75,7 +92,7 @@ where
     // pool) made some 230 context switches an update, against 10 now.
     let pool = helpers();
     let threads = pool.current_num_threads() + 1;
-    let mut done: Vec<Option<GradientsParams>> = (0..parts.len()).map(|_| None).collect();
+    let mut done: Vec<Option<(GradientsParams, X)>> = (0..parts.len()).map(|_| None).collect();
     pool.in_place_scope(|scope| {
         let mut mine = Vec::new();
         for (k, slot) in done.iter_mut().enumerate() {
@@ -90,13 +107,55 @@ where
             *slot = Some(part_gradients(k));
         }
     });
-    let mut done = done.into_iter().map(|g| g.expect("every part ran"));
-    let mut sum = done.next().unwrap_or_default();
-    for mut from in done {
-        net.visit(&mut AddInto {
-            into: &mut sum,
-            from: &mut from,
+    let mut extras = Vec::with_capacity(parts.len());
+    let mut sum: Option<GradientsParams> = None;
+    for (mut from, extra) in done.into_iter().map(|g| g.expect("every part ran")) {
+        extras.push(extra);
+        match &mut sum {
+            None => sum = Some(from),
+            Some(into) => net.visit(&mut AddInto {
+                into,
+                from: &mut from,
+            }),
+        }
+    }
+    (sum.unwrap_or_default(), extras)
+}
+
+/// Scales `grads` so that their global L2 norm is at most `max_norm`
+/// (CleanRL's `clip_grad_norm_`); returns the norm before.
+pub fn clip_global_norm(net: &PolicyNet, grads: &mut GradientsParams, max_norm: f32) -> f32 {
+    struct SumSquares<'a> {
+        grads: &'a GradientsParams,
+        sum: f64,
+    }
+    impl ModuleVisitor for SumSquares<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if let Some(g) = self.grads.get::<D>(param.id) {
+                let sq: f32 = g.powf_scalar(2.0).sum().into_scalar();
+                self.sum += sq as f64;
+            }
+        }
+    }
+    struct Scale<'a> {
+        grads: &'a mut GradientsParams,
+        factor: f32,
+    }
+    impl ModuleVisitor for Scale<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if let Some(g) = self.grads.remove::<D>(param.id) {
+                self.grads.register(param.id, g.mul_scalar(self.factor));
+            }
+        }
+    }
+    let mut s = SumSquares { grads, sum: 0.0 };
+    net.visit(&mut s);
+    let norm = s.sum.sqrt() as f32;
+    if max_norm > 0.0 && norm > max_norm {
+        net.visit(&mut Scale {
+            grads,
+            factor: max_norm / (norm + 1e-6),
         });
     }
-    sum
+    norm
 }

@@ -373,6 +373,7 @@ fn weights_round_trip_and_a_foreign_file_is_refused() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+#[cfg(feature = "gpu")]
 #[test]
 fn cpu_and_wgpu_agree() {
     let cpu = device("cpu").unwrap();

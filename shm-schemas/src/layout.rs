@@ -9,7 +9,7 @@ header: schema_version u32, header_bytes u32, layout_hash u64, episode u64, worl
 vehicle u32, decision u32, time u32, cap_vehicles u16, cap_depots u16, cap_payloads u16, \
 flags u16, n_vehicles u16, n_depots u16, n_payloads u16, n_visible_depots u16, \
 n_communicates u32, n_visits u32, n_has u32, n_assigned_to u32, n_depends u32, \
-prev_reward f32, total_bytes u32, reserved u32\n\
+prev_reward f32, total_bytes u32, policy_version u32\n\
 sections (8-aligned, in order): vehicle_features f32[cap_v][5], vehicle_ids u32[cap_v], \
 depot_features f32[cap_d][4], depot_in_view u8[cap_d], action_mask u8[cap_d], \
 payload_features f32[cap_p][4], payload_ids u32[cap_p], \

@@ -11,17 +11,18 @@
 mod layout;
 mod observation;
 pub mod run;
+pub mod training;
 #[cfg(feature = "transport")]
 pub mod transport;
 
 pub use layout::{ObsCapacity, ObsLayout, Section};
 pub use observation::{
-    DEPOT_FEATURES, Edge, FLAG_MASK_FALLBACK, ObsBuffer, ObsHeader, ObsReader, ObsSectionsMut,
+    DEPOT_FEATURES, Edge, FLAG_BOUNDARY, FLAG_MASK_FALLBACK, ObsBuffer, ObsHeader, ObsReader, ObsSectionsMut,
     ObsWriter, PAYLOAD_FEATURES, SchemaError, VEHICLE_FEATURES,
 };
 
 /// Bumped whenever any byte of the wire layout changes meaning.
-pub const SCHEMA_VERSION: u32 = 1;
+pub const SCHEMA_VERSION: u32 = 2;
 
 /// FNV-1a over the textual layout description: a reader built from another
 /// description (a field added, reordered or retyped) sees another hash.
@@ -41,7 +42,8 @@ pub mod norm {
     pub const PAYOFF: f32 = 20.0;
 }
 
-const fn fnv1a(bytes: &[u8]) -> u64 {
+/// FNV-1a 64 (the layout hash, the weights checksum).
+pub const fn fnv1a(bytes: &[u8]) -> u64 {
     let mut hash: u64 = 0xcbf2_9ce4_8422_2325;
     let mut i = 0;
     while i < bytes.len() {

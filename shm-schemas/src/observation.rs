@@ -54,11 +54,16 @@ pub struct ObsHeader {
     /// Reward earned by the ego vehicle's previous decision (0 at its first).
     pub prev_reward: f32,
     pub total_bytes: u32,
-    pub _reserved: u32,
+    /// The weights version that must answer this observation (0 outside training).
+    pub policy_version: u32,
 }
 
 /// Flag bit: the rebalancing mask fell back to "nothing masked".
 pub const FLAG_MASK_FALLBACK: u16 = 1;
+/// Flag bit: a training window's boundary observation, sent to the learner
+/// only (never answered); `prev_reward` then holds what the ego's last
+/// decision earns, realised or still in flight.
+pub const FLAG_BOUNDARY: u16 = 2;
 
 /// Why a byte block is not a readable observation.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -239,7 +244,7 @@ impl<'a> ObsWriter<'a> {
         header.cap_depots = layout.capacity.depots;
         header.cap_payloads = layout.capacity.payloads;
         header.total_bytes = layout.total_bytes as u32;
-        header._reserved = 0;
+        header.policy_version = 0;
     }
 }
 

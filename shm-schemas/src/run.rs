@@ -40,6 +40,25 @@ pub fn actions_service(run: &str, shard: u32) -> String {
 pub fn actions_ready_event(run: &str, shard: u32) -> String {
     format!("skyfleet/{run}/shard/{shard}/actions-ready")
 }
+/// Training only: the daemon's episode ends of a shard (for the learner).
+pub fn outcomes_service(run: &str, shard: u32) -> String {
+    format!("skyfleet/{run}/shard/{shard}/outcomes")
+}
+/// Training only: a shard's boundary observations at a window's close.
+pub fn boundary_service(run: &str, shard: u32) -> String {
+    format!("skyfleet/{run}/shard/{shard}/boundary")
+}
+/// Training only: the daemon's window ends.
+pub fn window_service(run: &str) -> String {
+    format!("skyfleet/{run}/window")
+}
+/// Training only: the learner's weights, one sample a policy version.
+pub fn weights_service(run: &str) -> String {
+    format!("skyfleet/{run}/weights")
+}
+pub fn learner_node(run: &str) -> String {
+    format!("skyfleet/{run}/learner")
+}
 pub fn daemon_node(run: &str) -> String {
     format!("skyfleet/{run}/daemon")
 }
@@ -67,6 +86,10 @@ pub struct RunMeta {
     pub episodes: u64,
     /// The run's whole config, as TOML.
     pub config_toml: String,
+    /// A training run: observations carry the policy version that must
+    /// answer them, and agents take each version's weights from `weights`.
+    #[serde(default)]
+    pub trains: bool,
 }
 
 /// Sent once by each agent on `hello` after it has opened its shard's services.
@@ -162,6 +185,7 @@ mod tests {
             seed: 0,
             episodes: 1,
             config_toml: String::new(),
+            trains: false,
         };
         let ok = Hello {
             run_id: "r".into(),

@@ -141,6 +141,81 @@ pub fn create_actions(
         .map_err(ctx(format!("creating {name}")))
 }
 
+/// A training stream from the daemon to the learner (`boundary`,
+/// `outcomes`, `window`): nothing may be lost, so a full buffer makes the
+/// daemon wait.
+pub fn create_stream(node: &Node<Ipc>, name: &str, buffer: usize) -> Result<WordsService, String> {
+    node.service_builder(&service_name(name)?)
+        .publish_subscribe::<[u64]>()
+        .enable_safe_overflow(false)
+        .subscriber_max_buffer_size(buffer.max(1))
+        .subscriber_max_borrowed_samples(buffer.clamp(1, 64))
+        .history_size(0)
+        .max_publishers(1)
+        .max_subscribers(2)
+        .create()
+        .map_err(ctx(format!("creating {name}")))
+}
+
+pub fn stream_publisher(service: &WordsService, max_words: usize) -> Result<WordsPublisher, String> {
+    service
+        .publisher_builder()
+        .initial_max_slice_len(max_words.max(1))
+        .allocation_strategy(AllocationStrategy::PowerOfTwo)
+        .max_loaned_samples(4)
+        .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+        .create()
+        .map_err(ctx("creating a training stream publisher"))
+}
+
+/// Sends `words` as one sample.
+pub fn send_words(publisher: &WordsPublisher, words: &[u64]) -> Result<(), String> {
+    let sample = publisher
+        .loan_slice_uninit(words.len())
+        .map_err(ctx("loaning a sample"))?;
+    let sample = sample.write_from_fn(|i| words[i]);
+    sample.send().map(|_| ()).map_err(ctx("sending a sample"))
+}
+
+/// The learner's weights: only the newest version matters, so history 1
+/// (a late joiner gets it) and safe overflow (a slow reader skips to it).
+pub fn create_weights(node: &Node<Ipc>, run_id: &str, readers: usize) -> Result<BytesService, String> {
+    let name = run::weights_service(run_id);
+    node.service_builder(&service_name(&name)?)
+        .publish_subscribe::<[u8]>()
+        .enable_safe_overflow(true)
+        .history_size(1)
+        .subscriber_max_buffer_size(1)
+        .subscriber_max_borrowed_samples(1)
+        .max_publishers(1)
+        .max_subscribers(readers + 4)
+        .create()
+        .map_err(ctx(format!("creating {name}")))
+}
+
+/// Opens a service another process creates, retrying until it exists,
+/// `deadline` passes, or `alive()` says its creator is gone.
+pub fn open_bytes_waiting(
+    node: &Node<Ipc>,
+    name: &str,
+    deadline: std::time::Duration,
+    alive: impl Fn() -> bool,
+) -> Result<BytesService, String> {
+    let t0 = std::time::Instant::now();
+    loop {
+        match open_bytes(node, name) {
+            Ok(s) => return Ok(s),
+            Err(e) if t0.elapsed() > deadline => return Err(format!("{e} (waited {deadline:?})")),
+            Err(e) if t0.elapsed() > std::time::Duration::from_secs(1) && !alive() => {
+                return Err(format!("{e}: its creator is gone"));
+            }
+            Err(_) => node
+                .wait(std::time::Duration::from_millis(5))
+                .map_err(|_| "interrupted (SIGINT or SIGTERM)".to_string())?,
+        }
+    }
+}
+
 pub fn open_words(node: &Node<Ipc>, name: &str) -> Result<WordsService, String> {
     node.service_builder(&service_name(name)?)
         .publish_subscribe::<[u64]>()

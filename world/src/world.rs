@@ -778,6 +778,18 @@ impl World {
         request.payoff - self.cfg.reward.q4 * from.dist(self.nodes[request.depot as usize])
     }
 
+    /// What vehicle `v`'s last decision earns: realised and not yet
+    /// delivered with an observation, or still in flight and to be paid
+    /// within the horizon (0 for a trip that ends after it).
+    pub fn reward_to_come(&self, v: usize) -> f64 {
+        let veh = &self.vehicles[v];
+        match veh.pending {
+            Some(p) if p.at <= self.cfg.episode.horizon => p.reward,
+            Some(_) => 0.0,
+            None => veh.last_reward,
+        }
+    }
+
     /// Rewards realised by each vehicle's last decision after the episode
     /// ended (to close its last transition; 0 where none was realised).
     pub fn final_rewards(&self) -> impl Iterator<Item = f64> + '_ {

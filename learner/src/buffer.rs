@@ -1,0 +1,239 @@
+//! The decision buffer: one window's observation blocks, action records,
+//! boundary observations and episode ends, joined per (episode, vehicle)
+//! into sequences with rewards, advantages and returns.
+
+use crate::gae::{SequenceEnd, ValueNorm, gae};
+use shm_schemas::training::{EpisodeEnd, WindowEnd};
+use shm_schemas::{ActionRecord, ObsReader};
+use std::collections::{BTreeMap, HashMap};
+
+/// (episode, vehicle, decision)
+pub type DecisionKey = (u64, u32, u32);
+
+/// An observation block copied out of its sample (u64 words keep it 8-aligned).
+pub type Block = Vec<u64>;
+
+pub fn reader(block: &Block) -> ObsReader<'_> {
+    ObsReader::new_trusted(bytemuck::cast_slice(block)).expect("a block checked when it was copied")
+}
+
+/// What one window brought.
+#[derive(Default)]
+pub struct WindowData {
+    pub obs: HashMap<DecisionKey, Block>,
+    pub actions: HashMap<DecisionKey, ActionRecord>,
+    pub boundary: HashMap<(u64, u32), Block>,
+    pub ends: HashMap<(u64, u32), EpisodeEnd>,
+    pub end: Option<WindowEnd>,
+    /// Observations received twice, unreadable, or action records for no observation.
+    pub refused: u64,
+}
+
+/// One decision ready for the update.
+pub struct Sample {
+    pub key: DecisionKey,
+    pub block: Block,
+    pub depot: u32,
+    pub log_prob: f32,
+    /// The acting critic's output (normalised when value normalisation is on).
+    pub value: f32,
+    pub reward: f32,
+    pub advantage: f32,
+    /// The value target, in reward units.
+    pub ret: f32,
+}
+
+/// Why published decisions were not trained on (each counted).
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Dropped {
+    /// The daemon played the fallback: no action record came (timeout or refusal).
+    pub no_action: u64,
+    /// The record names another policy version than the window's.
+    pub stale_version: u64,
+    /// Nothing tells what the decision earned (no later observation, boundary or episode end).
+    pub no_successor: u64,
+    /// Blocks that did not read as observations.
+    pub unreadable: u64,
+}
+
+impl Dropped {
+    pub fn total(&self) -> u64 {
+        self.no_action + self.stale_version + self.no_successor + self.unreadable
+    }
+    pub fn add(&mut self, o: &Dropped) {
+        self.no_action += o.no_action;
+        self.stale_version += o.stale_version;
+        self.no_successor += o.no_successor;
+        self.unreadable += o.unreadable;
+    }
+}
+
+/// An episode that ended in the window.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EpisodeSummary {
+    pub episode: u64,
+    pub fleet_reward: f32,
+    pub requests: u32,
+    pub delivered: u32,
+}
+
+/// A window made ready: its samples, and what could not be used.
+pub struct Batch {
+    pub samples: Vec<Sample>,
+    pub dropped: Dropped,
+    pub episodes: Vec<EpisodeSummary>,
+}
+
+impl WindowData {
+    /// The episodes that ended in the window, in index order.
+    pub fn episodes(&self) -> Vec<EpisodeSummary> {
+        let mut by: BTreeMap<u64, EpisodeSummary> = BTreeMap::new();
+        for e in self.ends.values() {
+            by.entry(e.episode).or_insert(EpisodeSummary {
+                episode: e.episode,
+                fleet_reward: e.fleet_reward,
+                requests: e.requests,
+                delivered: e.delivered,
+            });
+        }
+        by.into_values().collect()
+    }
+
+    /// Joins the window into samples. `values_of` gives the critic's output
+    /// for blocks whose value no action record carries (the boundary and
+    /// actionless successors), in the space of the recorded values.
+    pub fn assemble(
+        mut self,
+        version: u64,
+        gamma: f32,
+        lambda: f32,
+        norm: Option<&ValueNorm>,
+        values_of: impl FnOnce(&[&Block]) -> Vec<f32>,
+    ) -> Batch {
+        let mut dropped = Dropped::default();
+        let episodes = self.episodes();
+        // Each vehicle's decisions in order.
+        let mut by_vehicle: BTreeMap<(u64, u32), Vec<u32>> = BTreeMap::new();
+        for &(e, v, d) in self.obs.keys() {
+            by_vehicle.entry((e, v)).or_default().push(d);
+        }
+        struct Run {
+            keys: Vec<DecisionKey>,
+            /// The successor's reward for the last decision, and what follows it.
+            tail: Option<(f32, Tail)>,
+        }
+        enum Tail {
+            Done,
+            /// Value from the last decision dropped off the run (recorded).
+            Recorded(f32),
+            /// Value of this block, to compute.
+            Compute(usize),
+        }
+        let mut to_value: Vec<Block> = Vec::new();
+        let mut runs = Vec::new();
+        for ((e, v), mut ds) in by_vehicle {
+            ds.sort_unstable();
+            let mut current: Vec<DecisionKey> = Vec::new();
+            for (i, &d) in ds.iter().enumerate() {
+                let key = (e, v, d);
+                let usable = match self.actions.get(&key) {
+                    None => {
+                        dropped.no_action += 1;
+                        false
+                    }
+                    Some(a) if a.policy_version as u64 != version => {
+                        dropped.stale_version += 1;
+                        false
+                    }
+                    Some(_) => true,
+                };
+                if usable {
+                    current.push(key);
+                }
+                let next_in_window = ds.get(i + 1) == Some(&(d + 1));
+                if !usable || !next_in_window {
+                    if current.is_empty() {
+                        continue;
+                    }
+                    let last = current.last().unwrap().2;
+                    let tail = if !usable {
+                        // This decision is the run's successor, its value unknown.
+                        let block = &self.obs[&key];
+                        let reward = reader(block).header().prev_reward;
+                        to_value.push(block.clone());
+                        Some((reward, Tail::Compute(to_value.len() - 1)))
+                    } else if let Some(end) = self.ends.get(&(e, v)).filter(|x| x.decisions == last + 1) {
+                        Some((end.final_reward, Tail::Done))
+                    } else if let Some(b) = self
+                        .boundary
+                        .get(&(e, v))
+                        .filter(|b| reader(b).header().decision == last + 1)
+                    {
+                        let reward = reader(b).header().prev_reward;
+                        to_value.push(b.clone());
+                        Some((reward, Tail::Compute(to_value.len() - 1)))
+                    } else {
+                        None
+                    };
+                    runs.push(Run {
+                        keys: std::mem::take(&mut current),
+                        tail,
+                    });
+                }
+            }
+        }
+        let refs: Vec<&Block> = to_value.iter().collect();
+        let computed = if refs.is_empty() { Vec::new() } else { values_of(&refs) };
+        let real = |x: f32| norm.map_or(x, |n| n.denormalize(x));
+        let mut samples = Vec::new();
+        for mut run in runs {
+            let (last_reward, tail) = match run.tail.take() {
+                Some(t) => t,
+                None => {
+                    // Nothing says what the last decision earned: it goes, and
+                    // the rest bootstrap from its recorded value.
+                    let k = run.keys.pop().expect("runs are not empty");
+                    dropped.no_successor += 1;
+                    if run.keys.is_empty() {
+                        continue;
+                    }
+                    let v = self.actions[&k].value;
+                    let r = reader(&self.obs[&k]).header().prev_reward;
+                    (r, Tail::Recorded(v))
+                }
+            };
+            let end = match tail {
+                Tail::Done => SequenceEnd::Done,
+                Tail::Recorded(v) => SequenceEnd::Bootstrap(real(v)),
+                Tail::Compute(i) => SequenceEnd::Bootstrap(real(computed[i])),
+            };
+            // Decision i's reward is the prev_reward of decision i + 1.
+            let n = run.keys.len();
+            let mut rewards = Vec::with_capacity(n);
+            for i in 1..n {
+                rewards.push(reader(&self.obs[&run.keys[i]]).header().prev_reward);
+            }
+            rewards.push(last_reward);
+            let values: Vec<f32> = run.keys.iter().map(|k| real(self.actions[k].value)).collect();
+            let (adv, ret) = gae(&rewards, &values, end, gamma, lambda);
+            for (i, key) in run.keys.iter().enumerate() {
+                let a = self.actions[key];
+                samples.push(Sample {
+                    key: *key,
+                    block: self.obs.remove(key).expect("every run key has its block"),
+                    depot: a.depot,
+                    log_prob: a.log_prob,
+                    value: a.value,
+                    reward: rewards[i],
+                    advantage: adv[i],
+                    ret: ret[i],
+                });
+            }
+        }
+        Batch {
+            samples,
+            dropped,
+            episodes,
+        }
+    }
+}

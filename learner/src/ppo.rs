@@ -1,0 +1,206 @@
+//! The update: epochs of shuffled minibatches over one window's samples,
+//! each minibatch's gradient from parts on all cores, clipped, then Adam.
+
+use crate::buffer::{Sample, reader};
+use crate::config::TrainConfig;
+use crate::gae::ValueNorm;
+use crate::loss::{Coefficients, Part, Terms, one_hot, ppo_loss, vector};
+use burn::optim::ModuleOptimizer;
+use burn::tensor::Device;
+use policy::{Architecture, GraphBatch, PolicyNet};
+use serde::Serialize;
+
+/// The trainer's state: the network, its optimiser and what it has done.
+pub struct Ppo {
+    pub arch: Architecture,
+    pub net: PolicyNet,
+    pub optim: ModuleOptimizer,
+    /// The training device (autodiff).
+    pub device: Device,
+    pub config: TrainConfig,
+    pub value_norm: Option<ValueNorm>,
+    /// The version the network now is (0: the initialisation).
+    pub version: u64,
+    /// Decisions trained on so far (the learning-rate schedule's clock).
+    pub decisions: u64,
+    /// Seeds the minibatch shuffles.
+    pub seed: u64,
+    /// Parts each minibatch is split into (one per core on the CPU).
+    pub parts: usize,
+}
+
+/// What one update did, averaged over its minibatches' samples.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct UpdateStats {
+    pub samples: usize,
+    pub minibatches: usize,
+    pub learning_rate: f64,
+    pub policy_loss: f64,
+    pub value_loss: f64,
+    pub entropy: f64,
+    pub approx_kl: f64,
+    pub clip_fraction: f64,
+    pub grad_norm: f64,
+    /// 1 - Var(returns - values) / Var(returns), before the update.
+    pub explained_variance: f64,
+    /// max |log pi_learner - log pi_worker| over the first minibatch, before
+    /// any step: sampling and training must agree about the network.
+    pub acting_log_prob_gap: f64,
+}
+
+fn mean_std(xs: &[f32]) -> (f32, f32) {
+    let n = xs.len().max(1) as f32;
+    let m = xs.iter().sum::<f32>() / n;
+    let var = xs.iter().map(|x| (x - m) * (x - m)).sum::<f32>() / (n - 1.0).max(1.0);
+    (m, var.sqrt())
+}
+
+/// CleanRL's per-minibatch advantage normalisation: (a - mean) / (std + 1e-8),
+/// the standard deviation unbiased (n - 1), as torch's `std()`.
+pub fn normalize_advantages(adv: &mut [f32]) {
+    if adv.len() > 1 {
+        let (m, s) = mean_std(adv);
+        adv.iter_mut().for_each(|a| *a = (*a - m) / (s + 1e-8));
+    }
+}
+
+impl Ppo {
+    pub fn new(arch: Architecture, device: &Device, config: TrainConfig, init_seed: u64, seed: u64) -> Ppo {
+        let device = device.clone().autodiff();
+        device.seed(init_seed);
+        let net = PolicyNet::new(arch, &device);
+        let parts = if policy::batch::on_cpu(&device) {
+            std::thread::available_parallelism().map_or(1, |n| n.get()).clamp(1, (config.minibatch / 8).max(1))
+        } else {
+            1
+        };
+        Ppo {
+            arch,
+            net,
+            optim: policy::optim::adam(Default::default()),
+            device,
+            value_norm: config.value_norm.then(ValueNorm::default),
+            config,
+            version: 0,
+            decisions: 0,
+            seed,
+            parts,
+        }
+    }
+
+    /// The critic's output for blocks (in the space actions record values in).
+    pub fn values(&self, blocks: &[&Vec<u64>]) -> Vec<f32> {
+        let readers: Vec<_> = blocks.iter().map(|b| reader(b)).collect();
+        policy::forward_observations(&self.net, &readers, &self.device)
+            .iter()
+            .flat_map(|o| o.values.clone())
+            .collect()
+    }
+
+    fn part(&self, samples: &[&Sample], targets: &[f32], advantages: &[f32], scale: f32) -> Part {
+        let readers: Vec<_> = samples.iter().map(|s| reader(&s.block)).collect();
+        let batch = GraphBatch::from_observations(&readers, &self.device);
+        let depots = batch.nodes[policy::batch::DEPOT];
+        let d = &self.device;
+        Part {
+            chosen: one_hot(&samples.iter().map(|s| s.depot).collect::<Vec<_>>(), depots, d),
+            old_log_prob: vector(samples.iter().map(|s| s.log_prob).collect(), d),
+            advantage: vector(advantages.to_vec(), d),
+            target: vector(targets.to_vec(), d),
+            old_value: vector(samples.iter().map(|s| s.value).collect(), d),
+            batch,
+            scale,
+        }
+    }
+
+    /// One PPO update on a window's samples; the network becomes the next
+    /// version. Run it on one thread's own pool ([`policy::in_small_pool`]),
+    /// as the minibatch parts expect.
+    pub fn update(&mut self, samples: &[Sample]) -> UpdateStats {
+        let c = &self.config;
+        let lr = c.learning_rate(self.decisions);
+        let returns: Vec<f32> = samples.iter().map(|s| s.ret).collect();
+        let mut stats = UpdateStats {
+            samples: samples.len(),
+            learning_rate: lr,
+            ..UpdateStats::default()
+        };
+        if samples.is_empty() {
+            return stats;
+        }
+        {
+            let real: Vec<f32> = samples
+                .iter()
+                .map(|s| self.value_norm.as_ref().map_or(s.value, |n| n.denormalize(s.value)))
+                .collect();
+            let resid: Vec<f32> = returns.iter().zip(&real).map(|(r, v)| r - v).collect();
+            let (_, sr) = mean_std(&returns);
+            let (_, se) = mean_std(&resid);
+            stats.explained_variance = if sr > 0.0 { 1.0 - (se * se / (sr * sr)) as f64 } else { 0.0 };
+        }
+        if let Some(n) = &mut self.value_norm {
+            n.update(&returns);
+        }
+        let targets: Vec<f32> = returns
+            .iter()
+            .map(|&r| self.value_norm.as_ref().map_or(r, |n| n.normalize(r)))
+            .collect();
+        let coefs = Coefficients {
+            clip: c.clip,
+            value: c.value_coef,
+            entropy: c.entropy_coef_for(self.arch),
+            clip_value_loss: c.clip_value_loss,
+        };
+        let mut terms = Terms::default();
+        let mut order: Vec<usize> = (0..samples.len()).collect();
+        let mut grad_norm = 0.0f64;
+        for epoch in 0..c.epochs {
+            // A keyed shuffle: the same run gives the same minibatches.
+            for i in (1..order.len()).rev() {
+                let k = world::keyed::key(&[self.seed, 0x5050_4f00, self.version, epoch as u64, i as u64]);
+                order.swap(i, (k % (i as u64 + 1)) as usize);
+            }
+            for mb in order.chunks(c.minibatch) {
+                let mut adv: Vec<f32> = mb.iter().map(|&i| samples[i].advantage).collect();
+                if c.advantage_norm {
+                    normalize_advantages(&mut adv);
+                }
+                let tg: Vec<f32> = mb.iter().map(|&i| targets[i]).collect();
+                let refs: Vec<&Sample> = mb.iter().map(|&i| &samples[i]).collect();
+                let scale = 1.0 / mb.len() as f32;
+                let n_parts = self.parts.min(mb.len()).max(1);
+                let size = mb.len().div_ceil(n_parts);
+                let parts: Vec<Part> = (0..mb.len())
+                    .step_by(size)
+                    .map(|a| {
+                        let b = (a + size).min(mb.len());
+                        self.part(&refs[a..b], &tg[a..b], &adv[a..b], scale)
+                    })
+                    .collect();
+                let (mut grads, part_terms) = policy::train::minibatch_gradients_with(
+                    &self.net,
+                    &parts,
+                    |net, part| ppo_loss(net, part, coefs),
+                );
+                if stats.minibatches == 0 {
+                    stats.acting_log_prob_gap =
+                        part_terms.iter().fold(0.0, |m, t| m.max(t.max_abs_log_ratio));
+                }
+                part_terms.iter().for_each(|t| terms.add(t));
+                grad_norm += policy::train::clip_global_norm(&self.net, &mut grads, c.max_grad_norm) as f64;
+                self.net = self.optim.step(lr, self.net.clone(), grads);
+                stats.minibatches += 1;
+            }
+        }
+        let n = terms.samples.max(1) as f64;
+        stats.policy_loss = terms.policy_loss / n;
+        stats.value_loss = terms.value_loss / n;
+        stats.entropy = terms.entropy / n;
+        stats.approx_kl = terms.approx_kl / n;
+        stats.clip_fraction = terms.clipped as f64 / n;
+        stats.grad_norm = grad_norm / stats.minibatches.max(1) as f64;
+        self.decisions += samples.len() as u64;
+        self.version += 1;
+        stats
+    }
+}

@@ -1,0 +1,223 @@
+//! The learner's side of shared memory: it subscribes to every shard's
+//! observations, action records, boundary observations and episode ends,
+//! and to the daemon's window ends, copying each block once into the
+//! window's buffer; and it publishes each policy version's weights.
+
+use crate::buffer::WindowData;
+use shm_schemas::run::{self, RunMeta};
+use shm_schemas::training::{EPISODE_END_WORDS, EpisodeEnd, WEIGHTS_HEADER_BYTES, WindowEnd, encode_weights};
+use shm_schemas::transport::{self, BytesPublisher, BytesService, Ipc, Liveness, WordsService, WordsSubscriber};
+use shm_schemas::{ActionRecord, LAYOUT_HASH, ObsReader, SCHEMA_VERSION};
+use iceoryx2::prelude::*;
+use std::time::{Duration, Instant};
+
+struct ShardStreams {
+    obs: WordsSubscriber,
+    actions: WordsSubscriber,
+    boundary: WordsSubscriber,
+    outcomes: WordsSubscriber,
+}
+
+/// Counts of what came in, over the whole run.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct Received {
+    pub observations: u64,
+    pub actions: u64,
+    pub boundary: u64,
+    pub episode_ends: u64,
+}
+
+pub struct Source {
+    pub node: Node<Ipc>,
+    pub meta: RunMeta,
+    shards: Vec<ShardStreams>,
+    window: WordsSubscriber,
+    weights: BytesPublisher,
+    _services: (Vec<WordsService>, BytesService),
+    daemon: [String; 1],
+    pub received: Received,
+}
+
+/// Why the learner cannot go on.
+#[derive(Debug, thiserror::Error)]
+pub enum SourceError {
+    #[error("{0}")]
+    Transport(String),
+    #[error("the daemon is gone while window {0} was being collected")]
+    DaemonGone(u64),
+    #[error("interrupted (SIGINT or SIGTERM)")]
+    Interrupted,
+    #[error("refused to join run {run}: {why}")]
+    Refused { run: String, why: String },
+}
+
+impl From<String> for SourceError {
+    fn from(s: String) -> SourceError {
+        SourceError::Transport(s)
+    }
+}
+
+fn read_meta(node: &Node<Ipc>, run_id: &str) -> Result<RunMeta, SourceError> {
+    let daemon = [run::daemon_node(run_id)];
+    let service = transport::open_bytes_waiting(node, &run::meta_service(run_id), Duration::from_secs(60), || {
+        transport::liveness(&daemon)[0] == Liveness::Alive
+    })?;
+    let sub = service.subscriber_builder().create().map_err(transport::ctx("metadata subscriber"))?;
+    let t0 = Instant::now();
+    loop {
+        if let Some(sample) = sub.receive().map_err(transport::ctx("reading metadata"))? {
+            return serde_json::from_slice(sample.payload())
+                .map_err(|e| SourceError::Transport(format!("metadata is not valid JSON: {e}")));
+        }
+        if t0.elapsed() > Duration::from_secs(30) {
+            return Err(SourceError::Transport("no metadata within 30 s".into()));
+        }
+        node.wait(Duration::from_millis(5)).map_err(|_| SourceError::Interrupted)?;
+    }
+}
+
+impl Source {
+    /// Joins run `run_id` as its learner, with a weights publisher sized for
+    /// `n_params` parameters.
+    pub fn join(run_id: &str, n_params: usize) -> Result<Source, SourceError> {
+        let node = transport::node(&run::learner_node(run_id))?;
+        let meta = read_meta(&node, run_id)?;
+        if let Some(why) = run::check_schema(SCHEMA_VERSION, LAYOUT_HASH, meta.schema_version, meta.layout_hash) {
+            return Err(SourceError::Refused { run: meta.run_id, why });
+        }
+        if !meta.trains {
+            return Err(SourceError::Refused {
+                run: meta.run_id,
+                why: "the run does not train (start env-daemon with --train-batch)".into(),
+            });
+        }
+        let mut services = Vec::new();
+        let mut shards = Vec::new();
+        let sub = |s: &WordsService| -> Result<WordsSubscriber, String> {
+            s.subscriber_builder().create().map_err(transport::ctx("a learner subscriber"))
+        };
+        for shard in 0..meta.shards {
+            let open = |name: String| transport::open_words(&node, &name);
+            let obs = open(run::obs_service(run_id, shard))?;
+            let actions = open(run::actions_service(run_id, shard))?;
+            let boundary = open(run::boundary_service(run_id, shard))?;
+            let outcomes = open(run::outcomes_service(run_id, shard))?;
+            shards.push(ShardStreams {
+                obs: sub(&obs)?,
+                actions: sub(&actions)?,
+                boundary: sub(&boundary)?,
+                outcomes: sub(&outcomes)?,
+            });
+            services.extend([obs, actions, boundary, outcomes]);
+        }
+        let window_service = transport::open_words(&node, &run::window_service(run_id))?;
+        let window = sub(&window_service)?;
+        services.push(window_service);
+        let weights_service = transport::create_weights(&node, run_id, meta.shards as usize + 1)?;
+        let weights = weights_service
+            .publisher_builder()
+            .initial_max_slice_len(WEIGHTS_HEADER_BYTES + 4 * n_params)
+            .max_loaned_samples(2)
+            .create()
+            .map_err(transport::ctx("creating the weights publisher"))?;
+        Ok(Source {
+            daemon: [run::daemon_node(run_id)],
+            node,
+            meta,
+            shards,
+            window,
+            weights,
+            _services: (services, weights_service),
+            received: Received::default(),
+        })
+    }
+
+    /// Publishes policy `version` (flag bits as in `shm_schemas::training`).
+    pub fn publish(&self, arch: u32, version: u64, flags: u32, params: &[f32]) -> Result<(), String> {
+        transport::send_bytes(&self.weights, &encode_weights(arch, version, flags, params))
+    }
+
+    /// Moves everything waiting in the streams into `data`.
+    fn drain(&mut self, data: &mut WindowData) -> Result<(), String> {
+        let r = &mut self.received;
+        for s in &self.shards {
+            while let Some(sample) = s.obs.receive().map_err(transport::ctx("receiving observations"))? {
+                let words = sample.payload();
+                match ObsReader::new(bytemuck::cast_slice(words)) {
+                    Ok(o) => {
+                        let h = o.header();
+                        r.observations += 1;
+                        if data.obs.insert((h.episode, h.vehicle, h.decision), words.to_vec()).is_some() {
+                            data.refused += 1;
+                        }
+                    }
+                    Err(_) => data.refused += 1,
+                }
+            }
+            while let Some(sample) = s.actions.receive().map_err(transport::ctx("receiving actions"))? {
+                let words = sample.payload();
+                let whole = words.len() / run::ACTION_WORDS * run::ACTION_WORDS;
+                for a in bytemuck::cast_slice::<u64, ActionRecord>(&words[..whole]) {
+                    r.actions += 1;
+                    // The first answer stands, as in the daemon.
+                    data.actions.entry((a.episode, a.vehicle, a.decision)).or_insert(*a);
+                }
+            }
+            while let Some(sample) = s.boundary.receive().map_err(transport::ctx("receiving boundary observations"))? {
+                let words = sample.payload();
+                match ObsReader::new(bytemuck::cast_slice(words)) {
+                    Ok(o) => {
+                        let h = o.header();
+                        r.boundary += 1;
+                        data.boundary.insert((h.episode, h.vehicle), words.to_vec());
+                    }
+                    Err(_) => data.refused += 1,
+                }
+            }
+            while let Some(sample) = s.outcomes.receive().map_err(transport::ctx("receiving episode ends"))? {
+                let words = sample.payload();
+                let whole = words.len() / EPISODE_END_WORDS * EPISODE_END_WORDS;
+                for e in bytemuck::cast_slice::<u64, EpisodeEnd>(&words[..whole]) {
+                    r.episode_ends += 1;
+                    data.ends.insert((e.episode, e.vehicle), *e);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Collects window `version` until the daemon closes it.
+    pub fn collect(&mut self, version: u64) -> Result<WindowData, SourceError> {
+        let mut data = WindowData::default();
+        let mut last_look = Instant::now();
+        loop {
+            // Late subscribers (the daemon, the agents) get the current
+            // version from history once the publisher looks for them.
+            let _ = iceoryx2::port::update_connections::UpdateConnections::update_connections(&self.weights);
+            self.drain(&mut data)?;
+            if let Some(sample) = self.window.receive().map_err(transport::ctx("receiving a window end"))? {
+                let end: WindowEnd = bytemuck::pod_read_unaligned(bytemuck::cast_slice(sample.payload()));
+                if end.version != version {
+                    return Err(SourceError::Transport(format!(
+                        "the daemon closed window {} while {version} was open",
+                        end.version
+                    )));
+                }
+                // Everything of the window was sent before its end.
+                self.drain(&mut data)?;
+                data.end = Some(end);
+                return Ok(data);
+            }
+            if last_look.elapsed() > Duration::from_millis(250) {
+                last_look = Instant::now();
+                if transport::liveness(&self.daemon)[0] != Liveness::Alive {
+                    std::thread::sleep(Duration::from_millis(100));
+                    if transport::liveness(&self.daemon)[0] != Liveness::Alive {
+                        return Err(SourceError::DaemonGone(version));
+                    }
+                }
+            }
+            self.node.wait(Duration::from_micros(300)).map_err(|_| SourceError::Interrupted)?;
+        }
+    }
+}

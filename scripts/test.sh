@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# README's test command: set-up, then every test of the default build, the
+# lints, and the tests that need burn's wgpu backend (on Mesa's software
+# Vulkan device) with the `gpu` feature. Both feature sets share one target
+# dir: cargo keeps each build, so neither rebuilds the other.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export CARGO_TERM_COLOR="${CARGO_TERM_COLOR:-never}"
+# Mesa's software Vulkan wants a private runtime dir.
+export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-/tmp/skyfleet-xdg-$(id -u)}"
+mkdir -p "$XDG_RUNTIME_DIR" && chmod 700 "$XDG_RUNTIME_DIR"
+./scripts/setup.sh
+cargo build --workspace --all-targets
+cargo test --workspace --all-targets
+# The GPU path: the same tests that need wgpu, built with the feature.
+cargo build --workspace --features gpu --tests
+cargo test -p policy --features gpu --test networks cpu_and_wgpu_agree
+cargo test --features gpu --test cli network_policies_with_weights_and_devices
+cargo test --features gpu --test train on_the_gpu

@@ -1,0 +1,81 @@
+//! Training curves (fleet reward against decisions, as the paper's Fig. 6)
+//! drawn from one or more runs' metrics.jsonl.
+
+use plotters::prelude::*;
+use std::path::Path;
+
+/// (decisions, window fleet reward, evaluation fleet reward) of each update.
+pub fn read_metrics(path: &Path) -> Result<Vec<(f64, f64, Option<f64>)>, String> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("reading {}: {e}", path.display()))?;
+    text.lines()
+        .enumerate()
+        .map(|(i, line)| {
+            let v: serde_json::Value = serde_json::from_str(line)
+                .map_err(|e| format!("{} line {}: {e}", path.display(), i + 1))?;
+            let num = |k: &str| {
+                v[k].as_f64()
+                    .ok_or_else(|| format!("{} line {}: no number `{k}`", path.display(), i + 1))
+            };
+            Ok((num("decisions")?, num("fleet_reward")?, v["eval_fleet_reward"].as_f64()))
+        })
+        .collect()
+}
+
+const COLOURS: [RGBColor; 4] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+];
+
+/// Draws each named run's training-window reward (thin) and evaluation
+/// reward (points joined) on one chart, as SVG.
+pub fn draw(runs: &[(String, Vec<(f64, f64, Option<f64>)>)], out: &Path) -> Result<(), String> {
+    let err = |e: &dyn std::fmt::Display| format!("drawing {}: {e}", out.display());
+    let xmax = runs.iter().flat_map(|(_, r)| r.iter().map(|p| p.0)).fold(1.0, f64::max);
+    let ys = runs.iter().flat_map(|(_, r)| r.iter().flat_map(|p| [Some(p.1), p.2]).flatten());
+    let (ymin, ymax) = ys.fold((f64::MAX, f64::MIN), |(a, b), y| (a.min(y), b.max(y)));
+    let (ymin, ymax) = if ymin > ymax { (0.0, 1.0) } else { (ymin.min(0.0), ymax * 1.05 + 1e-9) };
+    let root = SVGBackend::new(out, (900, 560)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption("fleet reward during training", ("sans-serif", 20))
+        .margin(14)
+        .x_label_area_size(40)
+        .y_label_area_size(56)
+        .build_cartesian_2d(0.0..xmax, ymin..ymax)
+        .map_err(|e| err(&e))?;
+    chart
+        .configure_mesh()
+        .x_desc("decisions")
+        .y_desc("fleet reward per episode")
+        .light_line_style(RGBColor(235, 235, 235))
+        .draw()
+        .map_err(|e| err(&e))?;
+    for (i, (name, rows)) in runs.iter().enumerate() {
+        let c = COLOURS[i % COLOURS.len()];
+        chart
+            .draw_series(LineSeries::new(rows.iter().map(|p| (p.0, p.1)), c.mix(0.35)))
+            .map_err(|e| err(&e))?
+            .label(format!("{name} (training episodes)"))
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.mix(0.35)));
+        let evals: Vec<(f64, f64)> = rows.iter().filter_map(|p| p.2.map(|e| (p.0, e))).collect();
+        chart
+            .draw_series(LineSeries::new(evals.clone(), c.stroke_width(2)))
+            .map_err(|e| err(&e))?
+            .label(format!("{name} (evaluation, fixed seeds)"))
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)));
+        chart
+            .draw_series(evals.iter().map(|&p| Circle::new(p, 3, c.filled())))
+            .map_err(|e| err(&e))?;
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .position(SeriesLabelPosition::LowerRight)
+        .draw()
+        .map_err(|e| err(&e))?;
+    root.present().map_err(|e| err(&e))?;
+    Ok(())
+}

@@ -1,0 +1,199 @@
+//! `skyfleet train`: starts env-daemon in training mode, one agent-worker
+//! per shard and the learner as separate processes, shows the learner's
+//! progress, and leaves no process and no shared memory behind.
+
+use crate::rollout::{INTERRUPTED, binary, describe, fresh_run_id, stop_all};
+use indicatif::ProgressBar;
+use shm_schemas::transport;
+use std::io::BufRead;
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::Ordering;
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+pub struct Training {
+    /// `--preset NAME` or `--config FILE`, for the daemon.
+    pub world_args: Vec<String>,
+    pub policy: String,
+    pub decisions: u64,
+    pub batch: u64,
+    pub workers: u32,
+    pub envs: u32,
+    pub device: String,
+    pub seed: u64,
+    pub init_seed: u64,
+    pub out: PathBuf,
+    pub train_config: Option<PathBuf>,
+}
+
+/// A line of the learner's stdout, as the launcher reads it.
+pub enum LearnerLine {
+    Progress(serde_json::Value),
+    Result(serde_json::Value),
+}
+
+fn spawn(cmd: &mut Command, name: &str) -> Result<Child, String> {
+    cmd.stdin(Stdio::null())
+        .spawn()
+        .map_err(|e| format!("starting {name}: {e}"))
+}
+
+/// Runs the training; returns the learner's result object.
+pub fn run(t: &Training, mut on_progress: impl FnMut(&serde_json::Value)) -> Result<serde_json::Value, String> {
+    let run_id = fresh_run_id();
+    let _ = ctrlc::set_handler(|| INTERRUPTED.store(true, Ordering::SeqCst));
+    let mut children: Vec<(String, Child)> = Vec::new();
+    let mut daemon = Command::new(binary("env-daemon")?);
+    daemon
+        .args(["--run-id", &run_id])
+        .args(&t.world_args)
+        .args(["--workers", &t.workers.to_string(), "--envs", &t.envs.to_string()])
+        .args(["--seed", &t.seed.to_string(), "--policy-name", &t.policy])
+        .args(["--train-batch", &t.batch.to_string()])
+        .stdout(Stdio::null());
+    children.push(("env-daemon".into(), spawn(&mut daemon, "env-daemon")?));
+    let started = (|| -> Result<mpsc::Receiver<LearnerLine>, String> {
+        let worker = binary("agent-worker")?;
+        for shard in 0..t.workers {
+            let mut c = Command::new(&worker);
+            c.args(["--run-id", &run_id, "--shard", &shard.to_string(), "--policy", &t.policy])
+                .args(["--device", "cpu"])
+                .stdout(Stdio::null());
+            children.push((format!("agent of shard {shard}"), spawn(&mut c, "an agent")?));
+        }
+        let mut learner = Command::new(binary("learner")?);
+        learner
+            .args(["--run-id", &run_id, "--policy", &t.policy, "--device", &t.device])
+            .args(["--decisions", &t.decisions.to_string(), "--seed", &t.seed.to_string()])
+            .args(["--init-seed", &t.init_seed.to_string()])
+            .arg("--out")
+            .arg(&t.out)
+            .stdout(Stdio::piped());
+        if let Some(c) = &t.train_config {
+            learner.arg("--config").arg(c);
+        }
+        let mut child = spawn(&mut learner, "the learner")?;
+        let stdout = child.stdout.take().expect("piped");
+        children.push(("learner".into(), child));
+        let (tx, rx) = mpsc::channel();
+        std::thread::spawn(move || {
+            for line in std::io::BufReader::new(stdout).lines().map_while(Result::ok) {
+                let parsed = if let Some(j) = line.strip_prefix("progress ") {
+                    serde_json::from_str(j).map(LearnerLine::Progress)
+                } else if let Some(j) = line.strip_prefix("result ") {
+                    serde_json::from_str(j).map(LearnerLine::Result)
+                } else {
+                    continue;
+                };
+                match parsed {
+                    Ok(l) => {
+                        if tx.send(l).is_err() {
+                            break;
+                        }
+                    }
+                    Err(e) => eprintln!("skyfleet: the learner printed a line that is not JSON: {e}"),
+                }
+            }
+        });
+        Ok(rx)
+    })();
+    let outcome = match started {
+        Ok(rx) => supervise(&mut children, &rx, &mut on_progress),
+        Err(e) => Err(e),
+    };
+    stop_all(&mut children);
+    if let Ok(node) = transport::node(&format!("skyfleet/{run_id}/launcher")) {
+        transport::cleanup_dead_nodes(&node);
+    }
+    outcome
+}
+
+fn supervise(
+    children: &mut [(String, Child)],
+    rx: &mpsc::Receiver<LearnerLine>,
+    on_progress: &mut impl FnMut(&serde_json::Value),
+) -> Result<serde_json::Value, String> {
+    let learner = children.len() - 1;
+    let mut result = None;
+    loop {
+        while let Ok(line) = rx.try_recv() {
+            match line {
+                LearnerLine::Progress(p) => on_progress(&p),
+                LearnerLine::Result(r) => result = Some(r),
+            }
+        }
+        if INTERRUPTED.load(Ordering::SeqCst) {
+            return Err("interrupted; the run was stopped (its last checkpoint is kept)".into());
+        }
+        // The learner's end decides; before it, any other exit is a failure.
+        if let Ok(Some(status)) = children[learner].1.try_wait() {
+            // Its reader ends with its stdout: take every last line.
+            let t0 = Instant::now();
+            while result.is_none() && t0.elapsed() < Duration::from_secs(5) {
+                match rx.recv_timeout(Duration::from_millis(100)) {
+                    Ok(LearnerLine::Result(r)) => result = Some(r),
+                    Ok(LearnerLine::Progress(p)) => on_progress(&p),
+                    Err(mpsc::RecvTimeoutError::Disconnected) => break,
+                    Err(mpsc::RecvTimeoutError::Timeout) => {}
+                }
+            }
+            if !status.success() {
+                return Err(format!(
+                    "the learner (pid {}) stopped with {}; the run was stopped",
+                    children[learner].1.id(),
+                    describe(status)
+                ));
+            }
+            let result = result.ok_or("the learner ended without a result")?;
+            // The daemon and the agents end on the learner's last version.
+            let t0 = Instant::now();
+            while t0.elapsed() < Duration::from_secs(5)
+                && children[..learner].iter_mut().any(|(_, c)| matches!(c.try_wait(), Ok(None)))
+            {
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            for (name, c) in children[..learner].iter_mut() {
+                if let Ok(Some(s)) = c.try_wait() {
+                    if !s.success() {
+                        return Err(format!("{name} stopped with {} after the last update", describe(s)));
+                    }
+                }
+            }
+            return Ok(result);
+        }
+        // The daemon and the agents end well on the learner's last version,
+        // maybe before the learner has written its result; a failure is a
+        // failure at once.
+        for (name, c) in children[..learner].iter_mut() {
+            if let Ok(Some(status)) = c.try_wait() {
+                if !status.success() {
+                    return Err(format!(
+                        "{name} (pid {}) stopped with {} during training; the run was stopped",
+                        c.id(),
+                        describe(status)
+                    ));
+                }
+            }
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// A bar over the decision budget, its message the latest update's figures.
+pub fn show(bar: &ProgressBar, p: &serde_json::Value) {
+    let f = |k: &str| p[k].as_f64().unwrap_or(f64::NAN);
+    bar.set_position(p["decisions"].as_u64().unwrap_or(0));
+    bar.set_message(format!(
+        "v{} ep {} reward {:.1} fulfil {:.1}% pi {:.3} v {:.3} kl {:.4} clip {:.2} {:.0} dec/s",
+        p["version"],
+        p["episodes"],
+        f("fleet_reward"),
+        f("fulfilment_pct"),
+        f("policy_loss"),
+        f("value_loss"),
+        f("approx_kl"),
+        f("clip_fraction"),
+        f("decisions_per_s"),
+    ));
+}

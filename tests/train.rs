@@ -1,0 +1,173 @@
+//! `skyfleet train` end to end: env-daemon, agent-worker processes and the
+//! learner over real shared memory, a small budget.
+
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn skyfleet() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_skyfleet"))
+}
+
+fn scratch(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("skyfleet-train-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// A small, fast schedule: batches of 240 decisions, a high learning rate.
+fn small_config(dir: &Path) -> PathBuf {
+    let p = dir.join("train.toml");
+    std::fs::write(
+        &p,
+        "batch_decisions = 240\nminibatch = 48\nepochs = 3\nlr_start = 1e-3\nlr_end = 1e-3\neval_every = 4\neval_episodes = 10\ncheckpoint_every = 4\n",
+    )
+    .unwrap();
+    p
+}
+
+fn eval_reward(args: &[&str]) -> f64 {
+    let out = skyfleet()
+        .args(["eval", "--preset", "train-oneshot", "--episodes", "30", "--seed", "4242", "--json"])
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    v["fleet_reward"]["mean"].as_f64().unwrap()
+}
+
+#[test]
+fn a_short_training_run_learns_and_accounts_for_every_sample() {
+    let dir = scratch("learns");
+    let cfg = small_config(&dir);
+    let out_dir = dir.join("run");
+    let out = skyfleet()
+        .args(["train", "--preset", "train-oneshot", "--policy", "hetgat-encdec-masked"])
+        .args(["--decisions", "4800", "--workers", "2", "--envs", "8", "--seed", "1", "--json"])
+        .arg("--config")
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&out_dir)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "train failed: {err}");
+    let r: Value = serde_json::from_slice(&out.stdout).expect("one JSON object");
+    // Nothing lost, everything counted: published = used + dropped.
+    let dropped = &r["dropped"];
+    let dropped_total: u64 = ["no_action", "stale_version", "no_successor", "unreadable"]
+        .iter()
+        .map(|k| dropped[*k].as_u64().unwrap())
+        .sum();
+    let published = r["published"].as_u64().unwrap();
+    let used = r["used"].as_u64().unwrap();
+    assert_eq!(r["not_received"], 0, "{r}");
+    assert_eq!(published, used + dropped_total, "{r}");
+    assert_eq!(dropped["no_action"], 0, "no fallback in an honest run: {r}");
+    assert_eq!(dropped["stale_version"], 0, "synchronous: every decision of update k is version k: {r}");
+    assert!(used >= 4800, "{r}");
+    // Every file a user looks for.
+    for f in ["metrics.csv", "metrics.jsonl", "curve.svg", "final.bpk", "best.bpk", "initial.bpk", "train-config.toml", "world.toml", "result.json"] {
+        assert!(out_dir.join(f).is_file(), "{f} missing");
+    }
+    let updates = r["updates"].as_u64().unwrap();
+    let csv = std::fs::read_to_string(out_dir.join("metrics.csv")).unwrap();
+    assert_eq!(csv.lines().count() as u64, updates + 1, "a header and a row per update");
+    assert!(std::fs::read_dir(out_dir.join("checkpoints")).unwrap().count() >= 2);
+    // Learned: the trained policy beats its own initialisation and random
+    // on episode seeds it never trained on.
+    let f = |p: &Path| p.to_str().unwrap().to_string();
+    let trained = eval_reward(&["--policy", "hetgat-encdec-masked", "--weights", &f(&out_dir.join("final.bpk"))]);
+    let initial = eval_reward(&["--policy", "hetgat-encdec-masked", "--weights", &f(&out_dir.join("initial.bpk"))]);
+    let random = eval_reward(&["--policy", "random"]);
+    assert!(trained > initial + 5.0, "trained {trained} vs its initialisation {initial}");
+    assert!(trained > random + 20.0, "trained {trained} vs random {random}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+fn pids_of(pattern: &str) -> Vec<i32> {
+    let out = Command::new("pgrep").args(["-f", pattern]).output().unwrap();
+    String::from_utf8_lossy(&out.stdout).lines().filter_map(|l| l.trim().parse().ok()).collect()
+}
+
+#[test]
+fn a_killed_learner_stops_the_run_with_its_name() {
+    let dir = scratch("kill");
+    let cfg = small_config(&dir);
+    let out_dir = dir.join("run");
+    let child = skyfleet()
+        .args(["train", "--preset", "train-oneshot", "--policy", "hetgcn"])
+        .args(["--decisions", "1000000", "--envs", "4", "--json"])
+        .arg("--config")
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&out_dir)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Once an update is logged, kill the learner.
+    let t0 = Instant::now();
+    let metrics = out_dir.join("metrics.jsonl");
+    while std::fs::read_to_string(&metrics).map_or(true, |t| t.lines().count() < 1) {
+        assert!(t0.elapsed() < Duration::from_secs(120), "no update within 120 s");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let pattern = format!("learner --run-id .* --out {}", out_dir.display());
+    let pids = pids_of(&pattern);
+    assert_eq!(pids.len(), 1, "one learner: {pids:?}");
+    // This run's daemon and agent (found by the learner's run id).
+    let run_id = cmdline(pids[0]).split(' ').skip_while(|a| *a != "--run-id").nth(1).unwrap().to_string();
+    let others = pids_of(&format!("--run-id {run_id} "));
+    assert!(others.len() >= 3, "daemon, agent and learner: {others:?}");
+    unsafe { libc_kill(pids[0], 9) };
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("the learner") && err.contains("signal 9"), "{err}");
+    // No process of the run is left, and no shared memory of it.
+    for p in others {
+        assert!(!std::path::Path::new(&format!("/proc/{p}")).exists() || cmdline(p).is_empty(), "pid {p} is left");
+    }
+    let left = shm_schemas::transport::services_of_run(&run_id);
+    assert!(left.is_empty(), "services of run {run_id} left behind: {left:?}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+fn cmdline(pid: i32) -> String {
+    std::fs::read_to_string(format!("/proc/{pid}/cmdline")).unwrap_or_default().replace('\0', " ")
+}
+
+unsafe extern "C" {
+    #[link_name = "kill"]
+    fn libc_kill(pid: i32, sig: i32) -> i32;
+}
+
+/// The learner's update on burn-wgpu (a software Vulkan device where there
+/// is no GPU): a tiny budget, the same accounting.
+#[cfg(feature = "gpu")]
+#[test]
+fn on_the_gpu_the_learner_trains_a_tiny_budget() {
+    let dir = scratch("gpu");
+    let p = dir.join("train.toml");
+    std::fs::write(&p, "batch_decisions = 96\nminibatch = 48\nepochs = 1\neval_every = 0\n").unwrap();
+    let out_dir = dir.join("run");
+    let out = skyfleet()
+        .args(["train", "--preset", "train-oneshot", "--policy", "hetgat"])
+        .args(["--decisions", "96", "--envs", "4", "--device", "wgpu", "--json"])
+        .arg("--config")
+        .arg(&p)
+        .arg("--out")
+        .arg(&out_dir)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let r: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(r["updates"], 1, "{r}");
+    assert!(r["used"].as_u64().unwrap() >= 96, "{r}");
+    assert!(out_dir.join("final.bpk").is_file());
+    std::fs::remove_dir_all(&dir).ok();
+}
