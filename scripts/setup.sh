@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Idempotent set-up for a fresh machine that has only the Rust toolchain:
 # Debian's software Vulkan device for the wgpu tests, and a Python venv
-# (.venv) with the iceoryx2 wheel for the example Python agent.
+# (.venv) with the iceoryx2 wheel for the example Python agent and
+# TensorBoard (whose reader a test uses on the learner's event files).
 # Fast when already done.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -17,5 +18,10 @@ if ! .venv/bin/python -c "import iceoryx2, sys; sys.exit(0)" 2>/dev/null \
   command -v python3 >/dev/null || { apt-get update -qq && apt-get install -y -qq python3 python3-venv; }
   python3 -m venv .venv 2>/dev/null || { apt-get update -qq && apt-get install -y -qq python3-venv && python3 -m venv .venv; }
   .venv/bin/python -m pip install -q --disable-pip-version-check "iceoryx2==$ICEORYX2_PY"
+fi
+# TensorBoard's own reader, for the test that reads skyfleet's event files back.
+TENSORBOARD_PY=2.21.0
+if [ "$(.venv/bin/python -c 'import importlib.metadata as m; print(m.version("tensorboard"))' 2>/dev/null)" != "$TENSORBOARD_PY" ]; then
+  .venv/bin/python -m pip install -q --disable-pip-version-check "tensorboard==$TENSORBOARD_PY"
 fi
 echo "setup: $(cargo --version); python agent: $(.venv/bin/python -c 'import importlib.metadata as m; print("iceoryx2", m.version("iceoryx2"))')"

@@ -13,7 +13,8 @@ mkdir -p "$XDG_RUNTIME_DIR" && chmod 700 "$XDG_RUNTIME_DIR"
 cargo build --workspace --all-targets
 cargo test --workspace --all-targets
 # The GPU path: the same tests that need wgpu, built with the feature.
+# One feature set for the build and the run, so nothing builds twice; the
+# workspace's binaries (learner, agent-worker) get the feature too.
 cargo build --workspace --features gpu --tests
-cargo test -p policy --features gpu --test networks cpu_and_wgpu_agree
-cargo test --features gpu --test cli network_policies_with_weights_and_devices
-cargo test --features gpu --test train on_the_gpu
+cargo test --workspace --features gpu --test networks --test cli --test train -- \
+  cpu_and_wgpu_agree network_policies_with_weights_and_devices on_the_gpu

@@ -45,7 +45,7 @@ fn a_short_training_run_learns_and_accounts_for_every_sample() {
     let cfg = small_config(&dir);
     let out_dir = dir.join("run");
     let out = skyfleet()
-        .args(["train", "--preset", "train-oneshot", "--policy", "hetgat-encdec-masked"])
+        .args(["train", "--preset", "train-oneshot", "--policy", "hetgat-encdec-masked-dself"])
         .args(["--decisions", "4800", "--workers", "2", "--envs", "8", "--seed", "1", "--json"])
         .arg("--config")
         .arg(&cfg)
@@ -77,20 +77,53 @@ fn a_short_training_run_learns_and_accounts_for_every_sample() {
     let csv = std::fs::read_to_string(out_dir.join("metrics.csv")).unwrap();
     assert_eq!(csv.lines().count() as u64, updates + 1, "a header and a row per update");
     assert!(std::fs::read_dir(out_dir.join("checkpoints")).unwrap().count() >= 2);
+    // TensorBoard's own reader sees a point per update.
+    let python = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
+    assert!(python.is_file(), "run scripts/setup.sh first: {} is missing", python.display());
+    let read = Command::new(&python)
+        .arg("-c")
+        .arg(
+            "import sys\n\
+             from tensorboard.backend.event_processing.event_accumulator import EventAccumulator\n\
+             a = EventAccumulator(sys.argv[1]); a.Reload()\n\
+             s = a.Scalars('train/fleet_reward')\n\
+             print(len(s), s[-1].step, len(a.Scalars('ppo/approx_kl')), len(a.Scalars('eval/fleet_reward')))",
+        )
+        .arg(&out_dir)
+        .output()
+        .unwrap();
+    assert!(read.status.success(), "{}", String::from_utf8_lossy(&read.stderr));
+    let seen: Vec<u64> = String::from_utf8_lossy(&read.stdout)
+        .split_whitespace()
+        .map(|x| x.parse().unwrap())
+        .collect();
+    assert_eq!(seen[0], updates, "one fleet-reward point per update: {seen:?}");
+    assert_eq!(seen[1], used, "the last point's step is the decisions trained on");
+    assert_eq!(seen[2], updates);
+    assert!(seen[3] >= 2, "evaluations logged: {seen:?}");
     // Learned: the trained policy beats its own initialisation and random
     // on episode seeds it never trained on.
     let f = |p: &Path| p.to_str().unwrap().to_string();
-    let trained = eval_reward(&["--policy", "hetgat-encdec-masked", "--weights", &f(&out_dir.join("final.bpk"))]);
-    let initial = eval_reward(&["--policy", "hetgat-encdec-masked", "--weights", &f(&out_dir.join("initial.bpk"))]);
+    let net = "hetgat-encdec-masked-dself";
+    let trained = eval_reward(&["--policy", net, "--weights", &f(&out_dir.join("final.bpk"))]);
+    let initial = eval_reward(&["--policy", net, "--weights", &f(&out_dir.join("initial.bpk"))]);
     let random = eval_reward(&["--policy", "random"]);
     assert!(trained > initial + 5.0, "trained {trained} vs its initialisation {initial}");
     assert!(trained > random + 20.0, "trained {trained} vs random {random}");
     std::fs::remove_dir_all(&dir).ok();
 }
 
-fn pids_of(pattern: &str) -> Vec<i32> {
-    let out = Command::new("pgrep").args(["-f", pattern]).output().unwrap();
-    String::from_utf8_lossy(&out.stdout).lines().filter_map(|l| l.trim().parse().ok()).collect()
+/// Pids whose command line (arguments joined by spaces) contains `needle`.
+fn pids_of(needle: &str) -> Vec<i32> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        if let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() {
+            if pid != std::process::id() as i32 && cmdline(pid).contains(needle) {
+                out.push(pid);
+            }
+        }
+    }
+    out
 }
 
 #[test]
@@ -116,8 +149,8 @@ fn a_killed_learner_stops_the_run_with_its_name() {
         assert!(t0.elapsed() < Duration::from_secs(120), "no update within 120 s");
         std::thread::sleep(Duration::from_millis(50));
     }
-    let pattern = format!("learner --run-id .* --out {}", out_dir.display());
-    let pids = pids_of(&pattern);
+    let pattern = format!("--out {}", out_dir.display());
+    let pids: Vec<i32> = pids_of(&pattern).into_iter().filter(|&p| cmdline(p).contains("--run-id")).collect();
     assert_eq!(pids.len(), 1, "one learner: {pids:?}");
     // This run's daemon and agent (found by the learner's run id).
     let run_id = cmdline(pids[0]).split(' ').skip_while(|a| *a != "--run-id").nth(1).unwrap().to_string();
@@ -129,9 +162,7 @@ fn a_killed_learner_stops_the_run_with_its_name() {
     assert_eq!(out.status.code(), Some(2), "{err}");
     assert!(err.contains("the learner") && err.contains("signal 9"), "{err}");
     // No process of the run is left, and no shared memory of it.
-    for p in others {
-        assert!(!std::path::Path::new(&format!("/proc/{p}")).exists() || cmdline(p).is_empty(), "pid {p} is left");
-    }
+    assert!(pids_of(&format!("--run-id {run_id} ")).is_empty(), "processes of the run are left");
     let left = shm_schemas::transport::services_of_run(&run_id);
     assert!(left.is_empty(), "services of run {run_id} left behind: {left:?}");
     std::fs::remove_dir_all(&dir).ok();

@@ -5,8 +5,8 @@ use serde::{Deserialize, Serialize};
 
 /// PPO's settings. Defaults are the paper's; the options the paper does not
 /// name take the defaults of CleanRL's `ppo.py` (advantage normalisation per
-/// minibatch, global gradient-norm clip 0.5) and of MAPPO (value
-/// normalisation), stated beside each field.
+/// minibatch, global gradient-norm clip 0.5), stated beside each field;
+/// MAPPO's value normalisation is an option.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrainConfig {
@@ -34,7 +34,10 @@ pub struct TrainConfig {
     pub lr_decay_decisions: u64,
     /// Normalise advantages within each minibatch (CleanRL): on.
     pub advantage_norm: bool,
-    /// Predict returns normalised by running statistics (MAPPO's ValueNorm): on.
+    /// Predict returns normalised by running statistics (MAPPO's ValueNorm):
+    /// off. With normalised targets the paper's 5e-3 value coefficient
+    /// starves the critic (explained variance stayed at 0 over a whole
+    /// run); the paper's raw returns give it gradients it can use.
     pub value_norm: bool,
     /// Clip the global gradient norm to this (CleanRL's 0.5); 0 turns it off.
     pub max_grad_norm: f32,
@@ -63,7 +66,7 @@ impl Default for TrainConfig {
             lr_end: 1e-5,
             lr_decay_decisions: 300_000,
             advantage_norm: true,
-            value_norm: true,
+            value_norm: false,
             max_grad_norm: 0.5,
             clip_value_loss: false,
             eval_every: 10,

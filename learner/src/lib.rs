@@ -13,5 +13,6 @@ pub mod gae;
 pub mod loss;
 pub mod ppo;
 pub mod source;
+pub mod tensorboard;
 
 pub use config::TrainConfig;

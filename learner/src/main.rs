@@ -151,6 +151,8 @@ fn train(args: &Args) -> Result<(), String> {
     let mut jsonl = std::fs::File::create(args.out.join("metrics.jsonl")).map_err(|e| e.to_string())?;
     let mut csv = csv::Writer::from_path(args.out.join("metrics.csv")).map_err(|e| e.to_string())?;
     let mut csv_header = false;
+    let mut events = learner::tensorboard::EventWriter::create(&args.out)
+        .map_err(|e| format!("creating the TensorBoard event file in {}: {e}", args.out.display()))?;
 
     let t0 = Instant::now();
     let (mut collect_s, mut update_s, mut publish_s) = (0.0, 0.0, 0.0);
@@ -245,6 +247,27 @@ fn train(args: &Args) -> Result<(), String> {
         }))
         .map_err(|e| e.to_string())?;
         csv.flush().map_err(|e| e.to_string())?;
+        let s = &row.stats;
+        let mut scalars = vec![
+            ("train/fleet_reward", row.fleet_reward),
+            ("train/fulfilment_pct", row.fulfilment_pct),
+            ("loss/policy", s.policy_loss),
+            ("loss/value", s.value_loss),
+            ("loss/entropy", s.entropy),
+            ("ppo/approx_kl", s.approx_kl),
+            ("ppo/clip_fraction", s.clip_fraction),
+            ("ppo/explained_variance", s.explained_variance),
+            ("ppo/grad_norm", s.grad_norm),
+            ("ppo/learning_rate", s.learning_rate),
+            ("speed/decisions_per_s", row.decisions_per_s),
+        ];
+        if let (Some(r), Some(f)) = (row.eval_fleet_reward, row.eval_fulfilment_pct) {
+            scalars.push(("eval/fleet_reward", r));
+            scalars.push(("eval/fulfilment_pct", f));
+        }
+        events
+            .scalars(row.decisions as i64, &scalars)
+            .map_err(|e| format!("writing {}: {e}", events.path.display()))?;
         println!("progress {line}");
     }
     let final_path = args.out.join("final.bpk");

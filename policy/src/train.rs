@@ -132,8 +132,11 @@ pub fn clip_global_norm(net: &PolicyNet, grads: &mut GradientsParams, max_norm: 
     impl ModuleVisitor for SumSquares<'_> {
         fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
             if let Some(g) = self.grads.get::<D>(param.id) {
-                let sq: f32 = g.powf_scalar(2.0).sum().into_scalar();
-                self.sum += sq as f64;
+                // Read back and summed on the host: one copy instead of three
+                // small tensor operations per parameter.
+                let data = g.into_data();
+                let v = data.as_slice::<f32>().expect("f32 gradients");
+                self.sum += v.iter().map(|&x| (x as f64) * (x as f64)).sum::<f64>();
             }
         }
     }

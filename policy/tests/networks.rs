@@ -3,7 +3,7 @@
 
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::{Device, Tensor};
-use policy::{Architecture, GraphBatch, NetPolicy, PolicyNet, device};
+use policy::{Architecture, GraphBatch, NetPolicy, PolicyNet};
 use shm_schemas::{Edge, ObsBuffer, ObsReader};
 use world::Config;
 use world::observation::{ObsScratch, layout_for};
@@ -376,8 +376,8 @@ fn weights_round_trip_and_a_foreign_file_is_refused() {
 #[cfg(feature = "gpu")]
 #[test]
 fn cpu_and_wgpu_agree() {
-    let cpu = device("cpu").unwrap();
-    let gpu = device("wgpu").unwrap();
+    let cpu = policy::device("cpu").unwrap();
+    let gpu = policy::device("wgpu").unwrap();
     let bufs = observations("table1-row2", 24, |_| {});
     let obs = readers(&bufs);
     for arch in all_archs() {
