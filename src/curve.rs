@@ -6,7 +6,8 @@ use std::path::Path;
 
 /// (decisions, window fleet reward, evaluation fleet reward) of each update.
 pub fn read_metrics(path: &Path) -> Result<Vec<(f64, f64, Option<f64>)>, String> {
-    let text = std::fs::read_to_string(path).map_err(|e| format!("reading {}: {e}", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).map_err(|e| format!("reading {}: {e}", path.display()))?;
     text.lines()
         .enumerate()
         .map(|(i, line)| {
@@ -16,7 +17,11 @@ pub fn read_metrics(path: &Path) -> Result<Vec<(f64, f64, Option<f64>)>, String>
                 v[k].as_f64()
                     .ok_or_else(|| format!("{} line {}: no number `{k}`", path.display(), i + 1))
             };
-            Ok((num("decisions")?, num("fleet_reward")?, v["eval_fleet_reward"].as_f64()))
+            Ok((
+                num("decisions")?,
+                num("fleet_reward")?,
+                v["eval_fleet_reward"].as_f64(),
+            ))
         })
         .collect()
 }
@@ -32,10 +37,19 @@ const COLOURS: [RGBColor; 4] = [
 /// reward (points joined) on one chart, as SVG.
 pub fn draw(runs: &[(String, Vec<(f64, f64, Option<f64>)>)], out: &Path) -> Result<(), String> {
     let err = |e: &dyn std::fmt::Display| format!("drawing {}: {e}", out.display());
-    let xmax = runs.iter().flat_map(|(_, r)| r.iter().map(|p| p.0)).fold(1.0, f64::max);
-    let ys = runs.iter().flat_map(|(_, r)| r.iter().flat_map(|p| [Some(p.1), p.2]).flatten());
+    let xmax = runs
+        .iter()
+        .flat_map(|(_, r)| r.iter().map(|p| p.0))
+        .fold(1.0, f64::max);
+    let ys = runs
+        .iter()
+        .flat_map(|(_, r)| r.iter().flat_map(|p| [Some(p.1), p.2]).flatten());
     let (ymin, ymax) = ys.fold((f64::MAX, f64::MIN), |(a, b), y| (a.min(y), b.max(y)));
-    let (ymin, ymax) = if ymin > ymax { (0.0, 1.0) } else { (ymin.min(0.0), ymax * 1.05 + 1e-9) };
+    let (ymin, ymax) = if ymin > ymax {
+        (0.0, 1.0)
+    } else {
+        (ymin.min(0.0), ymax * 1.05 + 1e-9)
+    };
     let root = SVGBackend::new(out, (900, 560)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(&e))?;
     let mut chart = ChartBuilder::on(&root)
@@ -55,7 +69,10 @@ pub fn draw(runs: &[(String, Vec<(f64, f64, Option<f64>)>)], out: &Path) -> Resu
     for (i, (name, rows)) in runs.iter().enumerate() {
         let c = COLOURS[i % COLOURS.len()];
         chart
-            .draw_series(LineSeries::new(rows.iter().map(|p| (p.0, p.1)), c.mix(0.35)))
+            .draw_series(LineSeries::new(
+                rows.iter().map(|p| (p.0, p.1)),
+                c.mix(0.35),
+            ))
             .map_err(|e| err(&e))?
             .label(format!("{name} (training episodes)"))
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.mix(0.35)));

@@ -524,7 +524,8 @@ fn train(args: &TrainArgs) -> Result<(), String> {
     if args.envs < args.workers || args.workers == 0 {
         return Err(format!(
             "--envs = {} is out of range: allowed {}..=65536 (at least one world per worker)",
-            args.envs, args.workers.max(1)
+            args.envs,
+            args.workers.max(1)
         ));
     }
     let plan = train::Training {
@@ -552,21 +553,41 @@ fn train(args: &TrainArgs) -> Result<(), String> {
     }
     let f = |k: &str| result[k].as_f64().unwrap_or(f64::NAN);
     println!("policy             {}", args.policy);
-    println!("decisions          {} in {} updates", result["decisions"], result["updates"]);
+    println!(
+        "decisions          {} in {} updates",
+        result["decisions"], result["updates"]
+    );
     println!("episodes           {}", result["episodes"]);
-    println!("wall               {:.1} s ({:.0} decisions/s, {:.2} updates/s)", f("wall_s"), f("decisions_per_s"), f("updates_per_s"));
+    println!(
+        "wall               {:.1} s ({:.0} decisions/s, {:.2} updates/s)",
+        f("wall_s"),
+        f("decisions_per_s"),
+        f("updates_per_s")
+    );
     println!(
         "time               collect {:.0} %, update {:.0} %, publish {:.0} %",
         100.0 * f("collect_share"),
         100.0 * f("update_share"),
         100.0 * f("publish_share")
     );
-    println!("samples            published {} = used {} + dropped {}", result["published"], result["used"], result["dropped"]);
-    println!("last window reward {:.1}; best evaluation {:.1}", f("last_fleet_reward"), f("best_eval_fleet_reward"));
-    println!("wrote              {} (metrics.csv, metrics.jsonl, curve.svg, final.bpk, best.bpk, checkpoints/)", args.out.display());
+    println!(
+        "samples            published {} = used {} + dropped {}",
+        result["published"], result["used"], result["dropped"]
+    );
+    println!(
+        "last window reward {:.1}; best evaluation {:.1}",
+        f("last_fleet_reward"),
+        f("best_eval_fleet_reward")
+    );
+    println!(
+        "wrote              {} (metrics.csv, metrics.jsonl, curve.svg, final.bpk, best.bpk, checkpoints/)",
+        args.out.display()
+    );
     println!(
         "evaluate with      skyfleet eval --preset {} --policy {} --weights {}",
-        args.world.as_ref().map_or(args.preset.clone(), |_| "NAME".into()),
+        args.world
+            .as_ref()
+            .map_or(args.preset.clone(), |_| "NAME".into()),
         args.policy,
         args.out.join("final.bpk").display()
     );
@@ -579,7 +600,10 @@ fn curves(args: &CurvesArgs) -> Result<(), String> {
         let (name, dir) = r
             .split_once('=')
             .ok_or_else(|| format!("`{r}` is not NAME=DIR"))?;
-        runs.push((name.to_string(), curve::read_metrics(&PathBuf::from(dir).join("metrics.jsonl"))?));
+        runs.push((
+            name.to_string(),
+            curve::read_metrics(&PathBuf::from(dir).join("metrics.jsonl"))?,
+        ));
     }
     curve::draw(&runs, &args.out)?;
     println!("wrote {}", args.out.display());

@@ -194,12 +194,17 @@ pub fn run(r: &Rollout, bar: &ProgressBar) -> Result<serde_json::Value, String> 
         }
     }
     let outcome = supervise(&mut children, &rx, bar);
-    stop_all(&mut children);
-    // Whatever a killed process left in shared memory goes now.
+    end_run(&mut children, &run_id);
+    outcome
+}
+
+/// Stops whatever of a run still lives and removes what a killed process
+/// left in shared memory.
+pub(crate) fn end_run(children: &mut [(String, Child)], run_id: &str) {
+    stop_all(children);
     if let Ok(node) = transport::node(&format!("skyfleet/{run_id}/launcher")) {
         transport::cleanup_dead_nodes(&node);
     }
-    outcome
 }
 
 fn supervise(

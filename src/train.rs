@@ -2,9 +2,8 @@
 //! per shard and the learner as separate processes, shows the learner's
 //! progress, and leaves no process and no shared memory behind.
 
-use crate::rollout::{INTERRUPTED, binary, describe, fresh_run_id, stop_all};
+use crate::rollout::{INTERRUPTED, binary, describe, end_run, fresh_run_id};
 use indicatif::ProgressBar;
-use shm_schemas::transport;
 use std::io::BufRead;
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
@@ -40,7 +39,10 @@ fn spawn(cmd: &mut Command, name: &str) -> Result<Child, String> {
 }
 
 /// Runs the training; returns the learner's result object.
-pub fn run(t: &Training, mut on_progress: impl FnMut(&serde_json::Value)) -> Result<serde_json::Value, String> {
+pub fn run(
+    t: &Training,
+    mut on_progress: impl FnMut(&serde_json::Value),
+) -> Result<serde_json::Value, String> {
     let run_id = fresh_run_id();
     let _ = ctrlc::set_handler(|| INTERRUPTED.store(true, Ordering::SeqCst));
     let mut children: Vec<(String, Child)> = Vec::new();
@@ -48,7 +50,12 @@ pub fn run(t: &Training, mut on_progress: impl FnMut(&serde_json::Value)) -> Res
     daemon
         .args(["--run-id", &run_id])
         .args(&t.world_args)
-        .args(["--workers", &t.workers.to_string(), "--envs", &t.envs.to_string()])
+        .args([
+            "--workers",
+            &t.workers.to_string(),
+            "--envs",
+            &t.envs.to_string(),
+        ])
         .args(["--seed", &t.seed.to_string(), "--policy-name", &t.policy])
         .args(["--train-batch", &t.batch.to_string()])
         .stdout(Stdio::null());
@@ -57,15 +64,32 @@ pub fn run(t: &Training, mut on_progress: impl FnMut(&serde_json::Value)) -> Res
         let worker = binary("agent-worker")?;
         for shard in 0..t.workers {
             let mut c = Command::new(&worker);
-            c.args(["--run-id", &run_id, "--shard", &shard.to_string(), "--policy", &t.policy])
-                .args(["--device", "cpu"])
-                .stdout(Stdio::null());
-            children.push((format!("agent of shard {shard}"), spawn(&mut c, "an agent")?));
+            c.args([
+                "--run-id",
+                &run_id,
+                "--shard",
+                &shard.to_string(),
+                "--policy",
+                &t.policy,
+            ])
+            .args(["--device", "cpu"])
+            .stdout(Stdio::null());
+            children.push((
+                format!("agent of shard {shard}"),
+                spawn(&mut c, "an agent")?,
+            ));
         }
         let mut learner = Command::new(binary("learner")?);
         learner
-            .args(["--run-id", &run_id, "--policy", &t.policy, "--device", &t.device])
-            .args(["--decisions", &t.decisions.to_string(), "--seed", &t.seed.to_string()])
+            .args([
+                "--run-id", &run_id, "--policy", &t.policy, "--device", &t.device,
+            ])
+            .args([
+                "--decisions",
+                &t.decisions.to_string(),
+                "--seed",
+                &t.seed.to_string(),
+            ])
             .args(["--init-seed", &t.init_seed.to_string()])
             .arg("--out")
             .arg(&t.out)
@@ -78,7 +102,10 @@ pub fn run(t: &Training, mut on_progress: impl FnMut(&serde_json::Value)) -> Res
         children.push(("learner".into(), child));
         let (tx, rx) = mpsc::channel();
         std::thread::spawn(move || {
-            for line in std::io::BufReader::new(stdout).lines().map_while(Result::ok) {
+            for line in std::io::BufReader::new(stdout)
+                .lines()
+                .map_while(Result::ok)
+            {
                 let parsed = if let Some(j) = line.strip_prefix("progress ") {
                     serde_json::from_str(j).map(LearnerLine::Progress)
                 } else if let Some(j) = line.strip_prefix("result ") {
@@ -92,7 +119,9 @@ pub fn run(t: &Training, mut on_progress: impl FnMut(&serde_json::Value)) -> Res
                             break;
                         }
                     }
-                    Err(e) => eprintln!("skyfleet: the learner printed a line that is not JSON: {e}"),
+                    Err(e) => {
+                        eprintln!("skyfleet: the learner printed a line that is not JSON: {e}")
+                    }
                 }
             }
         });
@@ -102,10 +131,7 @@ pub fn run(t: &Training, mut on_progress: impl FnMut(&serde_json::Value)) -> Res
         Ok(rx) => supervise(&mut children, &rx, &mut on_progress),
         Err(e) => Err(e),
     };
-    stop_all(&mut children);
-    if let Ok(node) = transport::node(&format!("skyfleet/{run_id}/launcher")) {
-        transport::cleanup_dead_nodes(&node);
-    }
+    end_run(&mut children, &run_id);
     outcome
 }
 
@@ -149,14 +175,19 @@ fn supervise(
             // The daemon and the agents end on the learner's last version.
             let t0 = Instant::now();
             while t0.elapsed() < Duration::from_secs(5)
-                && children[..learner].iter_mut().any(|(_, c)| matches!(c.try_wait(), Ok(None)))
+                && children[..learner]
+                    .iter_mut()
+                    .any(|(_, c)| matches!(c.try_wait(), Ok(None)))
             {
                 std::thread::sleep(Duration::from_millis(10));
             }
             for (name, c) in children[..learner].iter_mut() {
                 if let Ok(Some(s)) = c.try_wait() {
                     if !s.success() {
-                        return Err(format!("{name} stopped with {} after the last update", describe(s)));
+                        return Err(format!(
+                            "{name} stopped with {} after the last update",
+                            describe(s)
+                        ));
                     }
                 }
             }

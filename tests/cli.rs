@@ -313,9 +313,20 @@ fn the_protocol_doc_and_the_python_agent_name_the_layout_hash() {
     let hash = format!("{:#018x}", shm_schemas::LAYOUT_HASH);
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
     let doc = std::fs::read_to_string(root.join("docs/protocol.md")).unwrap();
-    assert!(doc.contains(&format!("layout hash is **`{hash}`**")), "docs/protocol.md should name {hash}");
-    assert!(doc.contains(&format!("Schema version **{}**", shm_schemas::SCHEMA_VERSION)));
+    assert!(
+        doc.contains(&format!("layout hash is **`{hash}`**")),
+        "docs/protocol.md should name {hash}"
+    );
+    assert!(doc.contains(&format!(
+        "Schema version **{}**",
+        shm_schemas::SCHEMA_VERSION
+    )));
     let agent = std::fs::read_to_string(root.join("examples/python-agent/agent.py")).unwrap();
-    assert!(agent.to_lowercase().contains(&format!("layout_hash = {hash}")), "agent.py should say {hash}");
+    assert!(
+        agent
+            .to_lowercase()
+            .contains(&format!("layout_hash = {hash}")),
+        "agent.py should say {hash}"
+    );
     assert!(agent.contains(&format!("SCHEMA_VERSION = {}", shm_schemas::SCHEMA_VERSION)));
 }

@@ -30,11 +30,24 @@ fn small_config(dir: &Path) -> PathBuf {
 
 fn eval_reward(args: &[&str]) -> f64 {
     let out = skyfleet()
-        .args(["eval", "--preset", "train-oneshot", "--episodes", "30", "--seed", "4242", "--json"])
+        .args([
+            "eval",
+            "--preset",
+            "train-oneshot",
+            "--episodes",
+            "30",
+            "--seed",
+            "4242",
+            "--json",
+        ])
         .args(args)
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let v: Value = serde_json::from_slice(&out.stdout).unwrap();
     v["fleet_reward"]["mean"].as_f64().unwrap()
 }
@@ -45,8 +58,24 @@ fn a_short_training_run_learns_and_accounts_for_every_sample() {
     let cfg = small_config(&dir);
     let out_dir = dir.join("run");
     let out = skyfleet()
-        .args(["train", "--preset", "train-oneshot", "--policy", "hetgat-encdec-masked-dself"])
-        .args(["--decisions", "4800", "--workers", "2", "--envs", "8", "--seed", "1", "--json"])
+        .args([
+            "train",
+            "--preset",
+            "train-oneshot",
+            "--policy",
+            "hetgat-encdec-masked-dself",
+        ])
+        .args([
+            "--decisions",
+            "4800",
+            "--workers",
+            "2",
+            "--envs",
+            "8",
+            "--seed",
+            "1",
+            "--json",
+        ])
         .arg("--config")
         .arg(&cfg)
         .arg("--out")
@@ -67,19 +96,45 @@ fn a_short_training_run_learns_and_accounts_for_every_sample() {
     assert_eq!(r["not_received"], 0, "{r}");
     assert_eq!(published, used + dropped_total, "{r}");
     assert_eq!(dropped["no_action"], 0, "no fallback in an honest run: {r}");
-    assert_eq!(dropped["stale_version"], 0, "synchronous: every decision of update k is version k: {r}");
+    assert_eq!(
+        dropped["stale_version"], 0,
+        "synchronous: every decision of update k is version k: {r}"
+    );
     assert!(used >= 4800, "{r}");
     // Every file a user looks for.
-    for f in ["metrics.csv", "metrics.jsonl", "curve.svg", "final.bpk", "best.bpk", "initial.bpk", "train-config.toml", "world.toml", "result.json"] {
+    for f in [
+        "metrics.csv",
+        "metrics.jsonl",
+        "curve.svg",
+        "final.bpk",
+        "best.bpk",
+        "initial.bpk",
+        "train-config.toml",
+        "world.toml",
+        "result.json",
+    ] {
         assert!(out_dir.join(f).is_file(), "{f} missing");
     }
     let updates = r["updates"].as_u64().unwrap();
     let csv = std::fs::read_to_string(out_dir.join("metrics.csv")).unwrap();
-    assert_eq!(csv.lines().count() as u64, updates + 1, "a header and a row per update");
-    assert!(std::fs::read_dir(out_dir.join("checkpoints")).unwrap().count() >= 2);
+    assert_eq!(
+        csv.lines().count() as u64,
+        updates + 1,
+        "a header and a row per update"
+    );
+    assert!(
+        std::fs::read_dir(out_dir.join("checkpoints"))
+            .unwrap()
+            .count()
+            >= 2
+    );
     // TensorBoard's own reader sees a point per update.
     let python = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
-    assert!(python.is_file(), "run scripts/setup.sh first: {} is missing", python.display());
+    assert!(
+        python.is_file(),
+        "run scripts/setup.sh first: {} is missing",
+        python.display()
+    );
     let read = Command::new(&python)
         .arg("-c")
         .arg(
@@ -92,13 +147,23 @@ fn a_short_training_run_learns_and_accounts_for_every_sample() {
         .arg(&out_dir)
         .output()
         .unwrap();
-    assert!(read.status.success(), "{}", String::from_utf8_lossy(&read.stderr));
+    assert!(
+        read.status.success(),
+        "{}",
+        String::from_utf8_lossy(&read.stderr)
+    );
     let seen: Vec<u64> = String::from_utf8_lossy(&read.stdout)
         .split_whitespace()
         .map(|x| x.parse().unwrap())
         .collect();
-    assert_eq!(seen[0], updates, "one fleet-reward point per update: {seen:?}");
-    assert_eq!(seen[1], used, "the last point's step is the decisions trained on");
+    assert_eq!(
+        seen[0], updates,
+        "one fleet-reward point per update: {seen:?}"
+    );
+    assert_eq!(
+        seen[1], used,
+        "the last point's step is the decisions trained on"
+    );
     assert_eq!(seen[2], updates);
     assert!(seen[3] >= 2, "evaluations logged: {seen:?}");
     // Learned: the trained policy beats its own initialisation and random
@@ -106,10 +171,21 @@ fn a_short_training_run_learns_and_accounts_for_every_sample() {
     let f = |p: &Path| p.to_str().unwrap().to_string();
     let net = "hetgat-encdec-masked-dself";
     let trained = eval_reward(&["--policy", net, "--weights", &f(&out_dir.join("final.bpk"))]);
-    let initial = eval_reward(&["--policy", net, "--weights", &f(&out_dir.join("initial.bpk"))]);
+    let initial = eval_reward(&[
+        "--policy",
+        net,
+        "--weights",
+        &f(&out_dir.join("initial.bpk")),
+    ]);
     let random = eval_reward(&["--policy", "random"]);
-    assert!(trained > initial + 5.0, "trained {trained} vs its initialisation {initial}");
-    assert!(trained > random + 20.0, "trained {trained} vs random {random}");
+    assert!(
+        trained > initial + 5.0,
+        "trained {trained} vs its initialisation {initial}"
+    );
+    assert!(
+        trained > random + 20.0,
+        "trained {trained} vs random {random}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -146,30 +222,52 @@ fn a_killed_learner_stops_the_run_with_its_name() {
     let t0 = Instant::now();
     let metrics = out_dir.join("metrics.jsonl");
     while std::fs::read_to_string(&metrics).map_or(true, |t| t.lines().count() < 1) {
-        assert!(t0.elapsed() < Duration::from_secs(120), "no update within 120 s");
+        assert!(
+            t0.elapsed() < Duration::from_secs(120),
+            "no update within 120 s"
+        );
         std::thread::sleep(Duration::from_millis(50));
     }
     let pattern = format!("--out {}", out_dir.display());
-    let pids: Vec<i32> = pids_of(&pattern).into_iter().filter(|&p| cmdline(p).contains("--run-id")).collect();
+    let pids: Vec<i32> = pids_of(&pattern)
+        .into_iter()
+        .filter(|&p| cmdline(p).contains("--run-id"))
+        .collect();
     assert_eq!(pids.len(), 1, "one learner: {pids:?}");
     // This run's daemon and agent (found by the learner's run id).
-    let run_id = cmdline(pids[0]).split(' ').skip_while(|a| *a != "--run-id").nth(1).unwrap().to_string();
+    let run_id = cmdline(pids[0])
+        .split(' ')
+        .skip_while(|a| *a != "--run-id")
+        .nth(1)
+        .unwrap()
+        .to_string();
     let others = pids_of(&format!("--run-id {run_id} "));
     assert!(others.len() >= 3, "daemon, agent and learner: {others:?}");
     unsafe { libc_kill(pids[0], 9) };
     let out = child.wait_with_output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(2), "{err}");
-    assert!(err.contains("the learner") && err.contains("signal 9"), "{err}");
+    assert!(
+        err.contains("the learner") && err.contains("signal 9"),
+        "{err}"
+    );
     // No process of the run is left, and no shared memory of it.
-    assert!(pids_of(&format!("--run-id {run_id} ")).is_empty(), "processes of the run are left");
+    assert!(
+        pids_of(&format!("--run-id {run_id} ")).is_empty(),
+        "processes of the run are left"
+    );
     let left = shm_schemas::transport::services_of_run(&run_id);
-    assert!(left.is_empty(), "services of run {run_id} left behind: {left:?}");
+    assert!(
+        left.is_empty(),
+        "services of run {run_id} left behind: {left:?}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 
 fn cmdline(pid: i32) -> String {
-    std::fs::read_to_string(format!("/proc/{pid}/cmdline")).unwrap_or_default().replace('\0', " ")
+    std::fs::read_to_string(format!("/proc/{pid}/cmdline"))
+        .unwrap_or_default()
+        .replace('\0', " ")
 }
 
 unsafe extern "C" {
@@ -184,18 +282,34 @@ unsafe extern "C" {
 fn on_the_gpu_the_learner_trains_a_tiny_budget() {
     let dir = scratch("gpu");
     let p = dir.join("train.toml");
-    std::fs::write(&p, "batch_decisions = 96\nminibatch = 48\nepochs = 1\neval_every = 0\n").unwrap();
+    std::fs::write(
+        &p,
+        "batch_decisions = 96\nminibatch = 48\nepochs = 1\neval_every = 0\n",
+    )
+    .unwrap();
     let out_dir = dir.join("run");
     let out = skyfleet()
         .args(["train", "--preset", "train-oneshot", "--policy", "hetgat"])
-        .args(["--decisions", "96", "--envs", "4", "--device", "wgpu", "--json"])
+        .args([
+            "--decisions",
+            "96",
+            "--envs",
+            "4",
+            "--device",
+            "wgpu",
+            "--json",
+        ])
         .arg("--config")
         .arg(&p)
         .arg("--out")
         .arg(&out_dir)
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let r: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(r["updates"], 1, "{r}");
     assert!(r["used"].as_u64().unwrap() >= 96, "{r}");

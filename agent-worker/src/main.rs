@@ -174,7 +174,11 @@ impl WeightsFollower {
         let t0 = Instant::now();
         let mut last_look = Instant::now();
         while self.version != Some(wanted) {
-            if let Some(sample) = self.sub.receive().map_err(transport::ctx("receiving weights"))? {
+            if let Some(sample) = self
+                .sub
+                .receive()
+                .map_err(transport::ctx("receiving weights"))?
+            {
                 let (h, flat) = shm_schemas::training::decode_weights(sample.payload())
                     .map_err(|e| format!("the learner's weights: {e}"))?;
                 if h.version > wanted {
@@ -192,7 +196,9 @@ impl WeightsFollower {
             if last_look.elapsed() > Duration::from_millis(250) {
                 last_look = Instant::now();
                 if transport::liveness(&self.learner)[0] != Liveness::Alive {
-                    return Err(format!("the learner is gone while version {wanted} was awaited"));
+                    return Err(format!(
+                        "the learner is gone while version {wanted} was awaited"
+                    ));
                 }
             }
             if t0.elapsed() > Duration::from_secs(120) {

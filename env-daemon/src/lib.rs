@@ -336,7 +336,11 @@ fn conduct(
         }
     };
     let window_service = match plan.train_batch {
-        Some(_) => Some(transport::create_stream(node, &run::window_service(&plan.run_id), 4)?),
+        Some(_) => Some(transport::create_stream(
+            node,
+            &run::window_service(&plan.run_id),
+            4,
+        )?),
         None => None,
     };
     let t0 = Instant::now();
@@ -391,9 +395,14 @@ fn conduct(
     shared.go.store(true, std::sync::atomic::Ordering::SeqCst);
 
     // Play: report progress, and notice a dead agent (or learner) within a second.
-    let mut trainer = plan.train_batch.map(|_| Trainer::Connecting { since: Instant::now() });
+    let mut trainer = plan.train_batch.map(|_| Trainer::Connecting {
+        since: Instant::now(),
+    });
     let window_pub = match &window_service {
-        Some(w) => Some(transport::stream_publisher(w, shm_schemas::training::WINDOW_END_WORDS)?),
+        Some(w) => Some(transport::stream_publisher(
+            w,
+            shm_schemas::training::WINDOW_END_WORDS,
+        )?),
         None => None,
     };
     let mut watched = agent_nodes.clone();
@@ -474,8 +483,15 @@ impl Trainer {
         threads: usize,
         window_pub: &transport::WordsPublisher,
     ) -> Result<(), String> {
-        use shm_schemas::training::{WEIGHTS_HEADER_BYTES, WEIGHTS_LAST, WEIGHTS_MAGIC, WindowEnd, WeightsHeader};
-        let state = std::mem::replace(self, Trainer::Connecting { since: Instant::now() });
+        use shm_schemas::training::{
+            WEIGHTS_HEADER_BYTES, WEIGHTS_LAST, WEIGHTS_MAGIC, WeightsHeader, WindowEnd,
+        };
+        let state = std::mem::replace(
+            self,
+            Trainer::Connecting {
+                since: Instant::now(),
+            },
+        );
         *self = match state {
             Trainer::Connecting { since } => {
                 match transport::open_bytes(node, &run::weights_service(&plan.run_id)) {
@@ -484,7 +500,11 @@ impl Trainer {
                             .subscriber_builder()
                             .create()
                             .map_err(transport::ctx("creating the weights subscriber"))?;
-                        Trainer::AwaitVersion { weights, _service: service, next: 0 }
+                        Trainer::AwaitVersion {
+                            weights,
+                            _service: service,
+                            next: 0,
+                        }
                     }
                     Err(_) if since.elapsed() > plan.hello_timeout => {
                         return Err(format!(
@@ -496,7 +516,11 @@ impl Trainer {
                     Err(_) => Trainer::Connecting { since },
                 }
             }
-            Trainer::AwaitVersion { weights, _service, next } => {
+            Trainer::AwaitVersion {
+                weights,
+                _service,
+                next,
+            } => {
                 let mut arrived = None;
                 while let Some(sample) = weights
                     .receive()
@@ -504,9 +528,12 @@ impl Trainer {
                 {
                     let bytes = sample.payload();
                     if bytes.len() < WEIGHTS_HEADER_BYTES {
-                        return Err("the learner sent a weights sample shorter than its header".into());
+                        return Err(
+                            "the learner sent a weights sample shorter than its header".into()
+                        );
                     }
-                    let h: WeightsHeader = bytemuck::pod_read_unaligned(&bytes[..WEIGHTS_HEADER_BYTES]);
+                    let h: WeightsHeader =
+                        bytemuck::pod_read_unaligned(&bytes[..WEIGHTS_HEADER_BYTES]);
                     if h.magic != WEIGHTS_MAGIC {
                         return Err("the learner sent a weights sample without its magic".into());
                     }
@@ -515,7 +542,11 @@ impl Trainer {
                 match arrived {
                     Some(h) if h.version == next && h.flags & WEIGHTS_LAST != 0 => {
                         shared.finish.store(true, Ordering::SeqCst);
-                        Trainer::AwaitVersion { weights, _service, next }
+                        Trainer::AwaitVersion {
+                            weights,
+                            _service,
+                            next,
+                        }
                     }
                     Some(h) if h.version == next => {
                         shared.window_published.store(0, Ordering::SeqCst);
@@ -524,7 +555,11 @@ impl Trainer {
                         shared.window_episodes.store(0, Ordering::SeqCst);
                         shared.window_fallbacks.store(0, Ordering::SeqCst);
                         shared.window.store(next, Ordering::SeqCst);
-                        Trainer::Open { weights, _service, version: next }
+                        Trainer::Open {
+                            weights,
+                            _service,
+                            version: next,
+                        }
                     }
                     Some(h) if h.version > next => {
                         return Err(format!(
@@ -532,10 +567,18 @@ impl Trainer {
                             h.version
                         ));
                     }
-                    _ => Trainer::AwaitVersion { weights, _service, next },
+                    _ => Trainer::AwaitVersion {
+                        weights,
+                        _service,
+                        next,
+                    },
                 }
             }
-            Trainer::Open { weights, _service, version } => {
+            Trainer::Open {
+                weights,
+                _service,
+                version,
+            } => {
                 if shared.threads_closed.load(Ordering::SeqCst) >= threads {
                     let end = WindowEnd {
                         version,
@@ -544,10 +587,21 @@ impl Trainer {
                         episodes: shared.window_episodes.load(Ordering::SeqCst),
                         fallbacks: shared.window_fallbacks.load(Ordering::SeqCst),
                     };
-                    transport::send_words(window_pub, bytemuck::cast_slice(std::slice::from_ref(&end)))?;
-                    Trainer::AwaitVersion { weights, _service, next: version + 1 }
+                    transport::send_words(
+                        window_pub,
+                        bytemuck::cast_slice(std::slice::from_ref(&end)),
+                    )?;
+                    Trainer::AwaitVersion {
+                        weights,
+                        _service,
+                        next: version + 1,
+                    }
                 } else {
-                    Trainer::Open { weights, _service, version }
+                    Trainer::Open {
+                        weights,
+                        _service,
+                        version,
+                    }
                 }
             }
         };

@@ -6,10 +6,10 @@ use crate::{Refusal, Rejections, RunPlan, SharedRun};
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use shm_schemas::run::{self, ACTION_WORDS, EVENT_OBS_READY, EVENT_STOP};
+use shm_schemas::training::{EPISODE_END_WORDS, EpisodeEnd};
 use shm_schemas::transport::{
     self, EventListener, EventNotifier, ShardSizes, WordsPublisher, WordsSubscriber,
 };
-use shm_schemas::training::{EPISODE_END_WORDS, EpisodeEnd};
 use shm_schemas::{ActionRecord, FLAG_BOUNDARY, ObsLayout, ObsWriter};
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
@@ -105,8 +105,11 @@ pub fn run_thread(
                     &run::boundary_service(&plan.run_id, shard),
                     sizes.max_outstanding,
                 )?;
-                let outcomes =
-                    transport::create_stream(&node, &run::outcomes_service(&plan.run_id, shard), 64)?;
+                let outcomes = transport::create_stream(
+                    &node,
+                    &run::outcomes_service(&plan.run_id, shard),
+                    64,
+                )?;
                 let ports = TrainingPorts {
                     boundary: transport::stream_publisher(&boundary, sizes.obs_words)?,
                     outcomes: transport::stream_publisher(
@@ -195,7 +198,9 @@ pub fn run_thread(
         if shared.aborted() || shared.finish.load(Ordering::SeqCst) {
             break;
         }
-        let window = plan.train_batch.map(|_| shared.window.load(Ordering::SeqCst));
+        let window = plan
+            .train_batch
+            .map(|_| shared.window.load(Ordering::SeqCst));
         // Step every world whose decisions were applied; send observations.
         let mut busy = false;
         let mut all_held = true;
@@ -207,10 +212,19 @@ pub fn run_thread(
                     slot.unsent = advance(plan, shared, slot, p.training.as_ref(), &mut result)?;
                 }
                 if slot.unsent {
-                    sent += offer(plan, shared, slot, &p.obs, p.training.as_ref(), window, &mut scratch)?;
+                    sent += offer(
+                        plan,
+                        shared,
+                        slot,
+                        &p.obs,
+                        p.training.as_ref(),
+                        window,
+                        &mut scratch,
+                    )?;
                 }
                 busy |= slot.episode.is_some();
-                all_held &= slot.episode.is_none() || (slot.unsent && slot.held_in.is_some() && slot.held_in == window);
+                all_held &= slot.episode.is_none()
+                    || (slot.unsent && slot.held_in.is_some() && slot.held_in == window);
             }
             if sent > 0 {
                 p.obs_ready

@@ -162,7 +162,9 @@ impl WindowData {
                         let reward = reader(block).header().prev_reward;
                         to_value.push(block.clone());
                         Some((reward, Tail::Compute(to_value.len() - 1)))
-                    } else if let Some(end) = self.ends.get(&(e, v)).filter(|x| x.decisions == last + 1) {
+                    } else if let Some(end) =
+                        self.ends.get(&(e, v)).filter(|x| x.decisions == last + 1)
+                    {
                         Some((end.final_reward, Tail::Done))
                     } else if let Some(b) = self
                         .boundary
@@ -183,7 +185,11 @@ impl WindowData {
             }
         }
         let refs: Vec<&Block> = to_value.iter().collect();
-        let computed = if refs.is_empty() { Vec::new() } else { values_of(&refs) };
+        let computed = if refs.is_empty() {
+            Vec::new()
+        } else {
+            values_of(&refs)
+        };
         let real = |x: f32| norm.map_or(x, |n| n.denormalize(x));
         let mut samples = Vec::new();
         for mut run in runs {
@@ -214,7 +220,11 @@ impl WindowData {
                 rewards.push(reader(&self.obs[&run.keys[i]]).header().prev_reward);
             }
             rewards.push(last_reward);
-            let values: Vec<f32> = run.keys.iter().map(|k| real(self.actions[k].value)).collect();
+            let values: Vec<f32> = run
+                .keys
+                .iter()
+                .map(|k| real(self.actions[k].value))
+                .collect();
             let (adv, ret) = gae(&rewards, &values, end, gamma, lambda);
             for (i, key) in run.keys.iter().enumerate() {
                 let a = self.actions[key];

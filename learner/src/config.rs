@@ -127,28 +127,77 @@ impl TrainConfig {
     }
 
     pub fn validate(&self) -> Result<(), TrainConfigError> {
-        fn range(field: &'static str, value: impl ToString, ok: bool, allowed: &'static str) -> Result<(), TrainConfigError> {
+        fn range(
+            field: &'static str,
+            value: impl ToString,
+            ok: bool,
+            allowed: &'static str,
+        ) -> Result<(), TrainConfigError> {
             if ok {
                 Ok(())
             } else {
-                Err(TrainConfigError::Range { field, value: value.to_string(), allowed })
+                Err(TrainConfigError::Range {
+                    field,
+                    value: value.to_string(),
+                    allowed,
+                })
             }
         }
         let c = self;
-        range("batch_decisions", c.batch_decisions, (1..=1_000_000).contains(&c.batch_decisions), "1..=1000000")?;
-        range("minibatch", c.minibatch, c.minibatch >= 1 && c.minibatch as u64 <= c.batch_decisions, "1..=batch_decisions")?;
+        range(
+            "batch_decisions",
+            c.batch_decisions,
+            (1..=1_000_000).contains(&c.batch_decisions),
+            "1..=1000000",
+        )?;
+        range(
+            "minibatch",
+            c.minibatch,
+            c.minibatch >= 1 && c.minibatch as u64 <= c.batch_decisions,
+            "1..=batch_decisions",
+        )?;
         range("epochs", c.epochs, (1..=100).contains(&c.epochs), "1..=100")?;
         range("clip", c.clip, c.clip > 0.0 && c.clip < 1.0, "(0, 1)")?;
-        range("value_coef", c.value_coef, (0.0..=100.0).contains(&c.value_coef), "0..=100")?;
+        range(
+            "value_coef",
+            c.value_coef,
+            (0.0..=100.0).contains(&c.value_coef),
+            "0..=100",
+        )?;
         if let Some(e) = c.entropy_coef {
             range("entropy_coef", e, (0.0..=1.0).contains(&e), "0..=1")?;
         }
         range("gamma", c.gamma, (0.0..=1.0).contains(&c.gamma), "0..=1")?;
-        range("gae_lambda", c.gae_lambda, (0.0..=1.0).contains(&c.gae_lambda), "0..=1")?;
-        range("lr_start", c.lr_start, c.lr_start > 0.0 && c.lr_start <= 1.0, "(0, 1]")?;
-        range("lr_end", c.lr_end, c.lr_end > 0.0 && c.lr_end <= 1.0, "(0, 1]")?;
-        range("max_grad_norm", c.max_grad_norm, c.max_grad_norm >= 0.0 && c.max_grad_norm.is_finite(), "0 (off) or above")?;
-        range("eval_episodes", c.eval_episodes, (1..=10_000).contains(&c.eval_episodes), "1..=10000")?;
+        range(
+            "gae_lambda",
+            c.gae_lambda,
+            (0.0..=1.0).contains(&c.gae_lambda),
+            "0..=1",
+        )?;
+        range(
+            "lr_start",
+            c.lr_start,
+            c.lr_start > 0.0 && c.lr_start <= 1.0,
+            "(0, 1]",
+        )?;
+        range(
+            "lr_end",
+            c.lr_end,
+            c.lr_end > 0.0 && c.lr_end <= 1.0,
+            "(0, 1]",
+        )?;
+        range(
+            "max_grad_norm",
+            c.max_grad_norm,
+            c.max_grad_norm >= 0.0 && c.max_grad_norm.is_finite(),
+            "0 (off) or above",
+        )?;
+        range(
+            "eval_episodes",
+            c.eval_episodes,
+            (1..=10_000).contains(&c.eval_episodes),
+            "1..=10000",
+        )?;
         Ok(())
     }
 }
@@ -171,11 +220,23 @@ mod tests {
 
     #[test]
     fn bad_fields_are_named_with_their_range() {
-        let e = TrainConfig::from_toml("clip = 1.5\n", "t.toml").unwrap_err().to_string();
-        assert_eq!(e, "training config field clip = 1.5 is out of range: allowed (0, 1)");
-        let e = TrainConfig::from_toml("minibatch = 5000\n", "t.toml").unwrap_err().to_string();
-        assert!(e.contains("minibatch = 5000") && e.contains("batch_decisions"), "{e}");
-        let e = TrainConfig::from_toml("epoch = 3\n", "t.toml").unwrap_err().to_string();
+        let e = TrainConfig::from_toml("clip = 1.5\n", "t.toml")
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            e,
+            "training config field clip = 1.5 is out of range: allowed (0, 1)"
+        );
+        let e = TrainConfig::from_toml("minibatch = 5000\n", "t.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("minibatch = 5000") && e.contains("batch_decisions"),
+            "{e}"
+        );
+        let e = TrainConfig::from_toml("epoch = 3\n", "t.toml")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("t.toml") && e.contains("epoch"), "{e}");
     }
 

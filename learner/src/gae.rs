@@ -126,18 +126,30 @@ mod tests {
         close(&ret, &[4.7]);
         // Two decisions: A_1 = 0 + 0.9*3 - 2 = 0.7; delta_0 = 1 + 0.9*2 - 1 = 1.8,
         // A_0 = 1.8 + 0.9*0.5*0.7 = 2.115.
-        let (adv, _) = gae(&[1.0, 0.0], &[1.0, 2.0], SequenceEnd::Bootstrap(3.0), 0.9, 0.5);
+        let (adv, _) = gae(
+            &[1.0, 0.0],
+            &[1.0, 2.0],
+            SequenceEnd::Bootstrap(3.0),
+            0.9,
+            0.5,
+        );
         close(&adv, &[2.115, 0.7]);
     }
 
     #[test]
     fn value_norm_learns_scale_and_inverts() {
-        let mut n = ValueNorm { beta: 0.5, ..ValueNorm::default() };
+        let mut n = ValueNorm {
+            beta: 0.5,
+            ..ValueNorm::default()
+        };
         assert_eq!(n.stats(), (0.0, 1.0));
         n.update(&[10.0, 30.0]);
         // One batch, debiased: mean 20, variance 100.
         let (m, s) = n.stats();
-        assert!((m - 20.0).abs() < 1e-9 && (s - 10.0).abs() < 1e-9, "{m} {s}");
+        assert!(
+            (m - 20.0).abs() < 1e-9 && (s - 10.0).abs() < 1e-9,
+            "{m} {s}"
+        );
         assert!((n.normalize(30.0) - 1.0).abs() < 1e-6);
         assert!((n.denormalize(n.normalize(17.5)) - 17.5).abs() < 1e-4);
     }

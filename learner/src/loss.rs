@@ -88,10 +88,13 @@ pub fn ppo_loss(net: &PolicyNet, part: &Part, c: Coefficients) -> (Tensor<1>, Te
     let value = out.value;
     let err = value.clone() - part.target.clone();
     let value_loss = if c.clip_value_loss {
-        let v_clip = part.old_value.clone()
-            + (value - part.old_value.clone()).clamp(-c.clip, c.clip);
+        let v_clip =
+            part.old_value.clone() + (value - part.old_value.clone()).clamp(-c.clip, c.clip);
         let err_clip = v_clip - part.target.clone();
-        err.clone().powf_scalar(2.0).max_pair(err_clip.powf_scalar(2.0)) * 0.5
+        err.clone()
+            .powf_scalar(2.0)
+            .max_pair(err_clip.powf_scalar(2.0))
+            * 0.5
     } else {
         err.powf_scalar(2.0) * 0.5
     };
@@ -105,7 +108,10 @@ pub fn ppo_loss(net: &PolicyNet, part: &Part, c: Coefficients) -> (Tensor<1>, Te
         value_loss: host(value_loss.sum()).iter().map(|&x| x as f64).sum(),
         entropy: host(entropy.sum()).iter().map(|&x| x as f64).sum(),
         approx_kl: lr.iter().map(|&l| (l as f64).exp_m1() - l as f64).sum(),
-        clipped: lr.iter().filter(|&&l| (l.exp() - 1.0).abs() > c.clip).count(),
+        clipped: lr
+            .iter()
+            .filter(|&&l| (l.exp() - 1.0).abs() > c.clip)
+            .count(),
         max_abs_log_ratio: lr.iter().fold(0.0f64, |m, &l| m.max(l.abs() as f64)),
     };
     (loss, terms)

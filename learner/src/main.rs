@@ -4,10 +4,10 @@
 //! `--out`.
 
 use clap::Parser;
+use learner::TrainConfig;
 use learner::buffer::Dropped;
 use learner::ppo::{Ppo, UpdateStats};
 use learner::source::{Source, SourceError};
-use learner::TrainConfig;
 use policy::Architecture;
 use serde::Serialize;
 use shm_schemas::training::WEIGHTS_LAST;
@@ -24,7 +24,11 @@ static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 pub const EVAL_SEED: u64 = 9_000_001;
 
 #[derive(Parser)]
-#[command(name = "learner", version, about = "PPO for skyfleet's shared policy over shared memory")]
+#[command(
+    name = "learner",
+    version,
+    about = "PPO for skyfleet's shared policy over shared memory"
+)]
 struct Args {
     #[arg(long)]
     run_id: String,
@@ -114,12 +118,24 @@ fn main() -> ExitCode {
     }
 }
 
-fn eval(arch: Architecture, flat: &[f32], world: &world::Config, episodes: u64) -> Result<world::EvalReport, String> {
+fn eval(
+    arch: Architecture,
+    flat: &[f32],
+    world: &world::Config,
+    episodes: u64,
+) -> Result<world::EvalReport, String> {
     let device = policy::device("cpu")?;
     let mut p = policy::NetPolicy::new(arch, None, device, 0).map_err(|e| e.to_string())?;
     p.load_flat(arch.index(), flat)?;
     let mut c = world::Controller::Posg(Box::new(p));
-    Ok(world::evaluate_with(world, &mut c, arch.name(), episodes, EVAL_SEED, |_| {}))
+    Ok(world::evaluate_with(
+        world,
+        &mut c,
+        arch.name(),
+        episodes,
+        EVAL_SEED,
+        |_| {},
+    ))
 }
 
 fn save(net: &policy::PolicyNet, path: &Path) -> Result<(), String> {
@@ -128,7 +144,11 @@ fn save(net: &policy::PolicyNet, path: &Path) -> Result<(), String> {
 
 fn train(args: &Args) -> Result<(), String> {
     let arch = Architecture::from_name(&args.policy).ok_or_else(|| {
-        format!("unknown network `{}`; known: {}", args.policy, Architecture::NAMES.join(", "))
+        format!(
+            "unknown network `{}`; known: {}",
+            args.policy,
+            Architecture::NAMES.join(", ")
+        )
     })?;
     let config = match &args.config {
         Some(p) => TrainConfig::from_file(p).map_err(|e| e.to_string())?,
@@ -138,25 +158,36 @@ fn train(args: &Args) -> Result<(), String> {
     std::fs::create_dir_all(args.out.join("checkpoints"))
         .map_err(|e| format!("creating {}: {e}", args.out.display()))?;
     let mut ppo = Ppo::new(arch, &device, config.clone(), args.init_seed, args.seed);
-    let mut source = Source::join(&args.run_id, policy::weights::count(&ppo.net)).map_err(|e| e.to_string())?;
+    let mut source =
+        Source::join(&args.run_id, policy::weights::count(&ppo.net)).map_err(|e| e.to_string())?;
     if source.meta.n_depots as usize > u16::MAX as usize {
         return Err("too many depots".into());
     }
-    let world_cfg = world::Config::from_toml(&source.meta.config_toml).map_err(|e| e.to_string())?;
+    let world_cfg =
+        world::Config::from_toml(&source.meta.config_toml).map_err(|e| e.to_string())?;
     let write = |name: &str, text: &str| {
         std::fs::write(args.out.join(name), text).map_err(|e| format!("writing {name}: {e}"))
     };
     write("train-config.toml", &config.to_toml())?;
     write("world.toml", &world_cfg.to_toml())?;
-    let mut jsonl = std::fs::File::create(args.out.join("metrics.jsonl")).map_err(|e| e.to_string())?;
-    let mut csv = csv::Writer::from_path(args.out.join("metrics.csv")).map_err(|e| e.to_string())?;
+    let mut jsonl =
+        std::fs::File::create(args.out.join("metrics.jsonl")).map_err(|e| e.to_string())?;
+    let mut csv =
+        csv::Writer::from_path(args.out.join("metrics.csv")).map_err(|e| e.to_string())?;
     let mut csv_header = false;
-    let mut events = learner::tensorboard::EventWriter::create(&args.out)
-        .map_err(|e| format!("creating the TensorBoard event file in {}: {e}", args.out.display()))?;
+    let mut events = learner::tensorboard::EventWriter::create(&args.out).map_err(|e| {
+        format!(
+            "creating the TensorBoard event file in {}: {e}",
+            args.out.display()
+        )
+    })?;
 
     let t0 = Instant::now();
     let (mut collect_s, mut update_s, mut publish_s) = (0.0, 0.0, 0.0);
-    let mut out = Outcome { policy: arch.name().into(), ..Outcome::default() };
+    let mut out = Outcome {
+        policy: arch.name().into(),
+        ..Outcome::default()
+    };
     save(&ppo.net, &args.out.join("initial.bpk"))?;
     source.publish(arch.index(), 0, 0, &policy::weights::flatten(&ppo.net))?;
     let mut best: Option<f64> = None;
@@ -172,7 +203,13 @@ fn train(args: &Args) -> Result<(), String> {
         let not_received = end.decisions.saturating_sub(data.obs.len() as u64);
         let c = &ppo.config;
         let (gamma, lambda) = (c.gamma, c.gae_lambda);
-        let batch = data.assemble(ppo.version, gamma, lambda, ppo.value_norm.as_ref(), |blocks| ppo.values(blocks));
+        let batch = data.assemble(
+            ppo.version,
+            gamma,
+            lambda,
+            ppo.value_norm.as_ref(),
+            |blocks| ppo.values(blocks),
+        );
         let collected = t.elapsed().as_secs_f64();
         collect_s += collected;
 
@@ -183,7 +220,12 @@ fn train(args: &Args) -> Result<(), String> {
 
         let t = Instant::now();
         let flat = policy::weights::flatten(&ppo.net);
-        source.publish(arch.index(), ppo.version, if last { WEIGHTS_LAST } else { 0 }, &flat)?;
+        source.publish(
+            arch.index(),
+            ppo.version,
+            if last { WEIGHTS_LAST } else { 0 },
+            &flat,
+        )?;
         publish_s += t.elapsed().as_secs_f64();
 
         out.updates += 1;
@@ -200,11 +242,22 @@ fn train(args: &Args) -> Result<(), String> {
             version: ppo.version,
             decisions: ppo.decisions,
             episodes: out.episodes,
-            fleet_reward: batch.episodes.iter().map(|e| e.fleet_reward as f64).sum::<f64>() / n_ep,
+            fleet_reward: batch
+                .episodes
+                .iter()
+                .map(|e| e.fleet_reward as f64)
+                .sum::<f64>()
+                / n_ep,
             fulfilment_pct: batch
                 .episodes
                 .iter()
-                .map(|e| if e.requests == 0 { 100.0 } else { 100.0 * e.delivered as f64 / e.requests as f64 })
+                .map(|e| {
+                    if e.requests == 0 {
+                        100.0
+                    } else {
+                        100.0 * e.delivered as f64 / e.requests as f64
+                    }
+                })
                 .sum::<f64>()
                 / n_ep,
             window_episodes: batch.episodes.len(),
@@ -229,7 +282,12 @@ fn train(args: &Args) -> Result<(), String> {
             }
         }
         if config.checkpoint_every > 0 && (out.updates % config.checkpoint_every == 0 || last) {
-            save(&ppo.net, &args.out.join(format!("checkpoints/v{:05}.bpk", ppo.version)))?;
+            save(
+                &ppo.net,
+                &args
+                    .out
+                    .join(format!("checkpoints/v{:05}.bpk", ppo.version)),
+            )?;
         }
         out.last_fleet_reward = row.fleet_reward;
         let line = serde_json::to_string(&row).expect("a row serialises");

@@ -65,12 +65,20 @@ pub fn normalize_advantages(adv: &mut [f32]) {
 }
 
 impl Ppo {
-    pub fn new(arch: Architecture, device: &Device, config: TrainConfig, init_seed: u64, seed: u64) -> Ppo {
+    pub fn new(
+        arch: Architecture,
+        device: &Device,
+        config: TrainConfig,
+        init_seed: u64,
+        seed: u64,
+    ) -> Ppo {
         let device = device.clone().autodiff();
         device.seed(init_seed);
         let net = PolicyNet::new(arch, &device);
         let parts = if policy::batch::on_cpu(&device) {
-            std::thread::available_parallelism().map_or(1, |n| n.get()).clamp(1, (config.minibatch / 8).max(1))
+            std::thread::available_parallelism()
+                .map_or(1, |n| n.get())
+                .clamp(1, (config.minibatch / 8).max(1))
         } else {
             1
         };
@@ -103,7 +111,11 @@ impl Ppo {
         let depots = batch.nodes[policy::batch::DEPOT];
         let d = &self.device;
         Part {
-            chosen: one_hot(&samples.iter().map(|s| s.depot).collect::<Vec<_>>(), depots, d),
+            chosen: one_hot(
+                &samples.iter().map(|s| s.depot).collect::<Vec<_>>(),
+                depots,
+                d,
+            ),
             old_log_prob: vector(samples.iter().map(|s| s.log_prob).collect(), d),
             advantage: vector(advantages.to_vec(), d),
             target: vector(targets.to_vec(), d),
@@ -131,12 +143,20 @@ impl Ppo {
         {
             let real: Vec<f32> = samples
                 .iter()
-                .map(|s| self.value_norm.as_ref().map_or(s.value, |n| n.denormalize(s.value)))
+                .map(|s| {
+                    self.value_norm
+                        .as_ref()
+                        .map_or(s.value, |n| n.denormalize(s.value))
+                })
                 .collect();
             let resid: Vec<f32> = returns.iter().zip(&real).map(|(r, v)| r - v).collect();
             let (_, sr) = mean_std(&returns);
             let (_, se) = mean_std(&resid);
-            stats.explained_variance = if sr > 0.0 { 1.0 - (se * se / (sr * sr)) as f64 } else { 0.0 };
+            stats.explained_variance = if sr > 0.0 {
+                1.0 - (se * se / (sr * sr)) as f64
+            } else {
+                0.0
+            };
         }
         if let Some(n) = &mut self.value_norm {
             n.update(&returns);
@@ -157,7 +177,13 @@ impl Ppo {
         for epoch in 0..c.epochs {
             // A keyed shuffle: the same run gives the same minibatches.
             for i in (1..order.len()).rev() {
-                let k = world::keyed::key(&[self.seed, 0x5050_4f00, self.version, epoch as u64, i as u64]);
+                let k = world::keyed::key(&[
+                    self.seed,
+                    0x5050_4f00,
+                    self.version,
+                    epoch as u64,
+                    i as u64,
+                ]);
                 order.swap(i, (k % (i as u64 + 1)) as usize);
             }
             for mb in order.chunks(c.minibatch) {
@@ -177,17 +203,18 @@ impl Ppo {
                         self.part(&refs[a..b], &tg[a..b], &adv[a..b], scale)
                     })
                     .collect();
-                let (mut grads, part_terms) = policy::train::minibatch_gradients_with(
-                    &self.net,
-                    &parts,
-                    |net, part| ppo_loss(net, part, coefs),
-                );
+                let (mut grads, part_terms) =
+                    policy::train::minibatch_gradients_with(&self.net, &parts, |net, part| {
+                        ppo_loss(net, part, coefs)
+                    });
                 if stats.minibatches == 0 {
-                    stats.acting_log_prob_gap =
-                        part_terms.iter().fold(0.0, |m, t| m.max(t.max_abs_log_ratio));
+                    stats.acting_log_prob_gap = part_terms
+                        .iter()
+                        .fold(0.0, |m, t| m.max(t.max_abs_log_ratio));
                 }
                 part_terms.iter().for_each(|t| terms.add(t));
-                grad_norm += policy::train::clip_global_norm(&self.net, &mut grads, c.max_grad_norm) as f64;
+                grad_norm +=
+                    policy::train::clip_global_norm(&self.net, &mut grads, c.max_grad_norm) as f64;
                 self.net = self.optim.step(lr, self.net.clone(), grads);
                 stats.minibatches += 1;
             }

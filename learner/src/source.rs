@@ -4,11 +4,15 @@
 //! window's buffer; and it publishes each policy version's weights.
 
 use crate::buffer::WindowData;
-use shm_schemas::run::{self, RunMeta};
-use shm_schemas::training::{EPISODE_END_WORDS, EpisodeEnd, WEIGHTS_HEADER_BYTES, WindowEnd, encode_weights};
-use shm_schemas::transport::{self, BytesPublisher, BytesService, Ipc, Liveness, WordsService, WordsSubscriber};
-use shm_schemas::{ActionRecord, LAYOUT_HASH, ObsReader, SCHEMA_VERSION};
 use iceoryx2::prelude::*;
+use shm_schemas::run::{self, RunMeta};
+use shm_schemas::training::{
+    EPISODE_END_WORDS, EpisodeEnd, WEIGHTS_HEADER_BYTES, WindowEnd, encode_weights,
+};
+use shm_schemas::transport::{
+    self, BytesPublisher, BytesService, Ipc, Liveness, WordsService, WordsSubscriber,
+};
+use shm_schemas::{ActionRecord, LAYOUT_HASH, ObsReader, SCHEMA_VERSION};
 use std::time::{Duration, Instant};
 
 struct ShardStreams {
@@ -59,10 +63,16 @@ impl From<String> for SourceError {
 
 fn read_meta(node: &Node<Ipc>, run_id: &str) -> Result<RunMeta, SourceError> {
     let daemon = [run::daemon_node(run_id)];
-    let service = transport::open_bytes_waiting(node, &run::meta_service(run_id), Duration::from_secs(60), || {
-        transport::liveness(&daemon)[0] == Liveness::Alive
-    })?;
-    let sub = service.subscriber_builder().create().map_err(transport::ctx("metadata subscriber"))?;
+    let service = transport::open_bytes_waiting(
+        node,
+        &run::meta_service(run_id),
+        Duration::from_secs(60),
+        || transport::liveness(&daemon)[0] == Liveness::Alive,
+    )?;
+    let sub = service
+        .subscriber_builder()
+        .create()
+        .map_err(transport::ctx("metadata subscriber"))?;
     let t0 = Instant::now();
     loop {
         if let Some(sample) = sub.receive().map_err(transport::ctx("reading metadata"))? {
@@ -72,7 +82,8 @@ fn read_meta(node: &Node<Ipc>, run_id: &str) -> Result<RunMeta, SourceError> {
         if t0.elapsed() > Duration::from_secs(30) {
             return Err(SourceError::Transport("no metadata within 30 s".into()));
         }
-        node.wait(Duration::from_millis(5)).map_err(|_| SourceError::Interrupted)?;
+        node.wait(Duration::from_millis(5))
+            .map_err(|_| SourceError::Interrupted)?;
     }
 }
 
@@ -82,8 +93,16 @@ impl Source {
     pub fn join(run_id: &str, n_params: usize) -> Result<Source, SourceError> {
         let node = transport::node(&run::learner_node(run_id))?;
         let meta = read_meta(&node, run_id)?;
-        if let Some(why) = run::check_schema(SCHEMA_VERSION, LAYOUT_HASH, meta.schema_version, meta.layout_hash) {
-            return Err(SourceError::Refused { run: meta.run_id, why });
+        if let Some(why) = run::check_schema(
+            SCHEMA_VERSION,
+            LAYOUT_HASH,
+            meta.schema_version,
+            meta.layout_hash,
+        ) {
+            return Err(SourceError::Refused {
+                run: meta.run_id,
+                why,
+            });
         }
         if !meta.trains {
             return Err(SourceError::Refused {
@@ -94,7 +113,9 @@ impl Source {
         let mut services = Vec::new();
         let mut shards = Vec::new();
         let sub = |s: &WordsService| -> Result<WordsSubscriber, String> {
-            s.subscriber_builder().create().map_err(transport::ctx("a learner subscriber"))
+            s.subscriber_builder()
+                .create()
+                .map_err(transport::ctx("a learner subscriber"))
         };
         for shard in 0..meta.shards {
             let open = |name: String| transport::open_words(&node, &name);
@@ -133,7 +154,13 @@ impl Source {
     }
 
     /// Publishes policy `version` (flag bits as in `shm_schemas::training`).
-    pub fn publish(&self, arch: u32, version: u64, flags: u32, params: &[f32]) -> Result<(), String> {
+    pub fn publish(
+        &self,
+        arch: u32,
+        version: u64,
+        flags: u32,
+        params: &[f32],
+    ) -> Result<(), String> {
         transport::send_bytes(&self.weights, &encode_weights(arch, version, flags, params))
     }
 
@@ -141,29 +168,47 @@ impl Source {
     fn drain(&mut self, data: &mut WindowData) -> Result<(), String> {
         let r = &mut self.received;
         for s in &self.shards {
-            while let Some(sample) = s.obs.receive().map_err(transport::ctx("receiving observations"))? {
+            while let Some(sample) = s
+                .obs
+                .receive()
+                .map_err(transport::ctx("receiving observations"))?
+            {
                 let words = sample.payload();
                 match ObsReader::new(bytemuck::cast_slice(words)) {
                     Ok(o) => {
                         let h = o.header();
                         r.observations += 1;
-                        if data.obs.insert((h.episode, h.vehicle, h.decision), words.to_vec()).is_some() {
+                        if data
+                            .obs
+                            .insert((h.episode, h.vehicle, h.decision), words.to_vec())
+                            .is_some()
+                        {
                             data.refused += 1;
                         }
                     }
                     Err(_) => data.refused += 1,
                 }
             }
-            while let Some(sample) = s.actions.receive().map_err(transport::ctx("receiving actions"))? {
+            while let Some(sample) = s
+                .actions
+                .receive()
+                .map_err(transport::ctx("receiving actions"))?
+            {
                 let words = sample.payload();
                 let whole = words.len() / run::ACTION_WORDS * run::ACTION_WORDS;
                 for a in bytemuck::cast_slice::<u64, ActionRecord>(&words[..whole]) {
                     r.actions += 1;
                     // The first answer stands, as in the daemon.
-                    data.actions.entry((a.episode, a.vehicle, a.decision)).or_insert(*a);
+                    data.actions
+                        .entry((a.episode, a.vehicle, a.decision))
+                        .or_insert(*a);
                 }
             }
-            while let Some(sample) = s.boundary.receive().map_err(transport::ctx("receiving boundary observations"))? {
+            while let Some(sample) = s
+                .boundary
+                .receive()
+                .map_err(transport::ctx("receiving boundary observations"))?
+            {
                 let words = sample.payload();
                 match ObsReader::new(bytemuck::cast_slice(words)) {
                     Ok(o) => {
@@ -174,7 +219,11 @@ impl Source {
                     Err(_) => data.refused += 1,
                 }
             }
-            while let Some(sample) = s.outcomes.receive().map_err(transport::ctx("receiving episode ends"))? {
+            while let Some(sample) = s
+                .outcomes
+                .receive()
+                .map_err(transport::ctx("receiving episode ends"))?
+            {
                 let words = sample.payload();
                 let whole = words.len() / EPISODE_END_WORDS * EPISODE_END_WORDS;
                 for e in bytemuck::cast_slice::<u64, EpisodeEnd>(&words[..whole]) {
@@ -193,10 +242,17 @@ impl Source {
         loop {
             // Late subscribers (the daemon, the agents) get the current
             // version from history once the publisher looks for them.
-            let _ = iceoryx2::port::update_connections::UpdateConnections::update_connections(&self.weights);
+            let _ = iceoryx2::port::update_connections::UpdateConnections::update_connections(
+                &self.weights,
+            );
             self.drain(&mut data)?;
-            if let Some(sample) = self.window.receive().map_err(transport::ctx("receiving a window end"))? {
-                let end: WindowEnd = bytemuck::pod_read_unaligned(bytemuck::cast_slice(sample.payload()));
+            if let Some(sample) = self
+                .window
+                .receive()
+                .map_err(transport::ctx("receiving a window end"))?
+            {
+                let end: WindowEnd =
+                    bytemuck::pod_read_unaligned(bytemuck::cast_slice(sample.payload()));
                 if end.version != version {
                     return Err(SourceError::Transport(format!(
                         "the daemon closed window {} while {version} was open",
@@ -217,7 +273,9 @@ impl Source {
                     }
                 }
             }
-            self.node.wait(Duration::from_micros(300)).map_err(|_| SourceError::Interrupted)?;
+            self.node
+                .wait(Duration::from_micros(300))
+                .map_err(|_| SourceError::Interrupted)?;
         }
     }
 }

@@ -16,7 +16,11 @@ pub fn crc32c(bytes: &[u8]) -> u32 {
             let mut c = i as u32;
             let mut k = 0;
             while k < 8 {
-                c = if c & 1 != 0 { 0x82F6_3B78 ^ (c >> 1) } else { c >> 1 };
+                c = if c & 1 != 0 {
+                    0x82F6_3B78 ^ (c >> 1)
+                } else {
+                    c >> 1
+                };
                 k += 1;
             }
             t[i] = c;
@@ -129,7 +133,10 @@ mod tests {
         let bytes = std::fs::read(&w.path).unwrap();
         // First record: the file version.
         let len = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
-        assert_eq!(u32::from_le_bytes(bytes[8..12].try_into().unwrap()), masked(crc32c(&bytes[..8])));
+        assert_eq!(
+            u32::from_le_bytes(bytes[8..12].try_into().unwrap()),
+            masked(crc32c(&bytes[..8]))
+        );
         let first = &bytes[12..12 + len];
         assert!(first.windows(13).any(|x| x == b"brain.Event:2"));
         let rest = &bytes[12 + len + 4..];
@@ -138,8 +145,16 @@ mod tests {
         // step 7, then summary { value { tag "a", simple_value 1.5 } }.
         assert_eq!(&e[9..11], &[0x10, 7]);
         let v = 1.5f32.to_le_bytes();
-        assert_eq!(&e[11..], &[0x2a, 10, 0x0a, 8, 0x0a, 1, b'a', 0x15, v[0], v[1], v[2], v[3]]);
-        assert_eq!(u32::from_le_bytes(rest[12 + len2..16 + len2].try_into().unwrap()), masked(crc32c(e)));
+        assert_eq!(
+            &e[11..],
+            &[
+                0x2a, 10, 0x0a, 8, 0x0a, 1, b'a', 0x15, v[0], v[1], v[2], v[3]
+            ]
+        );
+        assert_eq!(
+            u32::from_le_bytes(rest[12 + len2..16 + len2].try_into().unwrap()),
+            masked(crc32c(e))
+        );
         std::fs::remove_dir_all(&dir).ok();
     }
 }

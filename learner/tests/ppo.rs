@@ -5,11 +5,11 @@
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::GradientsParams;
 use burn::tensor::Tensor;
+use learner::TrainConfig;
 use learner::buffer::{Block, WindowData, reader};
 use learner::gae::{SequenceEnd, gae};
 use learner::loss::{Coefficients, Part, one_hot, ppo_loss, vector};
 use learner::ppo::{Ppo, normalize_advantages};
-use learner::TrainConfig;
 use policy::{Architecture, GraphBatch, PolicyNet};
 use shm_schemas::training::EpisodeEnd;
 use shm_schemas::{ActionRecord, ObsBuffer, ObsHeader};
@@ -34,7 +34,10 @@ fn blocks(n: usize) -> Vec<Block> {
                 out.push(bytemuck::cast_slice::<u8, u64>(b.bytes()).to_vec());
             }
             let t = w.time();
-            let acts: Vec<_> = d.iter().map(|&v| (v, Decision::Depot(((v + t) % cfg.world.depots) as u16))).collect();
+            let acts: Vec<_> = d
+                .iter()
+                .map(|&v| (v, Decision::Depot(((v + t) % cfg.world.depots) as u16)))
+                .collect();
             w.apply(&acts).unwrap();
         }
     }
@@ -53,12 +56,19 @@ fn seeded_net(arch: Architecture, device: &burn::tensor::Device, seed: u64) -> P
 }
 
 fn header_mut(b: &mut Block) -> &mut ObsHeader {
-    bytemuck::from_bytes_mut(&mut bytemuck::cast_slice_mut::<u64, u8>(b)[..std::mem::size_of::<ObsHeader>()])
+    bytemuck::from_bytes_mut(
+        &mut bytemuck::cast_slice_mut::<u64, u8>(b)[..std::mem::size_of::<ObsHeader>()],
+    )
 }
 
 fn rows(t: Tensor<2>) -> Vec<Vec<f32>> {
     let [_, n] = t.dims();
-    t.into_data().try_to_vec::<f32>().unwrap().chunks(n).map(|c| c.to_vec()).collect()
+    t.into_data()
+        .try_to_vec::<f32>()
+        .unwrap()
+        .chunks(n)
+        .map(|c| c.to_vec())
+        .collect()
 }
 
 #[test]
@@ -82,8 +92,15 @@ fn the_ppo_loss_is_the_hand_computed_one_with_entropy_over_unmasked_depots() {
     let shifts = [0.3f32, -0.3, 0.05, -0.02, 0.5, -0.5, 0.0, 0.08];
     let adv = [1.0f32, -1.0, 2.0, -2.0, 0.5, 1.5, -0.7, 0.2];
     let target = [0.5f32, -0.5, 1.0, 0.0, 2.0, -1.0, 0.3, 0.1];
-    let old: Vec<f32> = (0..8).map(|i| lp[i][chosen[i] as usize] + shifts[i]).collect();
-    let c = Coefficients { clip: 0.1, value: 5e-3, entropy: 1e-2, clip_value_loss: false };
+    let old: Vec<f32> = (0..8)
+        .map(|i| lp[i][chosen[i] as usize] + shifts[i])
+        .collect();
+    let c = Coefficients {
+        clip: 0.1,
+        value: 5e-3,
+        entropy: 1e-2,
+        clip_value_loss: false,
+    };
     let part = Part {
         chosen: one_hot(&chosen, lp[0].len(), &device),
         old_log_prob: vector(old.clone(), &device),
@@ -101,16 +118,26 @@ fn the_ppo_loss_is_the_hand_computed_one_with_entropy_over_unmasked_depots() {
         let a = adv[i] as f64;
         pg += (-a * r).max(-a * r.clamp(0.9, 1.1));
         clipped += ((r - 1.0).abs() > 0.1) as usize;
-        ent -= lp[i].iter().filter(|&&l| l > -1e8).map(|&l| (l as f64).exp() * l as f64).sum::<f64>();
+        ent -= lp[i]
+            .iter()
+            .filter(|&&l| l > -1e8)
+            .map(|&l| (l as f64).exp() * l as f64)
+            .sum::<f64>();
         vl += 0.5 * ((values[i] - target[i]) as f64).powi(2);
     }
     let expected = (pg - 1e-2 * ent + 5e-3 * vl) / 8.0;
     let got = loss.clone().into_scalar::<f32>() as f64;
-    assert!((got - expected).abs() < 1e-5, "loss {got} vs hand {expected}");
+    assert!(
+        (got - expected).abs() < 1e-5,
+        "loss {got} vs hand {expected}"
+    );
     assert!((terms.policy_loss - pg).abs() < 1e-5 && (terms.entropy - ent).abs() < 1e-4);
     assert!((terms.value_loss - vl).abs() < 1e-5);
     assert_eq!(terms.clipped, clipped);
-    assert!(clipped >= 2 && clipped <= 6, "the probe should clip some, not all: {clipped}");
+    assert!(
+        clipped >= 2 && clipped <= 6,
+        "the probe should clip some, not all: {clipped}"
+    );
     // Masked depots give finite gradients everywhere (no 0 * -inf).
     let grads = GradientsParams::from_grads(loss.backward(), &net);
     struct Finite<'a>(&'a GradientsParams, usize);
@@ -132,9 +159,17 @@ fn the_ppo_loss_is_the_hand_computed_one_with_entropy_over_unmasked_depots() {
     let before = policy::train::clip_global_norm(&net, &mut grads, f32::MAX);
     assert!(before > 0.0);
     let bound = before / 4.0;
-    assert_eq!(policy::train::clip_global_norm(&net, &mut grads, bound), before);
+    assert_eq!(
+        policy::train::clip_global_norm(&net, &mut grads, bound),
+        before
+    );
     let after = policy::train::clip_global_norm(&net, &mut grads, f32::MAX);
-    assert!((after - bound).abs() < 1e-4 * bound, "{after} vs the bound {bound}");
+    // torch's clip_grad_norm_: scaled by bound / (norm + 1e-6).
+    let expected = before * bound / (before + 1e-6);
+    assert!(
+        (after - expected).abs() < 1e-4 * expected,
+        "{after} vs {expected} (bound {bound})"
+    );
 }
 
 #[test]
@@ -159,7 +194,12 @@ fn the_clipped_value_loss_takes_the_larger_error() {
         batch,
         scale: 1.0,
     };
-    let c = Coefficients { clip: 0.1, value: 1.0, entropy: 0.0, clip_value_loss: true };
+    let c = Coefficients {
+        clip: 0.1,
+        value: 1.0,
+        entropy: 0.0,
+        clip_value_loss: true,
+    };
     let (_, terms) = ppo_loss(&net, &part, c);
     let hand: f64 = (0..3)
         .map(|i| {
@@ -167,7 +207,11 @@ fn the_clipped_value_loss_takes_the_larger_error() {
             0.5 * ((v[i] - target[i]).powi(2)).max((clipped - target[i]).powi(2)) as f64
         })
         .sum();
-    assert!((terms.value_loss - hand).abs() < 1e-5, "{} vs {hand}", terms.value_loss);
+    assert!(
+        (terms.value_loss - hand).abs() < 1e-5,
+        "{} vs {hand}",
+        terms.value_loss
+    );
 }
 
 #[test]
@@ -184,7 +228,16 @@ fn advantages_are_normalised_per_minibatch_as_by_hand() {
 }
 
 fn record(e: u64, v: u32, d: u32, value: f32, version: u32) -> ActionRecord {
-    ActionRecord { episode: e, vehicle: v, decision: d, depot: 1, log_prob: -1.0, value, policy_version: version, ..ActionRecord::default() }
+    ActionRecord {
+        episode: e,
+        vehicle: v,
+        decision: d,
+        depot: 1,
+        log_prob: -1.0,
+        value,
+        policy_version: version,
+        ..ActionRecord::default()
+    }
 }
 
 #[test]
@@ -202,7 +255,20 @@ fn a_window_joins_rewards_successors_boundaries_and_episode_ends() {
         w.obs.insert((0, 0, d), block(0, 0, d, r));
         w.actions.insert((0, 0, d), record(0, 0, d, 0.5, 3));
     }
-    w.ends.insert((0, 0), EpisodeEnd { episode: 0, vehicle: 0, decisions: 7, final_reward: 7.0, requests: 4, delivered: 3, fleet_reward: 20.0, n_vehicles: 6, ..EpisodeEnd::default() });
+    w.ends.insert(
+        (0, 0),
+        EpisodeEnd {
+            episode: 0,
+            vehicle: 0,
+            decisions: 7,
+            final_reward: 7.0,
+            requests: 4,
+            delivered: 3,
+            fleet_reward: 20.0,
+            n_vehicles: 6,
+            ..EpisodeEnd::default()
+        },
+    );
     // Vehicle 1: decisions 0, 1, cut by the boundary (decision 2 pending, earns 5).
     for d in 0..2 {
         w.obs.insert((0, 1, d), block(0, 1, d, 0.0));
@@ -227,7 +293,13 @@ fn a_window_joins_rewards_successors_boundaries_and_episode_ends() {
     assert_eq!(batch.dropped.no_successor, 1);
     assert_eq!(batch.samples.len(), 5);
     assert_eq!(batch.episodes.len(), 1);
-    let by = |v: u32| batch.samples.iter().filter(|s| s.key.1 == v).collect::<Vec<_>>();
+    let by = |v: u32| {
+        batch
+            .samples
+            .iter()
+            .filter(|s| s.key.1 == v)
+            .collect::<Vec<_>>()
+    };
     // Vehicle 0's first prev_reward (99) paid the previous window: ignored.
     let v0: Vec<f32> = by(0).iter().map(|s| s.reward).collect();
     assert_eq!(v0, [1.0, 2.0, 7.0]);
@@ -237,8 +309,16 @@ fn a_window_joins_rewards_successors_boundaries_and_episode_ends() {
     }
     let v1: Vec<f32> = by(1).iter().map(|s| s.reward).collect();
     assert_eq!(v1, [0.0, 5.0]);
-    let (adv, _) = gae(&[0.0, 5.0], &[1.0; 2], SequenceEnd::Bootstrap(10.0), 0.9, 0.8);
-    assert!((by(1)[1].advantage - adv[1]).abs() < 1e-6 && (by(1)[0].advantage - adv[0]).abs() < 1e-6);
+    let (adv, _) = gae(
+        &[0.0, 5.0],
+        &[1.0; 2],
+        SequenceEnd::Bootstrap(10.0),
+        0.9,
+        0.8,
+    );
+    assert!(
+        (by(1)[1].advantage - adv[1]).abs() < 1e-6 && (by(1)[0].advantage - adv[0]).abs() < 1e-6
+    );
     // Hand: A_1 = 5 + 0.9*10 - 1 = 13.
     assert!((adv[1] - 13.0).abs() < 1e-5);
 }
@@ -265,7 +345,10 @@ fn ppo_learns_to_choose_the_paying_depot() {
     let prob0 = |ppo: &Ppo| {
         let readers: Vec<_> = bs.iter().map(reader).collect();
         let outs = policy::forward_observations(&ppo.net, &readers, &ppo.device);
-        let p: Vec<f32> = outs.iter().flat_map(|o| o.rows().map(|(r, _)| r[0].exp()).collect::<Vec<_>>()).collect();
+        let p: Vec<f32> = outs
+            .iter()
+            .flat_map(|o| o.rows().map(|(r, _)| r[0].exp()).collect::<Vec<_>>())
+            .collect();
         p.iter().sum::<f32>() / p.len() as f32
     };
     let before = prob0(&ppo);
@@ -293,5 +376,8 @@ fn ppo_learns_to_choose_the_paying_depot() {
     }
     let after = prob0(&ppo);
     assert!(before < 0.3, "depot 0 starts as one of ten: {before}");
-    assert!(after > 0.85, "after training depot 0 has probability {after} (was {before})");
+    assert!(
+        after > 0.85,
+        "after training depot 0 has probability {after} (was {before})"
+    );
 }

@@ -49,7 +49,10 @@ fn observations(n: usize) -> Vec<ObsBuffer> {
 fn devices() -> Vec<(&'static str, Device)> {
     let mut d = vec![("cpu", policy::device("cpu").unwrap())];
     if std::env::var_os("SKYFLEET_BENCH_WGPU").is_some() {
-        d.push(("wgpu", policy::device("wgpu").expect("a build with --features gpu")));
+        d.push((
+            "wgpu",
+            policy::device("wgpu").expect("a build with --features gpu"),
+        ));
     }
     d
 }

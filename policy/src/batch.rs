@@ -5,8 +5,8 @@
 //! memory or not).
 
 use burn::tensor::{Device, Tensor, TensorData};
-use std::sync::Arc;
 use shm_schemas::{Edge, ObsReader};
+use std::sync::Arc;
 
 /// Node types of the encoder graph, in this order.
 pub const VEHICLE: usize = 0;
@@ -183,11 +183,16 @@ impl GraphBatch {
         }
         let build = |n_dst: usize, n_src: usize, graphs: &[&[Edge]]| -> Edges {
             match form {
-                EdgeForm::Host => Edges::Host(Arc::new(HostEdges::lists(bsz, n_dst, n_src, graphs))),
+                EdgeForm::Host => {
+                    Edges::Host(Arc::new(HostEdges::lists(bsz, n_dst, n_src, graphs)))
+                }
                 EdgeForm::Dense => {
                     let (bias, has_in) = dense(bsz, n_dst, n_src, graphs);
                     Edges::Dense {
-                        bias: Tensor::from_data(TensorData::new(bias, [bsz, 1, n_dst, n_src]), device),
+                        bias: Tensor::from_data(
+                            TensorData::new(bias, [bsz, 1, n_dst, n_src]),
+                            device,
+                        ),
                         has_in: Tensor::from_data(TensorData::new(has_in, [bsz, n_dst, 1]), device),
                     }
                 }
@@ -221,12 +226,20 @@ impl GraphBatch {
         let edges = [0, 1, 2, 3, 4].map(relation_edges);
         let ego: Vec<Vec<Edge>> = obs
             .iter()
-            .map(|o| (0..o.header().n_depots).map(|d| Edge { src: 0, dst: d }).collect())
+            .map(|o| {
+                (0..o.header().n_depots)
+                    .map(|d| Edge { src: 0, dst: d })
+                    .collect()
+            })
             .collect();
         let extra_edges = [
             self_loop(present[VEHICLE].clone(), nv),
             self_loop(present[DEPOT].clone(), nd),
-            build(nd, nv, &ego.iter().map(|g| g.as_slice()).collect::<Vec<_>>()),
+            build(
+                nd,
+                nv,
+                &ego.iter().map(|g| g.as_slice()).collect::<Vec<_>>(),
+            ),
         ];
         // The decoder graph: every present depot into g, into val, and into
         // every present depot; g into val.

@@ -102,7 +102,9 @@ impl HetLayer {
     /// `h[t]`: [B, N_t, F_t]; `edges[r]`: relation r's edges in the batch.
     pub fn forward(&self, h: &[Tensor<3>], edges: &[Edges]) -> Vec<Tensor<3>> {
         if edges.iter().all(|e| matches!(e, Edges::Host(_))) {
-            return (0..h.len()).map(|t| self.fused_update(t, h, edges)).collect();
+            return (0..h.len())
+                .map(|t| self.fused_update(t, h, edges))
+                .collect();
         }
         let mut sums: Vec<Option<Tensor<3>>> = vec![None; h.len()];
         let mut counts = vec![0usize; h.len()];

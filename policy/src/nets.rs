@@ -43,7 +43,10 @@ impl Architecture {
     ];
 
     pub fn from_name(name: &str) -> Option<Architecture> {
-        Self::NAMES.iter().position(|n| *n == name).map(|i| Self::ALL[i])
+        Self::NAMES
+            .iter()
+            .position(|n| *n == name)
+            .map(|i| Self::ALL[i])
     }
 
     pub fn name(self) -> &'static str {
@@ -57,7 +60,10 @@ impl Architecture {
 
     /// With the `-dself` relations.
     pub fn self_relations(self) -> bool {
-        matches!(self, Architecture::EncDecSelf | Architecture::EncDecMaskedSelf)
+        matches!(
+            self,
+            Architecture::EncDecSelf | Architecture::EncDecMaskedSelf
+        )
     }
 
     /// The index that names the network on the wire (`WeightsHeader::arch`).
@@ -198,12 +204,22 @@ impl PolicyNet {
     pub fn forward(&self, batch: &GraphBatch) -> PolicyOutput {
         let extra = self.architecture().self_relations();
         let encoder_edges: Vec<Edges> = if extra {
-            batch.edges.iter().chain(&batch.extra_edges).cloned().collect()
+            batch
+                .edges
+                .iter()
+                .chain(&batch.extra_edges)
+                .cloned()
+                .collect()
         } else {
             batch.edges.to_vec()
         };
         let decoder_edges: Vec<Edges> = if extra {
-            batch.decoder_edges.iter().chain([&batch.extra_edges[1]]).cloned().collect()
+            batch
+                .decoder_edges
+                .iter()
+                .chain([&batch.extra_edges[1]])
+                .cloned()
+                .collect()
         } else {
             batch.decoder_edges.to_vec()
         };
@@ -242,7 +258,8 @@ impl PolicyNet {
             let scores = match &self.score_scale {
                 None => leaky((q_d * q_g).sum_dim(2).squeeze_dim::<2>(2)),
                 Some(tau) => {
-                    let norm = |q: Tensor<3>| q.clone().powf_scalar(2.0).sum_dim(2).sqrt().clamp_min(1e-6);
+                    let norm =
+                        |q: Tensor<3>| q.clone().powf_scalar(2.0).sum_dim(2).sqrt().clamp_min(1e-6);
                     let cos = (q_d.clone() * q_g.clone()).sum_dim(2) / (norm(q_d) * norm(q_g));
                     leaky(cos.squeeze_dim::<2>(2) * tau.val().unsqueeze_dim::<2>(0))
                 }

@@ -17,8 +17,8 @@ pub mod transport;
 
 pub use layout::{ObsCapacity, ObsLayout, Section};
 pub use observation::{
-    DEPOT_FEATURES, Edge, FLAG_BOUNDARY, FLAG_MASK_FALLBACK, ObsBuffer, ObsHeader, ObsReader, ObsSectionsMut,
-    ObsWriter, PAYLOAD_FEATURES, SchemaError, VEHICLE_FEATURES,
+    DEPOT_FEATURES, Edge, FLAG_BOUNDARY, FLAG_MASK_FALLBACK, ObsBuffer, ObsHeader, ObsReader,
+    ObsSectionsMut, ObsWriter, PAYLOAD_FEATURES, SchemaError, VEHICLE_FEATURES,
 };
 
 /// Bumped whenever any byte of the wire layout changes meaning.

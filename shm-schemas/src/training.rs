@@ -151,12 +151,18 @@ mod tests {
         assert_eq!(back, params);
         let mut bad = bytes.clone();
         *bad.last_mut().unwrap() ^= 1;
-        assert!(matches!(decode_weights(&bad), Err(WeightsMessageError::Checksum { .. })));
+        assert!(matches!(
+            decode_weights(&bad),
+            Err(WeightsMessageError::Checksum { .. })
+        ));
         assert!(matches!(
             decode_weights(&bytes[..bytes.len() - 4]),
             Err(WeightsMessageError::Length { .. })
         ));
-        assert!(matches!(decode_weights(&bytes[..8]), Err(WeightsMessageError::Short(8))));
+        assert!(matches!(
+            decode_weights(&bytes[..8]),
+            Err(WeightsMessageError::Short(8))
+        ));
         let mut foreign = bytes;
         foreign[0] = b'X';
         assert_eq!(decode_weights(&foreign), Err(WeightsMessageError::Magic));

@@ -157,7 +157,10 @@ pub fn create_stream(node: &Node<Ipc>, name: &str, buffer: usize) -> Result<Word
         .map_err(ctx(format!("creating {name}")))
 }
 
-pub fn stream_publisher(service: &WordsService, max_words: usize) -> Result<WordsPublisher, String> {
+pub fn stream_publisher(
+    service: &WordsService,
+    max_words: usize,
+) -> Result<WordsPublisher, String> {
     service
         .publisher_builder()
         .initial_max_slice_len(max_words.max(1))
@@ -179,7 +182,11 @@ pub fn send_words(publisher: &WordsPublisher, words: &[u64]) -> Result<(), Strin
 
 /// The learner's weights: only the newest version matters, so history 1
 /// (a late joiner gets it) and safe overflow (a slow reader skips to it).
-pub fn create_weights(node: &Node<Ipc>, run_id: &str, readers: usize) -> Result<BytesService, String> {
+pub fn create_weights(
+    node: &Node<Ipc>,
+    run_id: &str,
+    readers: usize,
+) -> Result<BytesService, String> {
     let name = run::weights_service(run_id);
     node.service_builder(&service_name(&name)?)
         .publish_subscribe::<[u8]>()
