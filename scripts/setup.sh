@@ -12,6 +12,11 @@ if ! ls /usr/share/vulkan/icd.d/lvp_icd*.json >/dev/null 2>&1 || ! ldconfig -p |
   command -v apt-get >/dev/null || { echo "setup: no apt-get: install Mesa's Vulkan drivers (lavapipe) and libvulkan1 by hand" >&2; exit 1; }
   apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq mesa-vulkan-drivers libvulkan1 >/dev/null
 fi
+# The plots' text face (PNG curves and renders draw text with it).
+if [ ! -f /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] && [ -z "${SKYFLEET_FONT:-}" ]; then
+  command -v apt-get >/dev/null || { echo "setup: no apt-get: install the DejaVu fonts by hand or set SKYFLEET_FONT" >&2; exit 1; }
+  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq fonts-dejavu-core >/dev/null
+fi
 ICEORYX2_PY=0.10.0
 if ! .venv/bin/python -c "import iceoryx2, sys; sys.exit(0)" 2>/dev/null \
    || [ "$(.venv/bin/python -c 'import importlib.metadata as m; print(m.version("iceoryx2"))' 2>/dev/null)" != "$ICEORYX2_PY" ]; then

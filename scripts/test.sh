@@ -13,8 +13,7 @@ mkdir -p "$XDG_RUNTIME_DIR" && chmod 700 "$XDG_RUNTIME_DIR"
 cargo build --workspace --all-targets
 cargo test --workspace --all-targets
 # The GPU path: the same tests that need wgpu, built with the feature.
-# One feature set for the build and the run, so nothing builds twice; the
+# One invocation builds and runs them, so the GPU stack builds once; the
 # workspace's binaries (learner, agent-worker) get the feature too.
-cargo build --workspace --features gpu --tests
 cargo test --workspace --features gpu --test networks --test cli --test train -- \
   cpu_and_wgpu_agree network_policies_with_weights_and_devices on_the_gpu

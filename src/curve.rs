@@ -33,9 +33,64 @@ const COLOURS: [RGBColor; 4] = [
     RGBColor(214, 39, 40),
 ];
 
+/// The plots' text face: plotters draws bitmap text with ab_glyph from a
+/// TrueType file (Debian's fonts-dejavu-core, which scripts/setup.sh
+/// installs, or `SKYFLEET_FONT`), read once.
+pub fn register_font() -> Result<(), String> {
+    static DONE: std::sync::OnceLock<Result<(), String>> = std::sync::OnceLock::new();
+    DONE.get_or_init(|| {
+        let candidates = std::env::var_os("SKYFLEET_FONT")
+            .map(std::path::PathBuf::from)
+            .into_iter()
+            .chain(
+                [
+                    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+                    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+                    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+                ]
+                .map(std::path::PathBuf::from),
+            );
+        for path in candidates {
+            if let Ok(bytes) = std::fs::read(&path) {
+                // Registered for the life of the process.
+                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+                return plotters::style::register_font("sans-serif", FontStyle::Normal, bytes)
+                    .map_err(|_| format!("{} is not a TrueType font", path.display()));
+            }
+        }
+        Err(
+            "no font for the plots' text: install Debian's fonts-dejavu-core \
+             (./scripts/setup.sh does) or set SKYFLEET_FONT to a .ttf file"
+                .into(),
+        )
+    })
+    .clone()
+}
+
 /// Draws each named run's training-window reward (thin) and evaluation
-/// reward (points joined) on one chart, as SVG.
+/// reward (points joined) on one chart: PNG when `out` ends in `.png`,
+/// SVG otherwise.
 pub fn draw(runs: &[(String, Vec<(f64, f64, Option<f64>)>)], out: &Path) -> Result<(), String> {
+    register_font()?;
+    let size = (900, 560);
+    if out
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("png"))
+    {
+        plot(BitMapBackend::new(out, size).into_drawing_area(), runs, out)
+    } else {
+        plot(SVGBackend::new(out, size).into_drawing_area(), runs, out)
+    }
+}
+
+fn plot<DB: DrawingBackend>(
+    root: DrawingArea<DB, plotters::coord::Shift>,
+    runs: &[(String, Vec<(f64, f64, Option<f64>)>)],
+    out: &Path,
+) -> Result<(), String>
+where
+    DB::ErrorType: 'static,
+{
     let err = |e: &dyn std::fmt::Display| format!("drawing {}: {e}", out.display());
     let xmax = runs
         .iter()
@@ -50,7 +105,6 @@ pub fn draw(runs: &[(String, Vec<(f64, f64, Option<f64>)>)], out: &Path) -> Resu
     } else {
         (ymin.min(0.0), ymax * 1.05 + 1e-9)
     };
-    let root = SVGBackend::new(out, (900, 560)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(&e))?;
     let mut chart = ChartBuilder::on(&root)
         .caption("fleet reward during training", ("sans-serif", 20))

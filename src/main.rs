@@ -41,7 +41,7 @@ enum Command {
     /// Train a network with PPO over shared memory: env-daemon, W agent
     /// processes and the learner.
     Train(TrainArgs),
-    /// Draw the training curves of one or more runs into one SVG.
+    /// Draw the training curves of one or more runs into one PNG (or SVG).
     Curves(CurvesArgs),
 }
 
@@ -80,6 +80,10 @@ struct TrainArgs {
     /// Where metrics, the curve, checkpoints and weights go.
     #[arg(long, default_value = "runs/train")]
     out: PathBuf,
+    /// Continue the interrupted run in --out from its last checkpoint (the
+    /// same settings; its result equals an uninterrupted run's).
+    #[arg(long)]
+    resume: bool,
     /// Print exactly one JSON object on stdout.
     #[arg(long)]
     json: bool,
@@ -90,7 +94,8 @@ struct CurvesArgs {
     /// NAME=DIR pairs: each DIR holds a run's metrics.jsonl.
     #[arg(required = true)]
     runs: Vec<String>,
-    #[arg(long, default_value = "curves.svg")]
+    /// The chart: PNG for a .png name, SVG otherwise.
+    #[arg(long, default_value = "curves.png")]
     out: PathBuf,
 }
 
@@ -528,8 +533,23 @@ fn train(args: &TrainArgs) -> Result<(), String> {
             args.workers.max(1)
         ));
     }
+    let launch = train::Launch {
+        policy: args.policy.clone(),
+        world_args: world_args.clone(),
+        envs: args.envs,
+        seed: args.seed,
+        init_seed: args.init_seed,
+    };
+    let resume = if args.resume {
+        Some(train::resume_point(&args.out, &launch, args.envs)?)
+    } else {
+        train::fresh_out(&args.out, &launch)?;
+        None
+    };
     let plan = train::Training {
         world_args,
+        resume,
+        checkpoint_every: config.checkpoint_every,
         policy: args.policy.clone(),
         decisions: args.decisions,
         batch: config.batch_decisions,
@@ -546,7 +566,9 @@ fn train(args: &TrainArgs) -> Result<(), String> {
     bar.finish_and_clear();
     let result = result?;
     let rows = curve::read_metrics(&args.out.join("metrics.jsonl"))?;
-    curve::draw(&[(args.policy.clone(), rows)], &args.out.join("curve.svg"))?;
+    let runs = [(args.policy.clone(), rows)];
+    curve::draw(&runs, &args.out.join("curve.svg"))?;
+    curve::draw(&runs, &args.out.join("curve.png"))?;
     if args.json {
         println!("{result}");
         return Ok(());
@@ -574,13 +596,19 @@ fn train(args: &TrainArgs) -> Result<(), String> {
         "samples            published {} = used {} + dropped {}",
         result["published"], result["used"], result["dropped"]
     );
+    if let Some(v) = result["resumed_from_version"].as_u64() {
+        println!(
+            "resumed            from the checkpoint of version {v}; the {} decisions after it were played again",
+            result["decisions_redone"]
+        );
+    }
     println!(
         "last window reward {:.1}; best evaluation {:.1}",
         f("last_fleet_reward"),
         f("best_eval_fleet_reward")
     );
     println!(
-        "wrote              {} (metrics.csv, metrics.jsonl, curve.svg, final.bpk, best.bpk, checkpoints/)",
+        "wrote              {} (metrics.csv, metrics.jsonl, curve.png, curve.svg, final.bpk, best.bpk, checkpoints/)",
         args.out.display()
     );
     println!(

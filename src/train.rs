@@ -4,8 +4,9 @@
 
 use crate::rollout::{INTERRUPTED, binary, describe, end_run, fresh_run_id};
 use indicatif::ProgressBar;
+use serde::{Deserialize, Serialize};
 use std::io::BufRead;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::Ordering;
 use std::sync::mpsc;
@@ -14,6 +15,10 @@ use std::time::{Duration, Instant};
 pub struct Training {
     /// `--preset NAME` or `--config FILE`, for the daemon.
     pub world_args: Vec<String>,
+    /// The checkpoint version to continue from.
+    pub resume: Option<u64>,
+    /// Versions between checkpoints (the training config's).
+    pub checkpoint_every: u64,
     pub policy: String,
     pub decisions: u64,
     pub batch: u64,
@@ -24,6 +29,89 @@ pub struct Training {
     pub init_seed: u64,
     pub out: PathBuf,
     pub train_config: Option<PathBuf>,
+}
+
+/// What makes a run the same run: a resumed one must match the interrupted
+/// one's (`launch.json` in the run's folder). The number of workers may
+/// differ: the episodes do not depend on it.
+#[derive(Debug, PartialEq, Serialize, Deserialize)]
+pub struct Launch {
+    pub policy: String,
+    pub world_args: Vec<String>,
+    pub envs: u32,
+    pub seed: u64,
+    pub init_seed: u64,
+}
+
+const LAUNCH: &str = "launch.json";
+
+/// A fresh run in `out`: an earlier run's checkpoints there are removed, so
+/// a later `--resume` cannot mix two runs.
+pub fn fresh_out(out: &Path, launch: &Launch) -> Result<(), String> {
+    let checkpoints = out.join("checkpoints");
+    if checkpoints.exists() {
+        std::fs::remove_dir_all(&checkpoints)
+            .map_err(|e| format!("removing {}: {e}", checkpoints.display()))?;
+    }
+    std::fs::create_dir_all(out).map_err(|e| format!("creating {}: {e}", out.display()))?;
+    std::fs::write(
+        out.join(LAUNCH),
+        serde_json::to_string_pretty(launch).expect("a launch serialises"),
+    )
+    .map_err(|e| format!("writing {}: {e}", out.join(LAUNCH).display()))
+}
+
+/// The newest whole checkpoint of the run in `out` (the learner's state and
+/// every world's), after checking that `launch` is that run's.
+pub fn resume_point(out: &Path, launch: &Launch, envs: u32) -> Result<u64, String> {
+    let path = out.join(LAUNCH);
+    let text = std::fs::read_to_string(&path).map_err(|e| {
+        format!(
+            "--resume: {}: {e}; is {} a training run's folder?",
+            path.display(),
+            out.display()
+        )
+    })?;
+    let before: Launch = serde_json::from_str(&text)
+        .map_err(|e| format!("--resume: {} is not a launch record: {e}", path.display()))?;
+    let differs = [
+        ("--policy", before.policy != launch.policy),
+        ("--preset/--world", before.world_args != launch.world_args),
+        ("--envs", before.envs != launch.envs),
+        ("--seed", before.seed != launch.seed),
+        ("--init-seed", before.init_seed != launch.init_seed),
+    ];
+    if let Some((flag, _)) = differs.iter().find(|(_, d)| *d) {
+        return Err(format!(
+            "--resume: {flag} differs from the interrupted run's ({}); resume with the same settings",
+            path.display()
+        ));
+    }
+    let dir = out.join("checkpoints");
+    let whole = |v: u64| {
+        let f = learner::checkpoint::folder(&dir, v);
+        f.join("learner.json").is_file()
+            && (0..envs).all(|w| f.join(format!("world-{w}.json")).is_file())
+    };
+    let mut versions: Vec<u64> = std::fs::read_dir(&dir)
+        .map(|d| {
+            d.filter_map(|e| {
+                e.ok()?
+                    .file_name()
+                    .to_str()?
+                    .strip_prefix('v')?
+                    .parse()
+                    .ok()
+            })
+            .collect()
+        })
+        .unwrap_or_default();
+    versions.sort_unstable();
+    versions
+        .into_iter()
+        .rev()
+        .find(|&v| whole(v))
+        .ok_or_else(|| format!("--resume: no whole checkpoint in {}", dir.display()))
 }
 
 /// A line of the learner's stdout, as the launcher reads it.
@@ -59,6 +147,15 @@ pub fn run(
         .args(["--seed", &t.seed.to_string(), "--policy-name", &t.policy])
         .args(["--train-batch", &t.batch.to_string()])
         .stdout(Stdio::null());
+    if t.checkpoint_every > 0 {
+        daemon
+            .arg("--checkpoint-dir")
+            .arg(t.out.join("checkpoints"))
+            .args(["--checkpoint-every", &t.checkpoint_every.to_string()]);
+    }
+    if let Some(v) = t.resume {
+        daemon.args(["--resume-version", &v.to_string()]);
+    }
     children.push(("env-daemon".into(), spawn(&mut daemon, "env-daemon")?));
     let started = (|| -> Result<mpsc::Receiver<LearnerLine>, String> {
         let worker = binary("agent-worker")?;
@@ -96,6 +193,9 @@ pub fn run(
             .stdout(Stdio::piped());
         if let Some(c) = &t.train_config {
             learner.arg("--config").arg(c);
+        }
+        if let Some(v) = t.resume {
+            learner.args(["--resume-version", &v.to_string()]);
         }
         let mut child = spawn(&mut learner, "the learner")?;
         let stdout = child.stdout.take().expect("piped");

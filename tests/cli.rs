@@ -330,3 +330,68 @@ fn the_protocol_doc_and_the_python_agent_name_the_layout_hash() {
     );
     assert!(agent.contains(&format!("SCHEMA_VERSION = {}", shm_schemas::SCHEMA_VERSION)));
 }
+
+#[test]
+fn curves_draws_several_runs_into_one_png_and_svg() {
+    let dir = std::env::temp_dir().join(format!("skyfleet-curves-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    for (name, slope) in [("a", 1.0), ("b", 2.0)] {
+        let run = dir.join(name);
+        std::fs::create_dir_all(&run).unwrap();
+        let rows: String = (1..=20)
+            .map(|u| {
+                let eval = if u % 5 == 0 {
+                    format!("{}", slope * u as f64 + 3.0)
+                } else {
+                    "null".into()
+                };
+                format!(
+                    "{{\"decisions\":{},\"fleet_reward\":{},\"eval_fleet_reward\":{eval}}}\n",
+                    u * 1200,
+                    slope * u as f64
+                )
+            })
+            .collect();
+        std::fs::write(run.join("metrics.jsonl"), rows).unwrap();
+    }
+    let runs = [
+        format!("first={}", dir.join("a").display()),
+        format!("second={}", dir.join("b").display()),
+    ];
+    let png = dir.join("curves.png");
+    let out = skyfleet(&["curves", &runs[0], &runs[1], "--out", png.to_str().unwrap()]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let bytes = std::fs::read(&png).unwrap();
+    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+    // IHDR: width and height, big-endian, after the chunk's length and type.
+    assert_eq!(&bytes[12..16], b"IHDR");
+    assert_eq!(u32::from_be_bytes(bytes[16..20].try_into().unwrap()), 900);
+    assert_eq!(u32::from_be_bytes(bytes[20..24].try_into().unwrap()), 560);
+    assert!(bytes.len() > 10_000, "a drawn chart, not a blank one");
+
+    let svg = dir.join("curves.svg");
+    let out = skyfleet(&["curves", &runs[0], &runs[1], "--out", svg.to_str().unwrap()]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = std::fs::read_to_string(&svg).unwrap();
+    for label in ["first (evaluation", "second (training", "decisions"] {
+        assert!(text.contains(label), "{label} missing");
+    }
+
+    // A run without metrics is named.
+    let missing = format!("third={}", dir.join("c").display());
+    let out = skyfleet(&["curves", &missing, "--out", png.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("metrics.jsonl"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

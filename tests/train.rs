@@ -106,6 +106,7 @@ fn a_short_training_run_learns_and_accounts_for_every_sample() {
         "metrics.csv",
         "metrics.jsonl",
         "curve.svg",
+        "curve.png",
         "final.bpk",
         "best.bpk",
         "initial.bpk",
@@ -202,31 +203,85 @@ fn pids_of(needle: &str) -> Vec<i32> {
     out
 }
 
+/// The fields of a metrics row that do not measure time.
+fn untimed(row: &Value) -> Value {
+    let mut row = row.clone();
+    let o = row.as_object_mut().unwrap();
+    o.retain(|k, _| !k.ends_with("_s") && !k.ends_with("per_s"));
+    row
+}
+
+fn tensorboard_steps(dir: &Path) -> Vec<u64> {
+    let python = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
+    let read = Command::new(&python)
+        .arg("-c")
+        .arg(
+            "import sys\n\
+             from tensorboard.backend.event_processing.event_accumulator import EventAccumulator\n\
+             a = EventAccumulator(sys.argv[1]); a.Reload()\n\
+             print(' '.join(str(s.step) for s in a.Scalars('train/fleet_reward')))",
+        )
+        .arg(dir)
+        .output()
+        .unwrap();
+    assert!(
+        read.status.success(),
+        "{}",
+        String::from_utf8_lossy(&read.stderr)
+    );
+    String::from_utf8_lossy(&read.stdout)
+        .split_whitespace()
+        .map(|x| x.parse().unwrap())
+        .collect()
+}
+
+/// A learner killed mid-run stops the run with its name; `--resume` goes on
+/// from the last checkpoint and ends exactly where the uninterrupted run
+/// ends (the same weights to the bit, the same metrics), with another
+/// number of workers.
 #[test]
-fn a_killed_learner_stops_the_run_with_its_name() {
+fn a_killed_learner_stops_the_run_and_resume_ends_as_if_uninterrupted() {
     let dir = scratch("kill");
-    let cfg = small_config(&dir);
+    let cfg = dir.join("train.toml");
+    std::fs::write(
+        &cfg,
+        "batch_decisions = 240\nminibatch = 48\nepochs = 2\nlr_start = 1e-3\nlr_end = 1e-4\n\
+         lr_decay_decisions = 1920\neval_every = 3\neval_episodes = 2\ncheckpoint_every = 2\n",
+    )
+    .unwrap();
+    let train = |out_dir: &Path, workers: &str| {
+        let mut c = skyfleet();
+        c.args(["train", "--preset", "train-oneshot", "--policy", "hetgcn"])
+            .args(["--decisions", "1920", "--envs", "4", "--seed", "3"])
+            .args(["--workers", workers, "--json", "--config"])
+            .arg(&cfg)
+            .arg("--out")
+            .arg(out_dir);
+        c
+    };
+    let whole = dir.join("whole");
+    let out = train(&whole, "1").output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+
     let out_dir = dir.join("run");
-    let child = skyfleet()
-        .args(["train", "--preset", "train-oneshot", "--policy", "hetgcn"])
-        .args(["--decisions", "1000000", "--envs", "4", "--json"])
-        .arg("--config")
-        .arg(&cfg)
-        .arg("--out")
-        .arg(&out_dir)
+    let child = train(&out_dir, "1")
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    // Once an update is logged, kill the learner.
+    // Once the first checkpoint is whole, kill the learner.
     let t0 = Instant::now();
-    let metrics = out_dir.join("metrics.jsonl");
-    while std::fs::read_to_string(&metrics).map_or(true, |t| t.lines().count() < 1) {
+    let checkpoint = out_dir.join("checkpoints/v00002/learner.json");
+    while !checkpoint.is_file() {
         assert!(
             t0.elapsed() < Duration::from_secs(120),
-            "no update within 120 s"
+            "no checkpoint within 120 s"
         );
-        std::thread::sleep(Duration::from_millis(50));
+        std::thread::sleep(Duration::from_millis(10));
     }
     let pattern = format!("--out {}", out_dir.display());
     let pids: Vec<i32> = pids_of(&pattern)
@@ -261,6 +316,75 @@ fn a_killed_learner_stops_the_run_with_its_name() {
         left.is_empty(),
         "services of run {run_id} left behind: {left:?}"
     );
+
+    // Another seed is not the same run.
+    let refused = skyfleet()
+        .args(["train", "--preset", "train-oneshot", "--policy", "hetgcn"])
+        .args([
+            "--decisions",
+            "1920",
+            "--envs",
+            "4",
+            "--seed",
+            "4",
+            "--resume",
+        ])
+        .arg("--config")
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&out_dir)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success() && err.contains("--seed"), "{err}");
+
+    let out = train(&out_dir, "2").arg("--resume").output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let from = r["resumed_from_version"].as_u64().unwrap();
+    assert!(from >= 2 && from % 2 == 0, "{r}");
+    let weights = |d: &Path| {
+        let device = policy::device("cpu").unwrap();
+        let net = policy::PolicyNet::new(policy::Architecture::HetGcn, &device);
+        policy::weights::flatten(&policy::load_weights(net, &d.join("final.bpk")).unwrap())
+    };
+    let (resumed, uninterrupted) = (weights(&out_dir), weights(&whole));
+    let gap = resumed
+        .iter()
+        .zip(&uninterrupted)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(
+        resumed == uninterrupted,
+        "the resumed run's weights are the uninterrupted run's (largest gap {gap})"
+    );
+    let rows = |d: &Path| -> Vec<Value> {
+        std::fs::read_to_string(d.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| untimed(&serde_json::from_str(l).unwrap()))
+            .collect()
+    };
+    assert_eq!(rows(&out_dir), rows(&whole));
+    let whole_r: Value =
+        serde_json::from_str(&std::fs::read_to_string(whole.join("result.json")).unwrap()).unwrap();
+    for k in [
+        "published",
+        "used",
+        "dropped",
+        "episodes",
+        "best_eval_fleet_reward",
+    ] {
+        assert_eq!(r[k], whole_r[k], "{k}");
+    }
+    // TensorBoard sees one point per update, its steps increasing.
+    let steps = tensorboard_steps(&out_dir);
+    assert_eq!(steps.len(), 8, "{steps:?}");
+    assert!(steps.windows(2).all(|w| w[0] < w[1]), "{steps:?}");
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -7,6 +7,7 @@
 //! every service, publish the run's metadata, wait for one hello per shard
 //! and check it, then play; at the end notify STOP on every shard.
 
+pub mod checkpoint;
 pub mod shard;
 
 use serde::Serialize;
@@ -40,9 +41,18 @@ pub struct RunPlan {
     /// A training run: decisions per window (synchronous PPO's batch). The
     /// daemon then plays episodes until the learner's last version.
     pub train_batch: Option<u64>,
+    /// Training: where world states are checkpointed.
+    pub checkpoint: Option<checkpoint::CheckpointPlan>,
+    /// Training: the checkpoint this run continues from.
+    pub resume: Option<checkpoint::Resumed>,
 }
 
 impl RunPlan {
+    /// Training: the first window (policy version) this run plays.
+    pub fn first_window(&self) -> u64 {
+        self.resume.as_ref().map_or(0, |r| r.version)
+    }
+
     pub fn meta(&self) -> RunMeta {
         RunMeta {
             run_id: self.run_id.clone(),
@@ -235,6 +245,8 @@ impl RunPlan {
             busy_poll: false,
             pretend_layout_hash: None,
             train_batch: None,
+            checkpoint: None,
+            resume: None,
         })
     }
 }
@@ -503,7 +515,7 @@ impl Trainer {
                         Trainer::AwaitVersion {
                             weights,
                             _service: service,
-                            next: 0,
+                            next: plan.first_window(),
                         }
                     }
                     Err(_) if since.elapsed() > plan.hello_timeout => {

@@ -51,6 +51,16 @@ struct Args {
     /// then played until the learner publishes its last version.
     #[arg(long)]
     train_batch: Option<u64>,
+    /// Training: write every world's state into DIR/vNNNNN/ at the close of
+    /// each window after which the learner checkpoints.
+    #[arg(long, requires = "train_batch")]
+    checkpoint_dir: Option<PathBuf>,
+    /// Training: the learner's checkpoint interval, in versions.
+    #[arg(long, default_value_t = 25)]
+    checkpoint_every: u64,
+    /// Training: continue from the checkpoint of this version in --checkpoint-dir.
+    #[arg(long, requires = "checkpoint_dir")]
+    resume_version: Option<u64>,
     /// Test hook: announce a different layout hash.
     #[arg(long, hide = true)]
     pretend_layout_hash: Option<u64>,
@@ -92,6 +102,21 @@ fn main() -> ExitCode {
         }
         plan.train_batch = Some(batch);
         plan.episodes = u64::MAX;
+    }
+    if let Some(dir) = &a.checkpoint_dir {
+        plan.checkpoint = Some(env_daemon::checkpoint::CheckpointPlan {
+            dir: dir.clone(),
+            every: a.checkpoint_every,
+        });
+        if let Some(v) = a.resume_version {
+            match env_daemon::checkpoint::load(dir, v, plan.worlds, &plan.config) {
+                Ok(r) => plan.resume = Some(r),
+                Err(e) => {
+                    eprintln!("env-daemon: {e}");
+                    return ExitCode::from(2);
+                }
+            }
+        }
     }
     let result = env_daemon::run(&plan, |done| println!("progress {done}"));
     match result {

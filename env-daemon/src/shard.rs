@@ -2,6 +2,7 @@
 //! out and action streams in. A world waits only for its own vehicles'
 //! actions; whichever world is answered first moves on first.
 
+use crate::checkpoint::{self, WorldState};
 use crate::{Refusal, Rejections, RunPlan, SharedRun};
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
@@ -136,20 +137,8 @@ pub fn run_thread(
                 .map_err(transport::ctx("actions subscriber"))?,
             slots: worlds
                 .iter()
-                .map(|&id| Slot {
-                    id,
-                    world: World::new(plan.config.clone()),
-                    episode: None,
-                    outstanding: Vec::new(),
-                    answered: 0,
-                    sent_at: Instant::now(),
-                    ready: true,
-                    unsent: false,
-                    held_in: None,
-                    played: 0,
-                    in_window: (crate::NO_WINDOW, 0),
-                })
-                .collect(),
+                .map(|&id| new_slot(plan, id))
+                .collect::<Result<_, _>>()?,
         };
         listeners.push(
             actions_ready
@@ -239,6 +228,24 @@ pub fn run_thread(
             if w == crate::NO_WINDOW || all_held {
                 if all_held && closed_for != Some(w) {
                     closed_for = Some(w);
+                    // The learner's checkpoint of version w + 1 pairs with
+                    // these worlds; they are on disk before the window closes.
+                    if let Some(c) = &plan.checkpoint {
+                        if c.every > 0 && (w + 1) % c.every == 0 {
+                            for slot in ports.iter().flat_map(|p| &p.slots) {
+                                checkpoint::save(
+                                    &c.dir,
+                                    w + 1,
+                                    &WorldState {
+                                        world: slot.id,
+                                        episode: slot.episode,
+                                        played: slot.played,
+                                        snapshot: slot.world.snapshot(),
+                                    },
+                                )?;
+                            }
+                        }
+                    }
                     shared.threads_closed.fetch_add(1, Ordering::SeqCst);
                 }
                 // Waiting for the learner's next version: look again shortly.
@@ -319,6 +326,46 @@ pub fn run_thread(
             .notify_with_custom_event_id(EventId::new(EVENT_STOP));
     }
     Ok(result)
+}
+
+/// A world's slot: fresh, or as a resumed run's checkpoint left it (at an
+/// active timestep, its deciders' observations not yet sent).
+fn new_slot(plan: &RunPlan, id: u32) -> Result<Slot, String> {
+    let mut slot = Slot {
+        id,
+        world: World::new(plan.config.clone()),
+        episode: None,
+        outstanding: Vec::new(),
+        answered: 0,
+        sent_at: Instant::now(),
+        ready: true,
+        unsent: false,
+        held_in: None,
+        played: 0,
+        in_window: (crate::NO_WINDOW, 0),
+    };
+    let Some(state) = plan.resume.as_ref().and_then(|r| r.worlds.get(&id)) else {
+        return Ok(slot);
+    };
+    slot.world = World::restore(plan.config.clone(), state.snapshot.clone())
+        .map_err(|e| format!("world {id}: {e}"))?;
+    slot.episode = state.episode;
+    slot.played = state.played;
+    if state.episode.is_some() {
+        slot.outstanding = slot
+            .world
+            .deciders()
+            .iter()
+            .map(|&vehicle| Outstanding {
+                vehicle,
+                decision: 0,
+                answer: None,
+            })
+            .collect();
+        slot.ready = false;
+        slot.unsent = true;
+    }
+    Ok(slot)
 }
 
 /// The fallback for a missing or refused action: the vehicle's nearest

@@ -8,6 +8,7 @@
 //! epochs of minibatches ([`ppo`], [`loss`]) -> publish ([`source::Source::publish`]).
 
 pub mod buffer;
+pub mod checkpoint;
 pub mod config;
 pub mod gae;
 pub mod loss;

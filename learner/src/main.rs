@@ -9,7 +9,7 @@ use learner::buffer::Dropped;
 use learner::ppo::{Ppo, UpdateStats};
 use learner::source::{Source, SourceError};
 use policy::Architecture;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use shm_schemas::training::WEIGHTS_LAST;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -53,6 +53,21 @@ struct Args {
     /// Where metrics, checkpoints and weights go.
     #[arg(long)]
     out: PathBuf,
+    /// Continue from the checkpoint of this version in OUT/checkpoints (the
+    /// daemon resumes from the same one).
+    #[arg(long)]
+    resume_version: Option<u64>,
+}
+
+/// What a checkpoint keeps of the loop's own state.
+#[derive(Default, Serialize, Deserialize)]
+struct Progress {
+    outcome: Outcome,
+    best: Option<f64>,
+    collect_s: f64,
+    update_s: f64,
+    publish_s: f64,
+    wall_s: f64,
 }
 
 /// One line of metrics.jsonl (and a row of metrics.csv), per update.
@@ -80,7 +95,7 @@ struct Row {
     eval_fulfilment_pct: Option<f64>,
 }
 
-#[derive(Debug, Default, Serialize)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
 struct Outcome {
     policy: String,
     updates: u64,
@@ -105,6 +120,10 @@ struct Outcome {
     best_weights: Option<String>,
     best_eval_fleet_reward: Option<f64>,
     last_fleet_reward: f64,
+    /// The checkpoint this run was resumed from, and the decisions of the
+    /// interrupted run after it (trained again, from the same worlds).
+    resumed_from_version: Option<u64>,
+    decisions_redone: u64,
 }
 
 fn main() -> ExitCode {
@@ -138,6 +157,27 @@ fn eval(
     ))
 }
 
+/// A metrics file: new, or (resuming) its first `keep` lines, to append to.
+fn open_metrics(path: &Path, resumed: bool, keep: usize) -> Result<std::fs::File, String> {
+    let err = |e: std::io::Error| format!("{}: {e}", path.display());
+    if !resumed {
+        return std::fs::File::create(path).map_err(err);
+    }
+    let text = std::fs::read_to_string(path).map_err(err)?;
+    let kept: String = text.split_inclusive('\n').take(keep).collect();
+    if kept.split_inclusive('\n').count() < keep {
+        return Err(format!(
+            "resuming: {} holds fewer rows than the checkpoint's updates",
+            path.display()
+        ));
+    }
+    std::fs::write(path, kept).map_err(err)?;
+    std::fs::OpenOptions::new()
+        .append(true)
+        .open(path)
+        .map_err(err)
+}
+
 fn save(net: &policy::PolicyNet, path: &Path) -> Result<(), String> {
     policy::save_weights(net, path).map_err(|e| e.to_string())
 }
@@ -165,32 +205,89 @@ fn train(args: &Args) -> Result<(), String> {
     }
     let world_cfg =
         world::Config::from_toml(&source.meta.config_toml).map_err(|e| e.to_string())?;
-    let write = |name: &str, text: &str| {
-        std::fs::write(args.out.join(name), text).map_err(|e| format!("writing {name}: {e}"))
+    let checkpoints = args.out.join("checkpoints");
+    let mut progress = Progress {
+        outcome: Outcome {
+            policy: arch.name().into(),
+            ..Outcome::default()
+        },
+        ..Progress::default()
     };
-    write("train-config.toml", &config.to_toml())?;
-    write("world.toml", &world_cfg.to_toml())?;
-    let mut jsonl =
-        std::fs::File::create(args.out.join("metrics.jsonl")).map_err(|e| e.to_string())?;
-    let mut csv =
-        csv::Writer::from_path(args.out.join("metrics.csv")).map_err(|e| e.to_string())?;
-    let mut csv_header = false;
-    let mut events = learner::tensorboard::EventWriter::create(&args.out).map_err(|e| {
+    let files = [
+        ("train-config.toml", config.to_toml()),
+        ("world.toml", world_cfg.to_toml()),
+    ];
+    match args.resume_version {
+        None => {
+            for (name, text) in &files {
+                std::fs::write(args.out.join(name), text)
+                    .map_err(|e| format!("writing {name}: {e}"))?;
+            }
+        }
+        Some(v) => {
+            // A resumed run is the same run: its configs must not change.
+            for (name, text) in &files {
+                let before = std::fs::read_to_string(args.out.join(name))
+                    .map_err(|e| format!("resuming: {name}: {e}"))?;
+                if &before != text {
+                    return Err(format!(
+                        "resuming: {name} differs from the interrupted run's; resume with the same settings"
+                    ));
+                }
+            }
+            let saved = learner::checkpoint::restore(&checkpoints, v, &mut ppo)?;
+            progress = serde_json::from_value(saved)
+                .map_err(|e| format!("resuming: the checkpoint's progress: {e}"))?;
+        }
+    }
+    let resumed = args.resume_version.is_some();
+    if resumed {
+        progress.outcome.resumed_from_version = args.resume_version;
+        let text = std::fs::read_to_string(args.out.join("metrics.jsonl")).unwrap_or_default();
+        let reached = text
+            .lines()
+            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+            .filter_map(|v| v["decisions"].as_u64())
+            .max()
+            .unwrap_or(0);
+        progress.outcome.decisions_redone += reached.saturating_sub(ppo.decisions);
+    }
+    // The metrics of the updates after the checkpoint are lost with them.
+    let kept = progress.outcome.updates as usize;
+    let mut jsonl = open_metrics(&args.out.join("metrics.jsonl"), resumed, kept)?;
+    let mut csv = csv::Writer::from_writer(open_metrics(
+        &args.out.join("metrics.csv"),
+        resumed,
+        kept + usize::from(kept > 0),
+    )?);
+    let mut csv_header = kept > 0;
+    let mut events = if resumed {
+        learner::tensorboard::EventWriter::resume(&args.out, ppo.decisions as i64)
+    } else {
+        learner::tensorboard::EventWriter::create(&args.out)
+    }
+    .map_err(|e| {
         format!(
-            "creating the TensorBoard event file in {}: {e}",
+            "opening the TensorBoard event file in {}: {e}",
             args.out.display()
         )
     })?;
 
-    let t0 = Instant::now();
-    let (mut collect_s, mut update_s, mut publish_s) = (0.0, 0.0, 0.0);
-    let mut out = Outcome {
-        policy: arch.name().into(),
-        ..Outcome::default()
-    };
-    save(&ppo.net, &args.out.join("initial.bpk"))?;
-    source.publish(arch.index(), 0, 0, &policy::weights::flatten(&ppo.net))?;
-    let mut best: Option<f64> = None;
+    // Wall time and its shares run on from the checkpoint's.
+    let t0 = Instant::now() - std::time::Duration::from_secs_f64(progress.wall_s);
+    let (mut collect_s, mut update_s, mut publish_s) =
+        (progress.collect_s, progress.update_s, progress.publish_s);
+    let mut out = std::mem::take(&mut progress.outcome);
+    if !resumed {
+        save(&ppo.net, &args.out.join("initial.bpk"))?;
+    }
+    source.publish(
+        arch.index(),
+        ppo.version,
+        0,
+        &policy::weights::flatten(&ppo.net),
+    )?;
+    let mut best: Option<f64> = progress.best;
     let mut last = false;
     while !last {
         let t = Instant::now();
@@ -281,14 +378,6 @@ fn train(args: &Args) -> Result<(), String> {
                 save(&ppo.net, &args.out.join("best.bpk"))?;
             }
         }
-        if config.checkpoint_every > 0 && (out.updates % config.checkpoint_every == 0 || last) {
-            save(
-                &ppo.net,
-                &args
-                    .out
-                    .join(format!("checkpoints/v{:05}.bpk", ppo.version)),
-            )?;
-        }
         out.last_fleet_reward = row.fleet_reward;
         let line = serde_json::to_string(&row).expect("a row serialises");
         writeln!(jsonl, "{line}").map_err(|e| e.to_string())?;
@@ -326,6 +415,18 @@ fn train(args: &Args) -> Result<(), String> {
         events
             .scalars(row.decisions as i64, &scalars)
             .map_err(|e| format!("writing {}: {e}", events.path.display()))?;
+        if config.checkpoint_every > 0 && (ppo.version % config.checkpoint_every == 0 || last) {
+            let state = Progress {
+                outcome: out.clone(),
+                best,
+                collect_s,
+                update_s,
+                publish_s,
+                wall_s: t0.elapsed().as_secs_f64(),
+            };
+            let progress = serde_json::to_value(&state).expect("progress serialises");
+            learner::checkpoint::save(&checkpoints, &ppo, progress)?;
+        }
         println!("progress {line}");
     }
     let final_path = args.out.join("final.bpk");

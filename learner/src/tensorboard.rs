@@ -63,6 +63,46 @@ fn event(wall_time: f64, step: i64, body: impl FnOnce(&mut Vec<u8>)) -> Vec<u8> 
     e
 }
 
+/// The step of an event this writer wrote (wall_time, then step).
+fn step_of(event: &[u8]) -> Option<i64> {
+    if event.len() < 10 || event[0] != 0x09 || event[9] != 0x10 {
+        return None;
+    }
+    let (mut v, mut shift) = (0u64, 0);
+    for &b in &event[10..] {
+        v |= ((b & 0x7f) as u64) << shift;
+        if b & 0x80 == 0 {
+            return Some(v as i64);
+        }
+        shift += 7;
+        if shift >= 64 {
+            return None;
+        }
+    }
+    None
+}
+
+/// How many leading bytes of an event file are whole, checked records with
+/// steps up to `max_step`.
+fn kept_prefix(bytes: &[u8], max_step: i64) -> usize {
+    let mut at = 0;
+    while bytes.len() >= at + 12 {
+        let len = u64::from_le_bytes(bytes[at..at + 8].try_into().expect("8 bytes")) as usize;
+        let crc = u32::from_le_bytes(bytes[at + 8..at + 12].try_into().expect("4 bytes"));
+        let end = at.saturating_add(12).saturating_add(len).saturating_add(4);
+        if crc != masked(crc32c(&bytes[at..at + 8])) || end > bytes.len() {
+            break;
+        }
+        let data = &bytes[at + 12..at + 12 + len];
+        let data_crc = u32::from_le_bytes(bytes[end - 4..end].try_into().expect("4 bytes"));
+        if data_crc != masked(crc32c(data)) || step_of(data).is_none_or(|s| s > max_step) {
+            break;
+        }
+        at = end;
+    }
+    at
+}
+
 /// One run's event file.
 pub struct EventWriter {
     file: std::io::BufWriter<std::fs::File>,
@@ -87,6 +127,30 @@ impl EventWriter {
         w.record(&first)?;
         w.file.flush()?;
         Ok(w)
+    }
+
+    /// Continues the event file in `dir` (a resumed run): its events past
+    /// `max_step`, and any torn record at its end, are cut off, so the
+    /// logged steps keep increasing. A new file when `dir` holds none.
+    pub fn resume(dir: &Path, max_step: i64) -> std::io::Result<EventWriter> {
+        let existing = std::fs::read_dir(dir)?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                p.file_name()
+                    .and_then(|n| n.to_str())
+                    .is_some_and(|n| n.starts_with("events.out.tfevents."))
+            })
+            .max();
+        let Some(path) = existing else {
+            return EventWriter::create(dir);
+        };
+        let bytes = std::fs::read(&path)?;
+        let keep = kept_prefix(&bytes, max_step);
+        let file = std::fs::OpenOptions::new().write(true).open(&path)?;
+        file.set_len(keep as u64)?;
+        let mut file = std::io::BufWriter::new(file);
+        std::io::Seek::seek(&mut file, std::io::SeekFrom::End(0))?;
+        Ok(EventWriter { file, path })
     }
 
     fn record(&mut self, data: &[u8]) -> std::io::Result<()> {
@@ -122,6 +186,41 @@ mod tests {
         // The standard check: CRC-32C("123456789") = 0xE3069283.
         assert_eq!(crc32c(b"123456789"), 0xE306_9283);
         assert_eq!(crc32c(b""), 0);
+    }
+
+    #[test]
+    fn a_resumed_file_keeps_the_steps_up_to_the_checkpoint() {
+        let dir = std::env::temp_dir().join(format!("skyfleet-tb-resume-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut w = EventWriter::create(&dir).unwrap();
+        for step in [10, 20, 30, 40] {
+            w.scalars(step, &[("a", step as f64)]).unwrap();
+        }
+        drop(w);
+        let path = std::fs::read_dir(&dir)
+            .unwrap()
+            .next()
+            .unwrap()
+            .unwrap()
+            .path();
+        let whole = std::fs::read(&path).unwrap();
+        // A torn record at the end (a kill mid-write) goes too.
+        std::fs::write(&path, [&whole[..], &whole[whole.len() - 20..]].concat()).unwrap();
+        let mut w = EventWriter::resume(&dir, 20).unwrap();
+        w.scalars(30, &[("a", 31.0)]).unwrap();
+        drop(w);
+        let bytes = std::fs::read(&path).unwrap();
+        let mut steps = Vec::new();
+        let mut at = 0;
+        while at < bytes.len() {
+            let len = u64::from_le_bytes(bytes[at..at + 8].try_into().unwrap()) as usize;
+            steps.push(step_of(&bytes[at + 12..at + 12 + len]).unwrap());
+            at += 16 + len;
+        }
+        assert_eq!(steps, [0, 10, 20, 30]);
+        assert_eq!(kept_prefix(&bytes, i64::MAX), bytes.len());
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]

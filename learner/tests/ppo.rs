@@ -323,6 +323,31 @@ fn a_window_joins_rewards_successors_boundaries_and_episode_ends() {
     assert!((adv[1] - 13.0).abs() < 1e-5);
 }
 
+/// One window of the probe: each block's action sampled from the network,
+/// a reward of 1 for depot 0 and 0 otherwise.
+fn probe_samples(ppo: &Ppo, bs: &[Block], round: u64) -> Vec<learner::buffer::Sample> {
+    let readers: Vec<_> = bs.iter().map(reader).collect();
+    let outs = policy::forward_observations(&ppo.net, &readers, &ppo.device);
+    let mut samples = Vec::new();
+    for (i, (row, value)) in outs.iter().flat_map(|o| o.rows()).enumerate() {
+        let probs: Vec<f32> = row.iter().map(|l| l.exp()).collect();
+        let u = world::keyed::uniform(world::keyed::key(&[round, i as u64]));
+        let depot = policy::sample(&probs, u);
+        let reward = (depot == 0) as u32 as f32;
+        samples.push(learner::buffer::Sample {
+            key: (round, i as u32, 0),
+            block: bs[i].clone(),
+            depot: depot as u32,
+            log_prob: row[depot],
+            value,
+            reward,
+            advantage: reward - value,
+            ret: reward,
+        });
+    }
+    samples
+}
+
 /// A probe: a reward for choosing depot 0 and none otherwise. A short PPO
 /// training makes the policy choose it almost always.
 #[test]
@@ -353,25 +378,7 @@ fn ppo_learns_to_choose_the_paying_depot() {
     };
     let before = prob0(&ppo);
     for round in 0..16u64 {
-        let readers: Vec<_> = bs.iter().map(reader).collect();
-        let outs = policy::forward_observations(&ppo.net, &readers, &ppo.device);
-        let mut samples = Vec::new();
-        for (i, (row, value)) in outs.iter().flat_map(|o| o.rows()).enumerate() {
-            let probs: Vec<f32> = row.iter().map(|l| l.exp()).collect();
-            let u = world::keyed::uniform(world::keyed::key(&[round, i as u64]));
-            let depot = policy::sample(&probs, u);
-            let reward = (depot == 0) as u32 as f32;
-            samples.push(learner::buffer::Sample {
-                key: (round, i as u32, 0),
-                block: bs[i].clone(),
-                depot: depot as u32,
-                log_prob: row[depot],
-                value,
-                reward,
-                advantage: reward - value,
-                ret: reward,
-            });
-        }
+        let samples = probe_samples(&ppo, &bs, round);
         policy::in_small_pool(|| ppo.update(&samples));
     }
     let after = prob0(&ppo);
@@ -380,4 +387,67 @@ fn ppo_learns_to_choose_the_paying_depot() {
         after > 0.85,
         "after training depot 0 has probability {after} (was {before})"
     );
+}
+
+/// A checkpoint restores the trainer exactly: weights, Adam's moments (keyed
+/// by parameter id, which the weights record carries), the schedule's clock.
+#[test]
+fn a_checkpoint_restores_the_trainer_bit_for_bit() {
+    let config = TrainConfig {
+        epochs: 2,
+        minibatch: 16,
+        lr_start: 3e-3,
+        lr_end: 1e-3,
+        lr_decay_decisions: 200,
+        value_norm: true,
+        ..TrainConfig::default()
+    };
+    let device = policy::device("cpu").unwrap();
+    let new = |init: u64| {
+        let _turn = SEEDED.lock().unwrap_or_else(|e| e.into_inner());
+        Ppo::new(Architecture::EncDecSelf, &device, config.clone(), init, 4)
+    };
+    let bs = blocks(32);
+    let mut a = new(4);
+    for round in 0..2 {
+        let samples = probe_samples(&a, &bs, round);
+        policy::in_small_pool(|| a.update(&samples));
+    }
+    let dir = std::env::temp_dir().join(format!("skyfleet-ckpt-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let progress = serde_json::json!({"updates": 2});
+    learner::checkpoint::save(&dir, &a, progress.clone()).unwrap();
+    assert_eq!(learner::checkpoint::latest(&dir), Some(2));
+
+    // Another initialisation, then the checkpoint.
+    let mut b = new(99);
+    assert_ne!(
+        policy::weights::flatten(&a.net),
+        policy::weights::flatten(&b.net)
+    );
+    assert_eq!(
+        learner::checkpoint::restore(&dir, 2, &mut b).unwrap(),
+        progress
+    );
+    assert_eq!((b.version, b.decisions), (a.version, a.decisions));
+    assert_eq!(b.value_norm, a.value_norm);
+    // The next update is the same to the bit: with Adam's moments lost it
+    // would not be.
+    let samples = probe_samples(&a, &bs, 2);
+    let sa = policy::in_small_pool(|| a.update(&samples));
+    let sb = policy::in_small_pool(|| b.update(&samples));
+    assert_eq!(sa.learning_rate, sb.learning_rate);
+    assert_eq!(
+        policy::weights::flatten(&a.net),
+        policy::weights::flatten(&b.net)
+    );
+
+    // Another network's checkpoint is refused.
+    let mut c = {
+        let _turn = SEEDED.lock().unwrap_or_else(|e| e.into_inner());
+        Ppo::new(Architecture::HetGat, &device, config.clone(), 0, 0)
+    };
+    let err = learner::checkpoint::restore(&dir, 2, &mut c).unwrap_err();
+    assert!(err.contains("hetgat-encdec-dself"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
 }

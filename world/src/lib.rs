@@ -17,4 +17,4 @@ pub mod world;
 pub use config::{Config, ConfigError, Mode, Yield};
 pub use eval::{Controller, EvalReport, MeanStd, Runner, evaluate, evaluate_with};
 pub use policy::{ActionChoice, Policy, decision_key};
-pub use world::{Decision, EpisodeStats, World};
+pub use world::{Decision, EpisodeStats, World, WorldSnapshot};

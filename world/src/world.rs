@@ -10,10 +10,11 @@ use crate::config::{Config, Mode};
 use crate::keyed::{self, Stream};
 use rand::RngExt;
 use rand_distr::{Distribution, Normal, Poisson, StandardNormal};
+use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
 
 /// A point of the service area, in cells.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Pos {
     pub x: f64,
     pub y: f64,
@@ -41,7 +42,7 @@ pub type NodeId = u16;
 pub type VehicleId = u32;
 
 /// One payload request.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Request {
     /// Sequential within the episode, in arrival order.
     pub id: u32,
@@ -54,7 +55,7 @@ pub struct Request {
     pub arrived_at: u32,
 }
 
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Depot {
     /// Effective Poisson rate per dt (the rate multiplier applied).
     pub lambda: f64,
@@ -65,7 +66,7 @@ pub struct Depot {
 }
 
 /// One straight flight: from, to, departure dt, arrival dt.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Leg {
     pub from: Pos,
     pub to: Pos,
@@ -74,14 +75,14 @@ pub struct Leg {
 }
 
 /// What a vehicle's last decision will pay, and when.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Pending {
     pub reward: f64,
     pub at: u32,
     pub delivers: Option<Request>,
 }
 
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Vehicle {
     /// Capacity class Cap(v), 1..=3.
     pub capacity: u8,
@@ -124,7 +125,7 @@ pub enum Decision {
 }
 
 /// Counts of one episode, for the evaluation metrics.
-#[derive(Clone, Debug, Default, PartialEq)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeStats {
     /// Requests that entered a queue (SPEC's "payload requests").
     pub requests: u64,
@@ -191,6 +192,27 @@ pub fn travel_time(dist: f64, speed: f64) -> u32 {
 /// of 0.1 around alpha_d = class +- 0.2 this gives the paper's arrival split.
 pub const ALPHA_CLASS_WEIGHTS: [f64; 3] = [0.498, 0.356, 0.146];
 pub const ALPHA_SPREAD: f64 = 0.2;
+
+/// Everything of a [`World`] that an episode changes: what
+/// [`World::snapshot`] takes and [`World::restore`] puts back (the caches
+/// are rebuilt from it).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct WorldSnapshot {
+    pub episode: u64,
+    pub episode_seed: u64,
+    pub world_slot: u32,
+    pub nodes: Vec<Pos>,
+    pub depots: Vec<Depot>,
+    pub vehicles: Vec<Vehicle>,
+    pub t: u32,
+    pub events_done_at: Option<u32>,
+    pub done: bool,
+    pub next_request_id: u32,
+    pub in_flight: u64,
+    pub stats: EpisodeStats,
+    pub deciders: Vec<VehicleId>,
+    pub positions: Vec<Pos>,
+}
 
 pub struct World {
     cfg: Config,
@@ -310,6 +332,67 @@ impl World {
     /// Positions of every vehicle at the current active timestep.
     pub fn positions(&self) -> &[Pos] {
         &self.positions
+    }
+
+    /// The whole state of the episode in play, for a training checkpoint.
+    pub fn snapshot(&self) -> WorldSnapshot {
+        WorldSnapshot {
+            episode: self.episode,
+            episode_seed: self.episode_seed,
+            world_slot: self.world_slot,
+            nodes: self.nodes.clone(),
+            depots: self.depots.clone(),
+            vehicles: self.vehicles.clone(),
+            t: self.t,
+            events_done_at: self.events_done_at,
+            done: self.done,
+            next_request_id: self.next_request_id,
+            in_flight: self.in_flight,
+            stats: self.stats.clone(),
+            deciders: self.deciders.clone(),
+            positions: self.positions.clone(),
+        }
+    }
+
+    /// A world for `cfg` in the state `snap` was taken in; it plays on
+    /// exactly as the world it was taken from would have. Refused when the
+    /// snapshot's sizes are not `cfg`'s.
+    pub fn restore(cfg: Config, snap: WorldSnapshot) -> Result<World, String> {
+        let mut w = World::new(cfg);
+        let sizes = |what: &str, got: usize, want: usize| -> Result<(), String> {
+            if got == want {
+                Ok(())
+            } else {
+                Err(format!(
+                    "the snapshot holds {got} {what}, the world's config {want}"
+                ))
+            }
+        };
+        sizes("nodes", snap.nodes.len(), w.nodes.len())?;
+        sizes("depots", snap.depots.len(), w.depots.len())?;
+        sizes("vehicles", snap.vehicles.len(), w.vehicles.len())?;
+        sizes("positions", snap.positions.len(), w.positions.len())?;
+        let (n_nodes, n_vehicles) = (w.nodes.len(), w.vehicles.len());
+        if snap.deciders.iter().any(|&v| v as usize >= n_vehicles)
+            || snap.vehicles.iter().any(|v| v.node as usize >= n_nodes)
+        {
+            return Err("the snapshot names a vehicle or node the world does not have".into());
+        }
+        w.episode = snap.episode;
+        w.episode_seed = snap.episode_seed;
+        w.world_slot = snap.world_slot;
+        w.nodes = snap.nodes;
+        w.depots = snap.depots;
+        w.vehicles = snap.vehicles;
+        w.t = snap.t;
+        w.events_done_at = snap.events_done_at;
+        w.done = snap.done;
+        w.next_request_id = snap.next_request_id;
+        w.in_flight = snap.in_flight;
+        w.stats = snap.stats;
+        w.deciders = snap.deciders;
+        w.positions = snap.positions;
+        Ok(w)
     }
 
     /// Starts episode `episode` of a run seeded `seed`, played in `world_slot`.

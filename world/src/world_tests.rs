@@ -534,3 +534,46 @@ fn the_previous_reward_comes_with_the_next_observation() {
     let h = *b.reader().unwrap().header();
     assert_eq!((h.prev_reward, h.decision, h.time), (-5.0, 1, 6));
 }
+
+#[test]
+fn a_restored_snapshot_plays_on_as_the_world_it_was_taken_from() {
+    let c = Config::preset("table1-row2").unwrap();
+    let acts = |d: &[VehicleId], t: u32| -> Vec<(VehicleId, Decision)> {
+        d.iter()
+            .map(|&v| (v, Decision::Depot(((v * 7 + t) % 10) as NodeId)))
+            .collect()
+    };
+    // Plays on to the end, recording every observation and the stats.
+    let finish = |w: &mut World| {
+        let mut trace = Vec::new();
+        while let Some(d) = w.next_deciders() {
+            let d = d.to_vec();
+            let t = w.time();
+            for &v in &d {
+                trace.push(observe(w, v).bytes().to_vec());
+            }
+            w.apply(&acts(&d, t)).unwrap();
+        }
+        (trace, w.stats.clone())
+    };
+    let mut w = World::new(c.clone());
+    w.reset(5, 2, 1);
+    for _ in 0..40 {
+        let d = w.next_deciders().unwrap().to_vec();
+        let t = w.time();
+        w.apply(&acts(&d, t)).unwrap();
+    }
+    // Taken at an active timestep, its deciders known, as a training window ends.
+    w.next_deciders().unwrap();
+    let text = serde_json::to_string(&w.snapshot()).unwrap();
+    let snap: WorldSnapshot = serde_json::from_str(&text).unwrap();
+    assert_eq!(snap, w.snapshot(), "JSON keeps every bit");
+    let mut restored = World::restore(c.clone(), snap.clone()).unwrap();
+    assert_eq!(restored.deciders(), w.deciders());
+    assert_eq!(finish(&mut restored), finish(&mut w));
+
+    let mut small = c.clone();
+    small.world.depots -= 1;
+    let err = World::restore(small, snap).err().unwrap();
+    assert!(err.contains("depots") || err.contains("nodes"), "{err}");
+}
