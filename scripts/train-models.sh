@@ -8,8 +8,8 @@
 # of docs/RESULTS.md and models/README.md come from runs/models/summary.md.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-NETS="${NETS:-hetgat hetgcn hetgat-encdec-masked-dself hetgat-encdec-dself}"
-SEEDS="${SEEDS:-0 1 2}"
+# RUNS lists NET:SEED pairs, in the order they are trained.
+RUNS="${RUNS:-$(for s in 0 1 2; do for n in hetgat hetgcn hetgat-encdec-masked-dself hetgat-encdec-dself; do printf '%s:%s ' "$n" "$s"; done; done)}"
 PRESETS="train-oneshot table1-row2"
 cargo build --release --workspace
 bin="${CARGO_TARGET_DIR:-target}/release/skyfleet"
@@ -23,21 +23,24 @@ evaluate() { # NAME PRESET ARGS...
 for p in $PRESETS; do
   for b in random greedy odla; do evaluate "$b" "$p" --policy "$b"; done
 done
-for seed in $SEEDS; do
-  for net in $NETS; do
-    run="$out/$net-s$seed"
-    if [ ! -s "$run/result.json" ]; then
-      resume=()
-      [ -d "$run/checkpoints" ] && resume=(--resume)
-      start=$(date +%s)
-      "$bin" train --policy "$net" --seed "$seed" --init-seed "$seed" --out "$run" "${resume[@]}" --json > "$run.train.json"
-      echo "$net seed $seed: $(( $(date +%s) - start )) s wall" | tee -a "$out/walls.txt"
-    fi
-    for p in $PRESETS; do evaluate "$net-s$seed" "$p" --policy "$net" --weights "$run/final.bpk"; done
-  done
+for pair in $RUNS; do
+  net=${pair%%:*} seed=${pair##*:}
+  run="$out/$net-s$seed"
+  if [ ! -s "$run/result.json" ]; then
+    resume=()
+    [ -d "$run/checkpoints" ] && resume=(--resume)
+    start=$(date +%s)
+    "$bin" train --policy "$net" --seed "$seed" --init-seed "$seed" --out "$run" "${resume[@]}" --json > "$run.train.json"
+    echo "$net seed $seed: $(( $(date +%s) - start )) s wall" | tee -a "$out/walls.txt"
+  fi
+  for p in $PRESETS; do evaluate "$net-s$seed" "$p" --policy "$net" --weights "$run/final.bpk"; done
 done
+# The curves: each network's lowest-seeded run.
 curves=()
-for net in $NETS; do [ -s "$out/$net-s0/metrics.jsonl" ] && curves+=("$net=$out/$net-s0"); done
+for d in $(ls -d "$out"/*-s[0-9] | sort); do
+  net=$(basename "${d%-s[0-9]}")
+  [ -s "$d/metrics.jsonl" ] && ! printf '%s\n' "${curves[@]}" | grep -q "^$net=" && curves+=("$net=$d")  || true
+done
 "$bin" curves "${curves[@]}" --out "$out/curves.png"
 "$bin" curves "${curves[@]}" --out "$out/curves.svg"
 python3 - "$out" $PRESETS <<'PY' | tee "$out/summary.md"

@@ -331,6 +331,27 @@ fn the_protocol_doc_and_the_python_agent_name_the_layout_hash() {
     assert!(agent.contains(&format!("SCHEMA_VERSION = {}", shm_schemas::SCHEMA_VERSION)));
 }
 
+/// The doc's decision-key test vectors are what the Rust agents draw, so an
+/// agent in another language can check its port against them.
+#[test]
+fn the_protocol_docs_decision_key_vectors_hold() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let doc = std::fs::read_to_string(root.join("docs/protocol.md")).unwrap();
+    let mut checked = 0;
+    for line in doc.lines().filter(|l| l.contains("| `0x")) {
+        let cells: Vec<&str> = line.split('|').map(str::trim).collect();
+        let args: Vec<u64> = cells[1].split(", ").map(|x| x.parse().unwrap()).collect();
+        let key =
+            u64::from_str_radix(cells[2].trim_matches('`').trim_start_matches("0x"), 16).unwrap();
+        let u: f64 = cells[3].parse().unwrap();
+        let k = world::decision_key(args[0], args[1], args[2] as u32, args[3] as u32);
+        assert_eq!(k, key, "{line}");
+        assert_eq!(world::keyed::uniform(k), u, "{line}");
+        checked += 1;
+    }
+    assert_eq!(checked, 4, "the doc's four test vectors");
+}
+
 #[test]
 fn curves_draws_several_runs_into_one_png_and_svg() {
     let dir = std::env::temp_dir().join(format!("skyfleet-curves-{}", std::process::id()));

@@ -173,6 +173,34 @@ fn the_python_agent_plays_whole_episodes_like_greedy() {
     assert_clean(&run);
 }
 
+/// examples/rust-agent, built as a cargo example beside the binaries.
+#[test]
+fn the_rust_example_agent_plays_exactly_like_random() {
+    let bin = std::path::Path::new(env!("CARGO_BIN_EXE_skyfleet"));
+    let agent = bin.parent().unwrap().join("examples/rust-agent");
+    assert!(
+        agent.is_file(),
+        "build it first (cargo build --all-targets): {} is missing",
+        agent.display()
+    );
+    let run = run_id("rs");
+    let got = json_of(&rollout(
+        &run,
+        "table1-row1",
+        "random",
+        2,
+        3,
+        4,
+        8,
+        &["--agent-cmd", agent.to_str().unwrap()],
+    ));
+    assert_eq!(metrics(&got), metrics(&eval("table1-row1", "random", 4, 8)));
+    for kind in ["missing", "late", "malformed", "bad_depot"] {
+        assert_eq!(got["rejected"][kind], 0, "{kind}: {got}");
+    }
+    assert_clean(&run);
+}
+
 #[test]
 fn bad_actions_are_refused_counted_and_the_run_goes_on() {
     let cases = [

@@ -78,35 +78,6 @@ fn main() -> ExitCode {
 }
 
 /// Reads the run's metadata, waiting up to 30 s for the daemon to publish it.
-fn read_meta(node: &Node<transport::Ipc>, run_id: &str) -> Result<RunMeta, String> {
-    let t0 = Instant::now();
-    let name = run::meta_service(run_id);
-    let service = loop {
-        match transport::open_bytes(node, &name) {
-            Ok(s) => break s,
-            Err(e) if t0.elapsed() > Duration::from_secs(30) => return Err(e),
-            Err(_) => node
-                .wait(Duration::from_millis(10))
-                .map_err(|_| "interrupted".to_string())?,
-        }
-    };
-    let sub = service
-        .subscriber_builder()
-        .create()
-        .map_err(transport::ctx("metadata subscriber"))?;
-    loop {
-        if let Some(sample) = sub.receive().map_err(transport::ctx("reading metadata"))? {
-            return serde_json::from_slice(sample.payload())
-                .map_err(|e| format!("metadata is not valid JSON: {e}"));
-        }
-        if t0.elapsed() > Duration::from_secs(30) {
-            return Err(format!("no metadata on {name} within 30 s"));
-        }
-        node.wait(Duration::from_millis(5))
-            .map_err(|_| "interrupted".to_string())?;
-    }
-}
-
 /// A network whose weights can change (a new policy version), or any other policy.
 enum Acting {
     Net(policy::NetPolicy),
@@ -214,7 +185,7 @@ impl WeightsFollower {
 fn serve(args: &Args) -> Result<u64, String> {
     let mut acting = Acting::new(args)?;
     let node = transport::node(&run::agent_node(&args.run_id, args.shard))?;
-    let meta = read_meta(&node, &args.run_id)?;
+    let meta = transport::read_meta(&node, &args.run_id, Duration::from_secs(30))?;
     let mut follower = if meta.trains {
         if !matches!(acting, Acting::Net(_)) {
             return Err(format!(
@@ -276,18 +247,7 @@ fn serve(args: &Args) -> Result<u64, String> {
         pid: std::process::id(),
         agent: format!("agent-worker {}", args.policy),
     };
-    let hello_service = transport::open_bytes(&node, &run::hello_service(&args.run_id))?;
-    let hello_pub = hello_service
-        .publisher_builder()
-        .initial_max_slice_len(4096)
-        .create()
-        .map_err(transport::ctx("hello publisher"))?;
-    transport::send_bytes(
-        &hello_pub,
-        serde_json::to_string(&hello)
-            .expect("hello serialises")
-            .as_bytes(),
-    )?;
+    let _hello = transport::send_hello(&node, &hello)?;
 
     let daemon = [run::daemon_node(&args.run_id)];
     let mut last_check = Instant::now();

@@ -75,6 +75,22 @@ pub struct ActionRecord {
     pub _reserved: u32,
 }
 
+impl ActionRecord {
+    /// The answer `depot` to the observation with header `h`, for a policy
+    /// without log-probabilities or values (they are left 0).
+    pub fn answering(h: &ObsHeader, depot: u32) -> ActionRecord {
+        ActionRecord {
+            episode: h.episode,
+            world: h.world,
+            vehicle: h.vehicle,
+            decision: h.decision,
+            depot,
+            policy_version: h.policy_version,
+            ..ActionRecord::default()
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -105,6 +105,18 @@ pub struct Hello {
 }
 
 impl Hello {
+    /// This build's hello for `shard` of run `run_id`.
+    pub fn new(run_id: &str, shard: u32, agent: &str) -> Hello {
+        Hello {
+            run_id: run_id.into(),
+            shard,
+            schema_version: crate::SCHEMA_VERSION,
+            layout_hash: crate::LAYOUT_HASH,
+            pid: std::process::id(),
+            agent: agent.into(),
+        }
+    }
+
     /// Why this agent cannot join the run, if it cannot.
     pub fn mismatch(&self, meta: &RunMeta) -> Option<String> {
         if self.run_id != meta.run_id {

@@ -307,3 +307,56 @@ pub fn services_of_run(run_id: &str) -> Vec<String> {
     );
     found
 }
+
+/// An agent's first step: the run's metadata (published with history 1),
+/// waiting up to `timeout` for the daemon to publish it.
+pub fn read_meta(
+    node: &Node<Ipc>,
+    run_id: &str,
+    timeout: std::time::Duration,
+) -> Result<run::RunMeta, String> {
+    let t0 = std::time::Instant::now();
+    let name = run::meta_service(run_id);
+    let pause = |ms| {
+        node.wait(std::time::Duration::from_millis(ms))
+            .map_err(|_| "interrupted (SIGINT or SIGTERM)".to_string())
+    };
+    let service = loop {
+        match open_bytes(node, &name) {
+            Ok(s) => break s,
+            Err(e) if t0.elapsed() > timeout => return Err(e),
+            Err(_) => pause(10)?,
+        }
+    };
+    let sub = service
+        .subscriber_builder()
+        .create()
+        .map_err(ctx("metadata subscriber"))?;
+    loop {
+        if let Some(sample) = sub.receive().map_err(ctx("reading metadata"))? {
+            return serde_json::from_slice(sample.payload())
+                .map_err(|e| format!("metadata is not valid JSON: {e}"));
+        }
+        if t0.elapsed() > timeout {
+            return Err(format!("no metadata on {name} within {timeout:?}"));
+        }
+        pause(5)?;
+    }
+}
+
+/// An agent's hello, sent once its shard's ports exist. Keep what it
+/// returns alive for the run: the sample lives in the publisher's memory.
+pub fn send_hello(
+    node: &Node<Ipc>,
+    hello: &run::Hello,
+) -> Result<(BytesService, BytesPublisher), String> {
+    let service = open_bytes(node, &run::hello_service(&hello.run_id))?;
+    let publisher = service
+        .publisher_builder()
+        .initial_max_slice_len(4096)
+        .create()
+        .map_err(ctx("hello publisher"))?;
+    let text = serde_json::to_string(hello).expect("a hello serialises");
+    send_bytes(&publisher, text.as_bytes())?;
+    Ok((service, publisher))
+}
