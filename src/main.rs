@@ -397,9 +397,9 @@ fn bench_rollouts(args: &BenchArgs, base: f64) -> Result<serde_json::Value, Stri
             daemon_args: vec![],
         };
         let result = rollout::run(&r, &ProgressBar::hidden())?;
-        let rate = result["report"]["decisions_per_s"].as_f64().unwrap_or(0.0);
-        let trips = result["round_trips"].as_f64().unwrap_or(0.0);
-        let secs = result["seconds"].as_f64().unwrap_or(0.0);
+        let rate = result.report.decisions_per_s;
+        let trips = result.round_trips as f64;
+        let secs = result.seconds;
         // Each world waits for its own round trips, all worlds at once.
         let latency_us = if trips > 0.0 {
             1e6 * secs * envs as f64 / trips
@@ -481,24 +481,21 @@ fn rollout(args: &RolloutArgs) -> Result<(), String> {
     let result = rollout::run(&plan, &bar);
     bar.finish_and_clear();
     let result = result?;
-    let mut report = result["report"].clone();
-    let obj = report
-        .as_object_mut()
-        .ok_or("env-daemon's result has no report")?;
-    obj.insert("workers".into(), args.workers.into());
-    obj.insert("envs".into(), args.envs.into());
-    obj.insert("rejected".into(), result["rejected"].clone());
+    let rejected = serde_json::to_value(&result.rejected).expect("counts serialise");
     if args.json {
+        let mut report = serde_json::to_value(&result.report).expect("a report serialises");
+        let obj = report.as_object_mut().expect("a report is an object");
+        obj.insert("workers".into(), args.workers.into());
+        obj.insert("envs".into(), args.envs.into());
+        obj.insert("rejected".into(), rejected);
         println!("{report}");
     } else {
-        let r: world::EvalReport =
-            serde_json::from_value(result["report"].clone()).map_err(|e| e.to_string())?;
         if let Some(p) = &args.world.preset {
             println!("preset            {p}");
         }
         println!("workers           {} ({} worlds)", args.workers, args.envs);
-        println!("{r}");
-        println!("rejected actions  {}", result["rejected"]);
+        println!("{}", result.report);
+        println!("rejected actions  {rejected}");
     }
     Ok(())
 }

@@ -106,8 +106,11 @@ pub(crate) fn describe(status: ExitStatus) -> String {
     }
 }
 
-/// Plays the rollout; returns the daemon's result object (report + extras).
-pub fn run(r: &Rollout, bar: &ProgressBar) -> Result<serde_json::Value, String> {
+/// The daemon's result line.
+pub type DaemonResult = shm_schemas::result::RunResult<world::EvalReport>;
+
+/// Plays the rollout; returns the daemon's result.
+pub fn run(r: &Rollout, bar: &ProgressBar) -> Result<DaemonResult, String> {
     let run_id = r.run_id.clone().unwrap_or_else(fresh_run_id);
     if !shm_schemas::run::valid_run_id(&run_id) {
         return Err(format!(
@@ -144,7 +147,7 @@ pub fn run(r: &Rollout, bar: &ProgressBar) -> Result<serde_json::Value, String> 
         .map_err(|e| format!("starting env-daemon: {e}"))?;
     let stdout = daemon.stdout.take().expect("piped");
     let (tx, rx) = mpsc::channel::<String>();
-    std::thread::spawn(move || {
+    let reader = std::thread::spawn(move || {
         for line in std::io::BufReader::new(stdout)
             .lines()
             .map_while(Result::ok)
@@ -193,9 +196,15 @@ pub fn run(r: &Rollout, bar: &ProgressBar) -> Result<serde_json::Value, String> 
             }
         }
     }
-    let outcome = supervise(&mut children, &rx, bar);
+    let outcome = supervise(&mut children, &rx, reader, bar);
     end_run(&mut children, &run_id);
     outcome
+}
+
+/// The daemon's `result {json}` line, typed: a field renamed or missing on
+/// either side is an error here, never a zero.
+fn parse_result(json: &str) -> Result<DaemonResult, String> {
+    serde_json::from_str(json).map_err(|e| format!("env-daemon's result line does not parse: {e}"))
 }
 
 /// Stops whatever of a run still lives and removes what a killed process
@@ -210,19 +219,22 @@ pub(crate) fn end_run(children: &mut [(String, Child)], run_id: &str) {
 fn supervise(
     children: &mut [(String, Child)],
     rx: &mpsc::Receiver<String>,
+    reader: std::thread::JoinHandle<()>,
     bar: &ProgressBar,
-) -> Result<serde_json::Value, String> {
+) -> Result<DaemonResult, String> {
     let mut result = None;
+    let take = |line: String, result: &mut Option<DaemonResult>| -> Result<(), String> {
+        if let Some(n) = line.strip_prefix("progress ") {
+            bar.set_position(n.trim().parse().unwrap_or(0));
+        } else if let Some(json) = line.strip_prefix("result ") {
+            *result = Some(parse_result(json)?);
+        }
+        Ok(())
+    };
+    let mut reader = Some(reader);
     loop {
         while let Ok(line) = rx.try_recv() {
-            if let Some(n) = line.strip_prefix("progress ") {
-                bar.set_position(n.trim().parse().unwrap_or(0));
-            } else if let Some(json) = line.strip_prefix("result ") {
-                result = Some(
-                    serde_json::from_str::<serde_json::Value>(json)
-                        .map_err(|e| format!("env-daemon's result: {e}"))?,
-                );
-            }
+            take(line, &mut result)?;
         }
         if INTERRUPTED.load(Ordering::SeqCst) {
             return Err("interrupted; the run was stopped".into());
@@ -244,12 +256,12 @@ fn supervise(
             }
         }
         if let Some(status) = daemon_status {
-            // Collect the last lines the daemon printed.
-            std::thread::sleep(Duration::from_millis(20));
+            // Its stdout is closed: the reader ends after its last line.
+            if let Some(r) = reader.take() {
+                let _ = r.join();
+            }
             while let Ok(line) = rx.try_recv() {
-                if let Some(json) = line.strip_prefix("result ") {
-                    result = serde_json::from_str(json).ok();
-                }
+                take(line, &mut result)?;
             }
             return match (status.success(), result) {
                 (true, Some(r)) => {
@@ -269,5 +281,50 @@ fn supervise(
             };
         }
         std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn line() -> serde_json::Value {
+        let report = world::EvalReport::from_episodes("greedy", 1, &[], 0.5);
+        let r = DaemonResult {
+            report,
+            rejected: Default::default(),
+            shards: 1,
+            worlds: 2,
+            threads: 1,
+            round_trips: 7,
+            seconds: 0.5,
+        };
+        serde_json::to_value(&r).unwrap()
+    }
+
+    #[test]
+    fn the_result_line_parses_and_a_renamed_field_is_an_error() {
+        let good = line();
+        let r = parse_result(&good.to_string()).unwrap();
+        assert_eq!((r.round_trips, r.worlds), (7, 2));
+        // A renamed field, on either level, no longer reads as zero.
+        let mut renamed = good.clone();
+        let trips = renamed
+            .as_object_mut()
+            .unwrap()
+            .remove("round_trips")
+            .unwrap();
+        renamed["round_trip"] = trips;
+        let err = parse_result(&renamed.to_string()).unwrap_err();
+        assert!(err.contains("round_trip"), "{err}");
+        let mut inner = good.clone();
+        let v = inner["report"]
+            .as_object_mut()
+            .unwrap()
+            .remove("fleet_reward")
+            .unwrap();
+        inner["report"]["fleet_rewards"] = v;
+        assert!(parse_result(&inner.to_string()).is_err());
+        assert!(parse_result("{not json").is_err());
     }
 }

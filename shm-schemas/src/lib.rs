@@ -10,6 +10,7 @@
 
 mod layout;
 mod observation;
+pub mod result;
 pub mod run;
 pub mod training;
 #[cfg(feature = "transport")]

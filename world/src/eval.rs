@@ -125,6 +125,7 @@ impl Runner {
 }
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct MeanStd {
     pub mean: f64,
     /// Population standard deviation (numpy's default, ddof = 0).
@@ -155,6 +156,7 @@ impl std::fmt::Display for MeanStd {
 
 /// SPEC's evaluation metrics over a set of episodes.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct EvalReport {
     pub policy: String,
     pub episodes: u64,
