@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# README's test command: set-up, then every test of the default build, the
-# lints, and the tests that need burn's wgpu backend (on Mesa's software
-# Vulkan device) with the `gpu` feature. Both feature sets share one target
+# README's test command: set-up, formatting, clippy and rustdoc with
+# warnings denied, every test of the default build, then the tests that
+# need burn's wgpu backend (on Mesa's software Vulkan device) with the
+# `gpu` feature. Both feature sets share one target
 # dir: cargo keeps each build, so neither rebuilds the other.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -10,6 +11,10 @@ export CARGO_TERM_COLOR="${CARGO_TERM_COLOR:-never}"
 export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-/tmp/skyfleet-xdg-$(id -u)}"
 mkdir -p "$XDG_RUNTIME_DIR" && chmod 700 "$XDG_RUNTIME_DIR"
 ./scripts/setup.sh
+# House rules first: formatting, lints and docs without a warning.
+cargo fmt --all --check
+cargo clippy --workspace --all-targets -- -D warnings
+RUSTDOCFLAGS="-D warnings" cargo doc --workspace --no-deps
 cargo build --workspace --all-targets
 cargo test --workspace --all-targets
 # The GPU path: the same tests that need wgpu, built with the feature.

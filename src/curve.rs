@@ -5,7 +5,10 @@ use plotters::prelude::*;
 use std::path::Path;
 
 /// (decisions, window fleet reward, evaluation fleet reward) of each update.
-pub fn read_metrics(path: &Path) -> Result<Vec<(f64, f64, Option<f64>)>, String> {
+pub type Curve = Vec<(f64, f64, Option<f64>)>;
+
+/// A run's curve from its metrics.jsonl.
+pub fn read_metrics(path: &Path) -> Result<Curve, String> {
     let text =
         std::fs::read_to_string(path).map_err(|e| format!("reading {}: {e}", path.display()))?;
     text.lines()
@@ -70,7 +73,7 @@ pub fn register_font() -> Result<(), String> {
 /// Draws each named run's training-window reward (thin) and evaluation
 /// reward (points joined) on one chart: PNG when `out` ends in `.png`,
 /// SVG otherwise.
-pub fn draw(runs: &[(String, Vec<(f64, f64, Option<f64>)>)], out: &Path) -> Result<(), String> {
+pub fn draw(runs: &[(String, Curve)], out: &Path) -> Result<(), String> {
     register_font()?;
     let size = (900, 560);
     if out
@@ -85,7 +88,7 @@ pub fn draw(runs: &[(String, Vec<(f64, f64, Option<f64>)>)], out: &Path) -> Resu
 
 fn plot<DB: DrawingBackend>(
     root: DrawingArea<DB, plotters::coord::Shift>,
-    runs: &[(String, Vec<(f64, f64, Option<f64>)>)],
+    runs: &[(String, Curve)],
     out: &Path,
 ) -> Result<(), String>
 where

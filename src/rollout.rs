@@ -242,16 +242,15 @@ fn supervise(
         // The daemon first: once it has ended well, an agent's exit is no failure.
         let daemon_status = children[0].1.try_wait().ok().flatten();
         if daemon_status.is_none() {
-            for i in 1..children.len() {
-                if let Ok(Some(status)) = children[i].1.try_wait() {
-                    if !status.success() {
-                        let pid = children[i].1.id();
-                        return Err(format!(
-                            "{} (pid {pid}) stopped with {}; the run was stopped",
-                            children[i].0,
-                            describe(status)
-                        ));
-                    }
+            for (name, child) in children.iter_mut().skip(1) {
+                if let Ok(Some(status)) = child.try_wait()
+                    && !status.success()
+                {
+                    return Err(format!(
+                        "{name} (pid {}) stopped with {}; the run was stopped",
+                        child.id(),
+                        describe(status)
+                    ));
                 }
             }
         }

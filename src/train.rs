@@ -282,13 +282,13 @@ fn supervise(
                 std::thread::sleep(Duration::from_millis(10));
             }
             for (name, c) in children[..learner].iter_mut() {
-                if let Ok(Some(s)) = c.try_wait() {
-                    if !s.success() {
-                        return Err(format!(
-                            "{name} stopped with {} after the last update",
-                            describe(s)
-                        ));
-                    }
+                if let Ok(Some(s)) = c.try_wait()
+                    && !s.success()
+                {
+                    return Err(format!(
+                        "{name} stopped with {} after the last update",
+                        describe(s)
+                    ));
                 }
             }
             return Ok(result);
@@ -297,14 +297,14 @@ fn supervise(
         // maybe before the learner has written its result; a failure is a
         // failure at once.
         for (name, c) in children[..learner].iter_mut() {
-            if let Ok(Some(status)) = c.try_wait() {
-                if !status.success() {
-                    return Err(format!(
-                        "{name} (pid {}) stopped with {} during training; the run was stopped",
-                        c.id(),
-                        describe(status)
-                    ));
-                }
+            if let Ok(Some(status)) = c.try_wait()
+                && !status.success()
+            {
+                return Err(format!(
+                    "{name} (pid {}) stopped with {} during training; the run was stopped",
+                    c.id(),
+                    describe(status)
+                ));
             }
         }
         std::thread::sleep(Duration::from_millis(10));

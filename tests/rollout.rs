@@ -60,6 +60,7 @@ fn eval(preset: &str, policy: &str, episodes: u64, seed: u64) -> Value {
     json_of(&out)
 }
 
+#[allow(clippy::too_many_arguments)] // rollout's flags, spelled out at each call
 fn rollout(
     run: &str,
     preset: &str,

@@ -194,10 +194,11 @@ fn a_short_training_run_learns_and_accounts_for_every_sample() {
 fn pids_of(needle: &str) -> Vec<i32> {
     let mut out = Vec::new();
     for e in std::fs::read_dir("/proc").unwrap().flatten() {
-        if let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() {
-            if pid != std::process::id() as i32 && cmdline(pid).contains(needle) {
-                out.push(pid);
-            }
+        if let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>()
+            && pid != std::process::id() as i32
+            && cmdline(pid).contains(needle)
+        {
+            out.push(pid);
         }
     }
     out
@@ -346,7 +347,7 @@ fn a_killed_learner_stops_the_run_and_resume_ends_as_if_uninterrupted() {
     );
     let r: Value = serde_json::from_slice(&out.stdout).unwrap();
     let from = r["resumed_from_version"].as_u64().unwrap();
-    assert!(from >= 2 && from % 2 == 0, "{r}");
+    assert!(from >= 2 && from.is_multiple_of(2), "{r}");
     let weights = |d: &Path| {
         let device = policy::device("cpu").unwrap();
         let net = policy::PolicyNet::new(policy::Architecture::HetGcn, &device);

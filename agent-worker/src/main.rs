@@ -77,8 +77,9 @@ fn main() -> ExitCode {
     }
 }
 
-/// Reads the run's metadata, waiting up to 30 s for the daemon to publish it.
 /// A network whose weights can change (a new policy version), or any other policy.
+// One value per process: its size does not matter.
+#[allow(clippy::large_enum_variant)]
 enum Acting {
     Net(policy::NetPolicy),
     Fixed(Box<dyn world::Policy>),
@@ -198,15 +199,15 @@ fn serve(args: &Args) -> Result<u64, String> {
         None
     };
     let our_hash = args.pretend_layout_hash.unwrap_or(LAYOUT_HASH);
-    if args.pretend_layout_hash.is_none() {
-        if let Some(why) = run::check_schema(
+    if args.pretend_layout_hash.is_none()
+        && let Some(why) = run::check_schema(
             SCHEMA_VERSION,
             our_hash,
             meta.schema_version,
             meta.layout_hash,
-        ) {
-            return Err(format!("refused to join run {}: {why}", meta.run_id));
-        }
+        )
+    {
+        return Err(format!("refused to join run {}: {why}", meta.run_id));
     }
     if args.shard >= meta.shards {
         return Err(format!(
@@ -309,11 +310,11 @@ fn serve(args: &Args) -> Result<u64, String> {
             decision_key(meta.seed, h.episode, h.vehicle, h.decision)
         }));
         let mut version = 0u32;
-        if let (Some(f), Acting::Net(net)) = (&mut follower, &mut acting) {
-            if let Some(r) = readers.first() {
-                version = r.header().policy_version;
-                f.ensure(&node, net, version as u64)?;
-            }
+        if let (Some(f), Acting::Net(net)) = (&mut follower, &mut acting)
+            && let Some(r) = readers.first()
+        {
+            version = r.header().policy_version;
+            f.ensure(&node, net, version as u64)?;
         }
         acting.policy().act_batch(&readers, &draws, &mut choices);
         let mut records: Vec<ActionRecord> = readers

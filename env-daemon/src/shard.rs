@@ -224,34 +224,35 @@ pub fn run_thread(
         if !busy {
             break;
         }
-        if let Some(w) = window {
-            if w == crate::NO_WINDOW || all_held {
-                if all_held && closed_for != Some(w) {
-                    closed_for = Some(w);
-                    // The learner's checkpoint of version w + 1 pairs with
-                    // these worlds; they are on disk before the window closes.
-                    if let Some(c) = &plan.checkpoint {
-                        if c.every > 0 && (w + 1) % c.every == 0 {
-                            for slot in ports.iter().flat_map(|p| &p.slots) {
-                                checkpoint::save(
-                                    &c.dir,
-                                    w + 1,
-                                    &WorldState {
-                                        world: slot.id,
-                                        episode: slot.episode,
-                                        played: slot.played,
-                                        snapshot: slot.world.snapshot(),
-                                    },
-                                )?;
-                            }
-                        }
+        if let Some(w) = window
+            && (w == crate::NO_WINDOW || all_held)
+        {
+            if all_held && closed_for != Some(w) {
+                closed_for = Some(w);
+                // The learner's checkpoint of version w + 1 pairs with
+                // these worlds; they are on disk before the window closes.
+                if let Some(c) = &plan.checkpoint
+                    && c.every > 0
+                    && (w + 1) % c.every == 0
+                {
+                    for slot in ports.iter().flat_map(|p| &p.slots) {
+                        checkpoint::save(
+                            &c.dir,
+                            w + 1,
+                            &WorldState {
+                                world: slot.id,
+                                episode: slot.episode,
+                                played: slot.played,
+                                snapshot: slot.world.snapshot(),
+                            },
+                        )?;
                     }
-                    shared.threads_closed.fetch_add(1, Ordering::SeqCst);
                 }
-                // Waiting for the learner's next version: look again shortly.
-                std::thread::sleep(Duration::from_micros(500));
-                continue;
+                shared.threads_closed.fetch_add(1, Ordering::SeqCst);
             }
+            // Waiting for the learner's next version: look again shortly.
+            std::thread::sleep(Duration::from_micros(500));
+            continue;
         }
         // Wait for actions (or a tick, to check timeouts and the abort flag).
         if plan.busy_poll {

@@ -117,7 +117,7 @@ pub fn ppo_loss(net: &PolicyNet, part: &Part, c: Coefficients) -> (Tensor<1>, Te
     (loss, terms)
 }
 
-/// A [n] tensor of host values.
+/// A `[n]` tensor of host values.
 pub fn vector(values: Vec<f32>, device: &Device) -> Tensor<1> {
     let n = values.len();
     Tensor::from_data(TensorData::new(values, [n]), device)

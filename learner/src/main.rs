@@ -369,7 +369,7 @@ fn train(args: &Args) -> Result<(), String> {
         };
         row.update_s = update_s;
         row.publish_s = publish_s;
-        if config.eval_every > 0 && (out.updates % config.eval_every == 0 || last) {
+        if config.eval_every > 0 && (out.updates.is_multiple_of(config.eval_every) || last) {
             let r = eval(arch, &flat, &world_cfg, config.eval_episodes)?;
             row.eval_fleet_reward = Some(r.fleet_reward.mean);
             row.eval_fulfilment_pct = Some(r.fulfilment_pct.mean);
@@ -415,7 +415,9 @@ fn train(args: &Args) -> Result<(), String> {
         events
             .scalars(row.decisions as i64, &scalars)
             .map_err(|e| format!("writing {}: {e}", events.path.display()))?;
-        if config.checkpoint_every > 0 && (ppo.version % config.checkpoint_every == 0 || last) {
+        if config.checkpoint_every > 0
+            && (ppo.version.is_multiple_of(config.checkpoint_every) || last)
+        {
             let state = Progress {
                 outcome: out.clone(),
                 best,

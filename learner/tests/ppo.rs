@@ -135,7 +135,7 @@ fn the_ppo_loss_is_the_hand_computed_one_with_entropy_over_unmasked_depots() {
     assert!((terms.value_loss - vl).abs() < 1e-5);
     assert_eq!(terms.clipped, clipped);
     assert!(
-        clipped >= 2 && clipped <= 6,
+        (2..=6).contains(&clipped),
         "the probe should clip some, not all: {clipped}"
     );
     // Masked depots give finite gradients everywhere (no 0 * -inf).

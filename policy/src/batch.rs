@@ -40,6 +40,8 @@ pub const EXTRA_SELF_LOOPS: [bool; 3] = [true, true, false];
 pub const NO_EDGE: f32 = -1e9;
 
 /// The edges of one relation over the padded batch.
+// Tensors are handles: the variants differ by a few words, not by data.
+#[allow(clippy::large_enum_variant)]
 #[derive(Clone, Debug)]
 pub enum Edges {
     /// Every (destination, source) pair of each graph: `bias` [B, 1, N_dst,
@@ -49,7 +51,7 @@ pub enum Edges {
     /// Only i -> i for present nodes (`present` [B, N, 1]): a softmax over
     /// one edge is 1, so there is no attention to compute.
     SelfLoop { present: Tensor<3> },
-    /// In host memory, for the CPU backend's fused layer ([`crate::fused`]).
+    /// In host memory, for the CPU backend's fused layer (`fused.rs`).
     Host(Arc<HostEdges>),
 }
 
@@ -110,7 +112,7 @@ pub struct GraphBatch {
 }
 
 /// Whether `device` is burn's CPU backend. There each layer runs fused over
-/// host edge lists ([`crate::fused`]); a GPU gets the dense form, a few
+/// host edge lists (`fused.rs`); a GPU gets the dense form, a few
 /// batched matrix products and masked softmaxes per relation.
 pub fn on_cpu(device: &Device) -> bool {
     matches!(

@@ -173,7 +173,7 @@ pub struct BatchOutput {
     pub depots: usize,
     /// [rows * depots] log-probabilities.
     pub log_probs: Vec<f32>,
-    /// [rows] critic values.
+    /// `[rows]` critic values.
     pub values: Vec<f32>,
 }
 

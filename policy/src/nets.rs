@@ -129,7 +129,7 @@ pub struct PolicyNet {
 pub struct PolicyOutput {
     /// [B, N_d]; masked and padding depots are far below every other.
     pub log_probs: Tensor<2>,
-    /// [B]
+    /// `[B]`
     pub value: Tensor<1>,
 }
 

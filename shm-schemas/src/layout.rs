@@ -146,7 +146,7 @@ mod tests {
             assert!(s.offset >= end);
             end = s.offset + s.len;
         }
-        assert!(layout.total_bytes >= end && layout.total_bytes % 8 == 0);
+        assert!(layout.total_bytes >= end && layout.total_bytes.is_multiple_of(8));
         assert_eq!(layout.communicates.len, 25 * 4);
         assert_eq!(layout.assigned_to.len, 125 * 4);
     }

@@ -170,7 +170,7 @@ impl<'a> ObsWriter<'a> {
                 got: buf.len(),
             });
         }
-        if (buf.as_ptr() as usize) % 8 != 0 {
+        if !(buf.as_ptr() as usize).is_multiple_of(8) {
             return Err(SchemaError::Misaligned);
         }
         Ok(ObsWriter {
@@ -269,7 +269,7 @@ impl<'a> ObsReader<'a> {
                 got: buf.len(),
             });
         }
-        if (buf.as_ptr() as usize) % 8 != 0 {
+        if !(buf.as_ptr() as usize).is_multiple_of(8) {
             return Err(SchemaError::Misaligned);
         }
         let h: &ObsHeader = bytemuck::from_bytes(&buf[..hsize]);
@@ -501,7 +501,8 @@ mod tests {
         let (h, _) = w.sections();
         ObsWriter::stamp_header(h, &layout);
         let good = *h;
-        let cases: [(fn(&mut ObsHeader), &str); 4] = [
+        type Spoil = (fn(&mut ObsHeader), &'static str);
+        let cases: [Spoil; 4] = [
             (|h| h.schema_version += 1, "version"),
             (|h| h.layout_hash ^= 1, "hash"),
             (|h| h.n_payloads = 3, "capacity"),

@@ -65,14 +65,14 @@ pub fn liveness(names: &[String]) -> Vec<Liveness> {
             NodeState::Dead(view) => (view.details().clone(), false),
             _ => (None, false),
         };
-        if let Some(d) = details {
-            if let Some(i) = names.iter().position(|n| n.as_str() == d.name().as_str()) {
-                // A live node of the name wins over a dead one left earlier.
-                if alive {
-                    out[i] = Liveness::Alive;
-                } else if out[i] == Liveness::Missing {
-                    out[i] = Liveness::Dead;
-                }
+        if let Some(d) = details
+            && let Some(i) = names.iter().position(|n| n.as_str() == d.name().as_str())
+        {
+            // A live node of the name wins over a dead one left earlier.
+            if alive {
+                out[i] = Liveness::Alive;
+            } else if out[i] == Liveness::Missing {
+                out[i] = Liveness::Dead;
             }
         }
         CallbackProgression::Continue

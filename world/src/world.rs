@@ -448,7 +448,7 @@ impl World {
         let mut taken: Vec<(u32, u32)> = Vec::with_capacity(self.nodes.len());
         for i in 0..self.nodes.len() {
             let q = (i % 4) as u32;
-            let (x0, x1) = if q % 2 == 0 { (0, h) } else { (h, g) };
+            let (x0, x1) = if q.is_multiple_of(2) { (0, h) } else { (h, g) };
             let (y0, y1) = if q < 2 { (0, h) } else { (h, g) };
             let cell = loop {
                 let c = (rng.random_range(x0..x1), rng.random_range(y0..y1));
@@ -468,7 +468,7 @@ impl World {
         match self.cfg.episode.mode {
             Mode::OneShot => t == 0,
             Mode::OnDemand => {
-                t < self.cfg.episode.horizon && t % self.cfg.world.arrival_interval == 0
+                t < self.cfg.episode.horizon && t.is_multiple_of(self.cfg.world.arrival_interval)
             }
         }
     }

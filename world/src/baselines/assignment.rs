@@ -55,6 +55,7 @@ mod tests {
 
     /// Every partial injective assignment: the most pairs, then the least cost.
     fn brute_force(rows: usize, cols: usize, cost: &[f64]) -> (usize, f64) {
+        #[allow(clippy::too_many_arguments)] // the recursion's whole state
         fn go(
             r: usize,
             rows: usize,
