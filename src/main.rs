@@ -7,6 +7,7 @@ mod train;
 
 use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
+use policy::PolicyName;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use world::Config;
@@ -53,9 +54,9 @@ struct TrainArgs {
     /// The training world: a TOML world config file instead of a preset.
     #[arg(long)]
     world: Option<PathBuf>,
-    /// hetgat-encdec-masked | hetgat-encdec | hetgat | hetgcn
-    #[arg(long, default_value = "hetgat-encdec-masked")]
-    policy: String,
+    /// The network to train.
+    #[arg(long, value_enum, default_value = "hetgat-encdec-masked")]
+    policy: policy::Architecture,
     /// Train until this many decisions were used (SPEC: 300,000).
     #[arg(long, default_value_t = 300_000)]
     decisions: u64,
@@ -101,9 +102,9 @@ struct CurvesArgs {
 
 #[derive(Args)]
 struct InitWeightsArgs {
-    /// hetgat-encdec | hetgat-encdec-masked | hetgat | hetgcn
-    #[arg(long)]
-    policy: String,
+    /// The network.
+    #[arg(long, value_enum)]
+    policy: policy::Architecture,
     #[arg(long, default_value_t = 0)]
     init_seed: u64,
     #[arg(long)]
@@ -125,9 +126,9 @@ struct RolloutArgs {
     /// Daemon threads stepping the worlds.
     #[arg(long, default_value_t = 1)]
     threads: u32,
-    /// What agent-worker runs: random | greedy | a network (passed to --agent-cmd as SKYFLEET_POLICY)
-    #[arg(long, default_value = "greedy")]
-    policy: String,
+    /// What agent-worker runs (passed to --agent-cmd as SKYFLEET_POLICY).
+    #[arg(long, value_enum, default_value = "greedy")]
+    policy: PolicyName,
     #[arg(long, default_value_t = 20)]
     episodes: u64,
     #[arg(long, default_value_t = 0)]
@@ -160,9 +161,9 @@ struct RolloutArgs {
 struct SnapshotArgs {
     #[command(flatten)]
     world: WorldChoice,
-    /// random | greedy | odla: who plays up to the snapshot.
-    #[arg(long, default_value = "greedy")]
-    policy: String,
+    /// Who plays up to the snapshot.
+    #[arg(long, value_enum, default_value = "greedy")]
+    policy: PolicyName,
     #[arg(long, default_value_t = 0)]
     seed: u64,
     #[arg(long, default_value_t = 0)]
@@ -180,9 +181,8 @@ struct BenchArgs {
     world: WorldChoice,
     #[command(flatten)]
     net: NetArgs,
-    /// random | greedy | odla | a network
-    #[arg(long, default_value = "random")]
-    policy: String,
+    #[arg(long, value_enum, default_value = "random")]
+    policy: PolicyName,
     /// How long to measure.
     #[arg(long, default_value_t = 3.0)]
     seconds: f64,
@@ -234,12 +234,8 @@ struct NetArgs {
 
 impl NetArgs {
     /// The controller for `name`: ODLA, a baseline, or a network.
-    fn controller(&self, name: &str) -> Result<world::Controller, String> {
-        if name == "odla" {
-            return world::Controller::baseline(name);
-        }
-        policy::posg_policy(name, self.weights.as_deref(), &self.device, self.init_seed)
-            .map(world::Controller::Posg)
+    fn controller(&self, name: PolicyName) -> Result<world::Controller, String> {
+        name.controller(self.weights.as_deref(), &self.device, self.init_seed)
     }
 }
 
@@ -249,9 +245,8 @@ struct EvalArgs {
     world: WorldChoice,
     #[command(flatten)]
     net: NetArgs,
-    /// random | greedy | odla | hetgat-encdec | hetgat-encdec-masked | hetgat | hetgcn
-    #[arg(long, default_value = "greedy")]
-    policy: String,
+    #[arg(long, value_enum, default_value = "greedy")]
+    policy: PolicyName,
     #[arg(long, default_value_t = 20)]
     episodes: u64,
     #[arg(long, default_value_t = 0)]
@@ -299,11 +294,11 @@ fn progress_bar(len: u64, what: &str, hidden: bool) -> ProgressBar {
 fn eval(args: &EvalArgs) -> Result<(), String> {
     let cfg = load(&args.world)?;
     let bar = progress_bar(args.episodes, "episodes", args.json);
-    let mut controller = args.net.controller(&args.policy)?;
+    let mut controller = args.net.controller(args.policy)?;
     let report = world::evaluate_with(
         &cfg,
         &mut controller,
-        &args.policy,
+        args.policy.name(),
         args.episodes,
         args.seed,
         |n| bar.set_position(n),
@@ -326,7 +321,7 @@ fn eval(args: &EvalArgs) -> Result<(), String> {
 /// Plays whole episodes until `seconds` have passed; one core.
 fn bench(args: &BenchArgs) -> Result<(), String> {
     let cfg = load(&args.world)?;
-    let mut controller = args.net.controller(&args.policy)?;
+    let mut controller = args.net.controller(args.policy)?;
     let mut runner = world::Runner::new(&cfg, args.seed);
     let bar = progress_bar((args.seconds * 10.0) as u64, "bench", args.json);
     let start = std::time::Instant::now();
@@ -340,7 +335,7 @@ fn bench(args: &BenchArgs) -> Result<(), String> {
     let secs = start.elapsed().as_secs_f64();
     let rate = decisions as f64 / secs;
     let mut out = serde_json::json!({
-        "bench": "world-in-process", "policy": args.policy, "episodes": episodes,
+        "bench": "world-in-process", "policy": args.policy.name(), "episodes": episodes,
         "decisions": decisions, "seconds": secs, "decisions_per_s": rate,
     });
     if !args.json {
@@ -422,7 +417,7 @@ fn bench_rollouts(args: &BenchArgs, base: f64) -> Result<serde_json::Value, Stri
 
 fn snapshot(args: &SnapshotArgs) -> Result<(), String> {
     let cfg = load(&args.world)?;
-    let mut controller = world::Controller::baseline(&args.policy)?;
+    let mut controller = args.policy.controller(None, "cpu", 0)?;
     let mut runner = world::Runner::new(&cfg, args.seed);
     if !runner.play_until(&mut controller, args.episode, args.time) {
         return Err(format!(
@@ -453,7 +448,7 @@ fn rollout(args: &RolloutArgs) -> Result<(), String> {
     load(&args.world)?;
     if args.agent_cmd.is_none() {
         // Refuse an unknown policy or a bad weights file before any process starts.
-        args.net.controller(&args.policy)?;
+        args.net.controller(args.policy)?;
     }
     let mut agent_args = args.agent_arg.clone();
     if let Some(w) = &args.net.weights {
@@ -467,7 +462,7 @@ fn rollout(args: &RolloutArgs) -> Result<(), String> {
         workers: args.workers,
         envs: args.envs,
         threads: args.threads,
-        policy: args.policy.clone(),
+        policy: args.policy.name().to_string(),
         episodes: args.episodes,
         seed: args.seed,
         agent_cmd: args.agent_cmd.clone(),
@@ -511,13 +506,6 @@ fn train(args: &TrainArgs) -> Result<(), String> {
             vec!["--preset".to_string(), args.preset.clone()]
         }
     };
-    if policy::Architecture::from_name(&args.policy).is_none() {
-        return Err(format!(
-            "--policy {} is not a network; known: {}",
-            args.policy,
-            policy::Architecture::NAMES.join(", ")
-        ));
-    }
     policy::device(&args.device)?;
     let config = match &args.config {
         Some(p) => learner::TrainConfig::from_file(p).map_err(|e| e.to_string())?,
@@ -531,7 +519,7 @@ fn train(args: &TrainArgs) -> Result<(), String> {
         ));
     }
     let launch = train::Launch {
-        policy: args.policy.clone(),
+        policy: args.policy.name().to_string(),
         world_args: world_args.clone(),
         envs: args.envs,
         seed: args.seed,
@@ -547,7 +535,7 @@ fn train(args: &TrainArgs) -> Result<(), String> {
         world_args,
         resume,
         checkpoint_every: config.checkpoint_every,
-        policy: args.policy.clone(),
+        policy: args.policy.name().to_string(),
         decisions: args.decisions,
         batch: config.batch_decisions,
         workers: args.workers,
@@ -563,7 +551,7 @@ fn train(args: &TrainArgs) -> Result<(), String> {
     bar.finish_and_clear();
     let result = result?;
     let rows = curve::read_metrics(&args.out.join("metrics.jsonl"))?;
-    let runs = [(args.policy.clone(), rows)];
+    let runs = [(args.policy.name().to_string(), rows)];
     curve::draw(&runs, &args.out.join("curve.svg"))?;
     curve::draw(&runs, &args.out.join("curve.png"))?;
     if args.json {
@@ -671,13 +659,7 @@ fn schema(args: &WorldArgs) -> Result<(), String> {
 }
 
 fn init_weights(args: &InitWeightsArgs) -> Result<(), String> {
-    let arch = policy::Architecture::from_name(&args.policy).ok_or_else(|| {
-        format!(
-            "`{}` is not a network; known: {}",
-            args.policy,
-            policy::Architecture::NAMES.join(", ")
-        )
-    })?;
+    let arch = args.policy;
     let net = policy::NetPolicy::new(arch, None, policy::device("cpu")?, args.init_seed)
         .map_err(|e| e.to_string())?;
     policy::save_weights(&net.net, &args.out).map_err(|e| e.to_string())?;

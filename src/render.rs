@@ -13,6 +13,7 @@ const CLASS_COLOURS: [RGBColor; 3] = [
 /// (grey dots), and vehicles (by capacity class) with their current legs.
 pub fn snapshot_svg(world: &World, title: &str, path: &std::path::Path) -> Result<(), String> {
     let g = world.config().world.grid_size as f64;
+    crate::curve::register_font()?;
     let root = SVGBackend::new(path, (760, 800)).into_drawing_area();
     let err = |e: &dyn std::fmt::Display| format!("rendering {}: {e}", path.display());
     root.fill(&WHITE).map_err(|e| err(&e))?;

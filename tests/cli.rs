@@ -140,7 +140,11 @@ fn a_bad_config_names_the_field_and_range() {
     let out = skyfleet(&["eval", "--preset", "table9", "--episodes", "1"]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("unknown preset"));
     let out = skyfleet(&["eval", "--preset", "table1-row1", "--policy", "clever"]);
-    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown policy"));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("invalid value 'clever'") && err.contains("hetgat-encdec-masked-dself"),
+        "the known policies are listed: {err}"
+    );
     // A written-out preset is a valid config file.
     let out = skyfleet(&["show-config", "--preset", "table1-row6"]);
     std::fs::write(&file, &out.stdout).unwrap();

@@ -35,9 +35,8 @@ struct Args {
     run_id: String,
     #[arg(long)]
     shard: u32,
-    /// random | greedy | hetgat-encdec | hetgat-encdec-masked | hetgat | hetgcn
-    #[arg(long, default_value = "greedy")]
-    policy: String,
+    #[arg(long, value_enum, default_value = "greedy")]
+    policy: policy::PolicyName,
     /// Weights for a network policy (burn's record file).
     #[arg(long)]
     weights: Option<std::path::PathBuf>,
@@ -87,14 +86,16 @@ enum Acting {
 
 impl Acting {
     fn new(args: &Args) -> Result<Acting, String> {
-        match policy::Architecture::from_name(&args.policy) {
+        match args.policy.architecture() {
             Some(arch) => {
                 let device = policy::device(&args.device)?;
                 policy::NetPolicy::new(arch, args.weights.as_deref(), device, args.init_seed)
                     .map(Acting::Net)
                     .map_err(|e| e.to_string())
             }
-            None => policy::posg_policy(&args.policy, None, &args.device, args.init_seed)
+            None => args
+                .policy
+                .posg(None, &args.device, args.init_seed)
                 .map(Acting::Fixed),
         }
     }

@@ -32,9 +32,9 @@ pub const EVAL_SEED: u64 = 9_000_001;
 struct Args {
     #[arg(long)]
     run_id: String,
-    /// hetgat-encdec-masked | hetgat-encdec | hetgat | hetgcn
-    #[arg(long)]
-    policy: String,
+    /// The network to train.
+    #[arg(long, value_enum)]
+    policy: Architecture,
     /// Where the update runs: cpu | wgpu.
     #[arg(long, default_value = "cpu")]
     device: String,
@@ -183,13 +183,7 @@ fn save(net: &policy::PolicyNet, path: &Path) -> Result<(), String> {
 }
 
 fn train(args: &Args) -> Result<(), String> {
-    let arch = Architecture::from_name(&args.policy).ok_or_else(|| {
-        format!(
-            "unknown network `{}`; known: {}",
-            args.policy,
-            Architecture::NAMES.join(", ")
-        )
-    })?;
+    let arch = args.policy;
     let config = match &args.config {
         Some(p) => TrainConfig::from_file(p).map_err(|e| e.to_string())?,
         None => TrainConfig::default(),

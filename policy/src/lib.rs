@@ -9,11 +9,13 @@ mod fused;
 pub mod layer;
 pub mod nets;
 pub mod optim;
+pub mod registry;
 pub mod train;
 pub mod weights;
 
 pub use batch::GraphBatch;
 pub use nets::{Architecture, PolicyNet, PolicyOutput};
+pub use registry::PolicyName;
 
 use burn::module::Module;
 use burn::tensor::Device;
@@ -264,31 +266,4 @@ pub fn forward_observations(
     // Each part on a worker of the global pool.
     let size = obs.len().div_ceil(parts);
     in_tensor_pool(|| obs.par_chunks(size).map(run).collect())
-}
-
-/// Every POSG policy by name: the baselines `random`, `greedy`, and the
-/// networks (`weights` and `device` apply to those; without weights a
-/// network starts from the seeded random initialisation `init_seed`).
-pub fn posg_policy(
-    name: &str,
-    weights: Option<&Path>,
-    device_name: &str,
-    init_seed: u64,
-) -> Result<Box<dyn Policy>, String> {
-    match name {
-        "random" => Ok(Box::new(world::baselines::RandomPolicy)),
-        "greedy" => Ok(Box::new(world::baselines::Greedy)),
-        other => {
-            let arch = Architecture::from_name(other).ok_or_else(|| {
-                format!(
-                    "unknown policy `{other}`; known: random, greedy, {}",
-                    Architecture::NAMES.join(", ")
-                )
-            })?;
-            let dev = device(device_name)?;
-            Ok(Box::new(
-                NetPolicy::new(arch, weights, dev, init_seed).map_err(|e| e.to_string())?,
-            ))
-        }
-    }
 }
