@@ -141,7 +141,7 @@ struct RolloutArgs {
     #[arg(long)]
     run_id: Option<String>,
     /// An observation unanswered this long gets the fallback action.
-    #[arg(long, default_value_t = 2000)]
+    #[arg(long, default_value_t = shm_schemas::run::ACTION_TIMEOUT_MS)]
     action_timeout_ms: u64,
     /// Spin instead of sleeping on events (benchmarks).
     #[arg(long)]

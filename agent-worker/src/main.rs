@@ -187,7 +187,11 @@ impl WeightsFollower {
 fn serve(args: &Args) -> Result<u64, String> {
     let mut acting = Acting::new(args)?;
     let node = transport::node(&run::agent_node(&args.run_id, args.shard))?;
-    let meta = transport::read_meta(&node, &args.run_id, Duration::from_secs(30))?;
+    let meta = transport::read_meta(
+        &node,
+        &args.run_id,
+        Duration::from_millis(run::HELLO_TIMEOUT_MS),
+    )?;
     let mut follower = if meta.trains {
         if !matches!(acting, Acting::Net(_)) {
             return Err(format!(

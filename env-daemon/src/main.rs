@@ -39,10 +39,10 @@ struct Args {
     #[arg(long, default_value = "agent")]
     policy_name: String,
     /// An observation not answered within this long gets the fallback action.
-    #[arg(long, default_value_t = 2000)]
+    #[arg(long, default_value_t = shm_schemas::run::ACTION_TIMEOUT_MS)]
     action_timeout_ms: u64,
     /// How long to wait for every agent's hello.
-    #[arg(long, default_value_t = 30000)]
+    #[arg(long, default_value_t = shm_schemas::run::HELLO_TIMEOUT_MS)]
     hello_timeout_ms: u64,
     /// Spin instead of sleeping on events (benchmarks only).
     #[arg(long)]

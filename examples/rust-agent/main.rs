@@ -38,7 +38,7 @@ fn main() -> Result<(), String> {
         .map_err(|e| format!("--shard: {e}"))?;
     let node = transport::node(&run::agent_node(&run_id, shard))?;
     // 1. The run's metadata; refuse a daemon of another layout.
-    let meta = transport::read_meta(&node, &run_id, Duration::from_secs(30))?;
+    let meta = transport::read_meta(&node, &run_id, Duration::from_millis(run::HELLO_TIMEOUT_MS))?;
     let (theirs, hash) = (meta.schema_version, meta.layout_hash);
     if let Some(why) = run::check_schema(SCHEMA_VERSION, LAYOUT_HASH, theirs, hash) {
         return Err(format!("refused to join: {why}"));

@@ -79,8 +79,11 @@ fn read_meta(node: &Node<Ipc>, run_id: &str) -> Result<RunMeta, SourceError> {
             return serde_json::from_slice(sample.payload())
                 .map_err(|e| SourceError::Transport(format!("metadata is not valid JSON: {e}")));
         }
-        if t0.elapsed() > Duration::from_secs(30) {
-            return Err(SourceError::Transport("no metadata within 30 s".into()));
+        if t0.elapsed() > Duration::from_millis(run::HELLO_TIMEOUT_MS) {
+            return Err(SourceError::Transport(format!(
+                "no metadata within {} ms",
+                run::HELLO_TIMEOUT_MS
+            )));
         }
         node.wait(Duration::from_millis(5))
             .map_err(|_| SourceError::Interrupted)?;

@@ -4,6 +4,13 @@
 use serde::{Deserialize, Serialize};
 
 /// Event id on `obs-ready`: new observations wait in the shard's `obs` service.
+/// How long the daemon waits for an observation's action before it plays
+/// the fallback, unless told otherwise (`--action-timeout-ms`).
+pub const ACTION_TIMEOUT_MS: u64 = 2_000;
+/// How long the daemon waits for every agent's hello, and an agent for the
+/// run's metadata, unless told otherwise.
+pub const HELLO_TIMEOUT_MS: u64 = 30_000;
+
 pub const EVENT_OBS_READY: usize = 1;
 /// Event id on `obs-ready`: the run is over; agents exit.
 pub const EVENT_STOP: usize = 2;
