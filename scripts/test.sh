@@ -18,7 +18,9 @@ RUSTDOCFLAGS="-D warnings" cargo doc --workspace --no-deps
 cargo build --workspace --all-targets
 cargo test --workspace --all-targets
 # The GPU path: the same tests that need wgpu, built with the feature.
-# One invocation builds and runs them, so the GPU stack builds once; the
-# workspace's binaries (learner, agent-worker) get the feature too.
+# `--tests` builds every workspace binary the tests start (learner,
+# agent-worker) with the feature too, and resolves the same features as the
+# `cargo test` below, so nothing builds twice.
+cargo build --workspace --features gpu --tests
 cargo test --workspace --features gpu --test networks --test cli --test train -- \
   cpu_and_wgpu_agree network_policies_with_weights_and_devices on_the_gpu

@@ -130,33 +130,11 @@ fn a_short_training_run_learns_and_accounts_for_every_sample() {
             >= 2
     );
     // TensorBoard's own reader sees a point per update.
-    let python = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
-    assert!(
-        python.is_file(),
-        "run scripts/setup.sh first: {} is missing",
-        python.display()
+    let seen = tensorboard(
+        &out_dir,
+        "s = a.Scalars('train/fleet_reward')\n\
+         print(len(s), s[-1].step, len(a.Scalars('ppo/approx_kl')), len(a.Scalars('eval/fleet_reward')))",
     );
-    let read = Command::new(&python)
-        .arg("-c")
-        .arg(
-            "import sys\n\
-             from tensorboard.backend.event_processing.event_accumulator import EventAccumulator\n\
-             a = EventAccumulator(sys.argv[1]); a.Reload()\n\
-             s = a.Scalars('train/fleet_reward')\n\
-             print(len(s), s[-1].step, len(a.Scalars('ppo/approx_kl')), len(a.Scalars('eval/fleet_reward')))",
-        )
-        .arg(&out_dir)
-        .output()
-        .unwrap();
-    assert!(
-        read.status.success(),
-        "{}",
-        String::from_utf8_lossy(&read.stderr)
-    );
-    let seen: Vec<u64> = String::from_utf8_lossy(&read.stdout)
-        .split_whitespace()
-        .map(|x| x.parse().unwrap())
-        .collect();
     assert_eq!(
         seen[0], updates,
         "one fleet-reward point per update: {seen:?}"
@@ -212,16 +190,22 @@ fn untimed(row: &Value) -> Value {
     row
 }
 
-fn tensorboard_steps(dir: &Path) -> Vec<u64> {
+/// Numbers a Python snippet prints about the event files in `dir`, read by
+/// TensorBoard's own reader (`a`, an EventAccumulator, already loaded).
+fn tensorboard(dir: &Path, snippet: &str) -> Vec<u64> {
     let python = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
+    assert!(
+        python.is_file(),
+        "run scripts/setup.sh first: {} is missing",
+        python.display()
+    );
     let read = Command::new(&python)
         .arg("-c")
-        .arg(
+        .arg(format!(
             "import sys\n\
              from tensorboard.backend.event_processing.event_accumulator import EventAccumulator\n\
-             a = EventAccumulator(sys.argv[1]); a.Reload()\n\
-             print(' '.join(str(s.step) for s in a.Scalars('train/fleet_reward')))",
-        )
+             a = EventAccumulator(sys.argv[1]); a.Reload()\n{snippet}"
+        ))
         .arg(dir)
         .output()
         .unwrap();
@@ -383,7 +367,10 @@ fn a_killed_learner_stops_the_run_and_resume_ends_as_if_uninterrupted() {
         assert_eq!(r[k], whole_r[k], "{k}");
     }
     // TensorBoard sees one point per update, its steps increasing.
-    let steps = tensorboard_steps(&out_dir);
+    let steps = tensorboard(
+        &out_dir,
+        "print(' '.join(str(s.step) for s in a.Scalars('train/fleet_reward')))",
+    );
     assert_eq!(steps.len(), 8, "{steps:?}");
     assert!(steps.windows(2).all(|w| w[0] < w[1]), "{steps:?}");
     std::fs::remove_dir_all(&dir).ok();
