@@ -19,8 +19,10 @@ cargo build --workspace --all-targets
 cargo test --workspace --all-targets
 # The GPU path: the same tests that need wgpu, built with the feature.
 # `--tests` builds every workspace binary the tests start (learner,
-# agent-worker) with the feature too, and resolves the same features as the
-# `cargo test` below, so nothing builds twice.
+# agent-worker) with the feature too. Both steps select the same targets
+# (every member's tests, so every member's dev-dependencies count in the
+# feature resolution): naming only some test targets resolves other
+# features for crates the wgpu stack shares, and part of it builds twice.
 cargo build --workspace --features gpu --tests
-cargo test --workspace --features gpu --test networks --test cli --test train -- \
+cargo test --workspace --features gpu --tests -- \
   cpu_and_wgpu_agree network_policies_with_weights_and_devices on_the_gpu
