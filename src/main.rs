@@ -526,7 +526,7 @@ fn train(args: &TrainArgs) -> Result<(), String> {
         init_seed: args.init_seed,
     };
     let resume = if args.resume {
-        Some(train::resume_point(&args.out, &launch, args.envs)?)
+        Some(train::resume_point(&args.out, &launch)?)
     } else {
         train::fresh_out(&args.out, &launch)?;
         None

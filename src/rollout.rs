@@ -97,6 +97,19 @@ pub(crate) fn stop_all(children: &mut [(String, Child)]) {
     }
 }
 
+/// The first of `children` that has exited with a failure: its name, pid
+/// and status, described.
+pub(crate) fn first_failed(children: &mut [(String, Child)]) -> Option<(String, u32, String)> {
+    children
+        .iter_mut()
+        .find_map(|(name, child)| match child.try_wait() {
+            Ok(Some(status)) if !status.success() => {
+                Some((name.clone(), child.id(), describe(status)))
+            }
+            _ => None,
+        })
+}
+
 pub(crate) fn describe(status: ExitStatus) -> String {
     use std::os::unix::process::ExitStatusExt;
     match (status.code(), status.signal()) {
@@ -241,18 +254,12 @@ fn supervise(
         }
         // The daemon first: once it has ended well, an agent's exit is no failure.
         let daemon_status = children[0].1.try_wait().ok().flatten();
-        if daemon_status.is_none() {
-            for (name, child) in children.iter_mut().skip(1) {
-                if let Ok(Some(status)) = child.try_wait()
-                    && !status.success()
-                {
-                    return Err(format!(
-                        "{name} (pid {}) stopped with {}; the run was stopped",
-                        child.id(),
-                        describe(status)
-                    ));
-                }
-            }
+        if daemon_status.is_none()
+            && let Some((name, pid, status)) = first_failed(&mut children[1..])
+        {
+            return Err(format!(
+                "{name} (pid {pid}) stopped with {status}; the run was stopped"
+            ));
         }
         if let Some(status) = daemon_status {
             // Its stdout is closed: the reader ends after its last line.

@@ -2,7 +2,7 @@
 //! per shard and the learner as separate processes, shows the learner's
 //! progress, and leaves no process and no shared memory behind.
 
-use crate::rollout::{INTERRUPTED, binary, describe, end_run, fresh_run_id};
+use crate::rollout::{INTERRUPTED, binary, describe, end_run, first_failed, fresh_run_id};
 use indicatif::ProgressBar;
 use serde::{Deserialize, Serialize};
 use std::io::BufRead;
@@ -63,7 +63,7 @@ pub fn fresh_out(out: &Path, launch: &Launch) -> Result<(), String> {
 
 /// The newest whole checkpoint of the run in `out` (the learner's state and
 /// every world's), after checking that `launch` is that run's.
-pub fn resume_point(out: &Path, launch: &Launch, envs: u32) -> Result<u64, String> {
+pub fn resume_point(out: &Path, launch: &Launch) -> Result<u64, String> {
     let path = out.join(LAUNCH);
     let text = std::fs::read_to_string(&path).map_err(|e| {
         format!(
@@ -87,30 +87,16 @@ pub fn resume_point(out: &Path, launch: &Launch, envs: u32) -> Result<u64, Strin
             path.display()
         ));
     }
+    // The learner writes its state last, after the daemon wrote the worlds;
+    // a folder with it but not every world is a run that ended there.
     let dir = out.join("checkpoints");
-    let whole = |v: u64| {
-        let f = learner::checkpoint::folder(&dir, v);
-        f.join("learner.json").is_file()
-            && (0..envs).all(|w| f.join(format!("world-{w}.json")).is_file())
-    };
-    let mut versions: Vec<u64> = std::fs::read_dir(&dir)
-        .map(|d| {
-            d.filter_map(|e| {
-                e.ok()?
-                    .file_name()
-                    .to_str()?
-                    .strip_prefix('v')?
-                    .parse()
-                    .ok()
-            })
-            .collect()
-        })
-        .unwrap_or_default();
-    versions.sort_unstable();
-    versions
+    learner::checkpoint::versions(&dir)
         .into_iter()
         .rev()
-        .find(|&v| whole(v))
+        .find(|&v| {
+            (0..launch.envs)
+                .all(|w| shm_schemas::training::checkpoint_world_file(&dir, v, w).is_file())
+        })
         .ok_or_else(|| format!("--resume: no whole checkpoint in {}", dir.display()))
 }
 
@@ -281,31 +267,20 @@ fn supervise(
             {
                 std::thread::sleep(Duration::from_millis(10));
             }
-            for (name, c) in children[..learner].iter_mut() {
-                if let Ok(Some(s)) = c.try_wait()
-                    && !s.success()
-                {
-                    return Err(format!(
-                        "{name} stopped with {} after the last update",
-                        describe(s)
-                    ));
-                }
+            if let Some((name, _, status)) = first_failed(&mut children[..learner]) {
+                return Err(format!(
+                    "{name} stopped with {status} after the last update"
+                ));
             }
             return Ok(result);
         }
         // The daemon and the agents end well on the learner's last version,
         // maybe before the learner has written its result; a failure is a
         // failure at once.
-        for (name, c) in children[..learner].iter_mut() {
-            if let Ok(Some(status)) = c.try_wait()
-                && !status.success()
-            {
-                return Err(format!(
-                    "{name} (pid {}) stopped with {} during training; the run was stopped",
-                    c.id(),
-                    describe(status)
-                ));
-            }
+        if let Some((name, pid, status)) = first_failed(&mut children[..learner]) {
+            return Err(format!(
+                "{name} (pid {pid}) stopped with {status} during training; the run was stopped"
+            ));
         }
         std::thread::sleep(Duration::from_millis(10));
     }

@@ -5,6 +5,7 @@
 //! to the same folder.
 
 use serde::{Deserialize, Serialize};
+use shm_schemas::training::{checkpoint_folder as folder, checkpoint_world_file as world_file};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use world::{Config, World, WorldSnapshot};
@@ -32,15 +33,6 @@ pub struct WorldState {
     /// Episodes of its series it has started.
     pub played: u64,
     pub snapshot: WorldSnapshot,
-}
-
-/// The folder of version `version`'s checkpoint.
-pub fn folder(dir: &Path, version: u64) -> PathBuf {
-    dir.join(format!("v{version:05}"))
-}
-
-fn world_file(dir: &Path, version: u64, world: u32) -> PathBuf {
-    folder(dir, version).join(format!("world-{world}.json"))
 }
 
 /// Writes one world's state (to a temporary name first, so a reader never

@@ -24,10 +24,7 @@ pub struct LearnerState {
     pub progress: serde_json::Value,
 }
 
-/// The folder of version `version`'s checkpoint.
-pub fn folder(dir: &Path, version: u64) -> PathBuf {
-    dir.join(format!("v{version:05}"))
-}
+pub use shm_schemas::training::checkpoint_folder as folder;
 
 /// Saves the trainer's state as version `ppo.version`'s checkpoint.
 pub fn save(dir: &Path, ppo: &Ppo, progress: serde_json::Value) -> Result<PathBuf, String> {
@@ -54,16 +51,25 @@ pub fn save(dir: &Path, ppo: &Ppo, progress: serde_json::Value) -> Result<PathBu
     Ok(f)
 }
 
-/// The newest whole checkpoint in `dir`, if any.
-pub fn latest(dir: &Path) -> Option<u64> {
-    std::fs::read_dir(dir)
-        .ok()?
+/// The versions in `dir` whose learner state is whole, oldest first.
+pub fn versions(dir: &Path) -> Vec<u64> {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return Vec::new();
+    };
+    let mut found: Vec<u64> = entries
         .filter_map(|e| {
             let e = e.ok()?;
             let v: u64 = e.file_name().to_str()?.strip_prefix('v')?.parse().ok()?;
             e.path().join(STATE).is_file().then_some(v)
         })
-        .max()
+        .collect();
+    found.sort_unstable();
+    found
+}
+
+/// The newest whole learner state in `dir`, if any.
+pub fn latest(dir: &Path) -> Option<u64> {
+    versions(dir).last().copied()
 }
 
 /// Puts version `version`'s checkpoint into `ppo` (weights, Adam's moments,

@@ -157,11 +157,16 @@ fn eval(
     ))
 }
 
-/// A metrics file: new, or (resuming) its first `keep` lines, to append to.
-fn open_metrics(path: &Path, resumed: bool, keep: usize) -> Result<std::fs::File, String> {
+/// A metrics file: new, or (resuming) its first `keep` lines, to append
+/// to; also returns the lines cut off after them.
+fn open_metrics(
+    path: &Path,
+    resumed: bool,
+    keep: usize,
+) -> Result<(std::fs::File, String), String> {
     let err = |e: std::io::Error| format!("{}: {e}", path.display());
     if !resumed {
-        return std::fs::File::create(path).map_err(err);
+        return Ok((std::fs::File::create(path).map_err(err)?, String::new()));
     }
     let text = std::fs::read_to_string(path).map_err(err)?;
     let kept: String = text.split_inclusive('\n').take(keep).collect();
@@ -171,11 +176,13 @@ fn open_metrics(path: &Path, resumed: bool, keep: usize) -> Result<std::fs::File
             path.display()
         ));
     }
+    let cut = text[kept.len()..].to_string();
     std::fs::write(path, kept).map_err(err)?;
-    std::fs::OpenOptions::new()
+    let file = std::fs::OpenOptions::new()
         .append(true)
         .open(path)
-        .map_err(err)
+        .map_err(err)?;
+    Ok((file, cut))
 }
 
 fn save(net: &policy::PolicyNet, path: &Path) -> Result<(), String> {
@@ -235,25 +242,24 @@ fn train(args: &Args) -> Result<(), String> {
         }
     }
     let resumed = args.resume_version.is_some();
-    if resumed {
-        progress.outcome.resumed_from_version = args.resume_version;
-        let text = std::fs::read_to_string(args.out.join("metrics.jsonl")).unwrap_or_default();
-        let reached = text
-            .lines()
-            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-            .filter_map(|v| v["decisions"].as_u64())
-            .max()
-            .unwrap_or(0);
-        progress.outcome.decisions_redone += reached.saturating_sub(ppo.decisions);
-    }
-    // The metrics of the updates after the checkpoint are lost with them.
+    progress.outcome.resumed_from_version = args.resume_version;
+    // The metrics of the updates after the checkpoint are lost with them;
+    // their decisions are played again.
     let kept = progress.outcome.updates as usize;
-    let mut jsonl = open_metrics(&args.out.join("metrics.jsonl"), resumed, kept)?;
-    let mut csv = csv::Writer::from_writer(open_metrics(
+    let (mut jsonl, lost) = open_metrics(&args.out.join("metrics.jsonl"), resumed, kept)?;
+    let reached = lost
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter_map(|v| v["decisions"].as_u64())
+        .max()
+        .unwrap_or(0);
+    progress.outcome.decisions_redone += reached.saturating_sub(ppo.decisions);
+    let (csv_file, _) = open_metrics(
         &args.out.join("metrics.csv"),
         resumed,
         kept + usize::from(kept > 0),
-    )?);
+    )?;
+    let mut csv = csv::Writer::from_writer(csv_file);
     let mut csv_header = kept > 0;
     let mut events = if resumed {
         learner::tensorboard::EventWriter::resume(&args.out, ppo.decisions as i64)

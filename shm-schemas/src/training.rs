@@ -131,6 +131,22 @@ pub fn decode_weights(bytes: &[u8]) -> Result<(WeightsHeader, Vec<f32>), Weights
     Ok((header, params))
 }
 
+/// A training checkpoint's files, shared by the processes that write them
+/// (the daemon its worlds, the learner its state) and the launcher that
+/// finds the newest whole one: version `version`'s folder under `dir`.
+pub fn checkpoint_folder(dir: &std::path::Path, version: u64) -> std::path::PathBuf {
+    dir.join(format!("v{version:05}"))
+}
+
+/// World `world`'s state in version `version`'s checkpoint.
+pub fn checkpoint_world_file(
+    dir: &std::path::Path,
+    version: u64,
+    world: u32,
+) -> std::path::PathBuf {
+    checkpoint_folder(dir, version).join(format!("world-{world}.json"))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
