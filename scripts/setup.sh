@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Idempotent set-up for a fresh machine that has only the Rust toolchain:
 # Debian's software Vulkan device for the wgpu tests, and a Python venv
-# (.venv) with the iceoryx2 wheel for the example Python agent and
-# TensorBoard (whose reader a test uses on the learner's event files).
+# (.venv) with the iceoryx2 wheel for the example Python agent, TensorBoard
+# (whose reader a test uses on the learner's event files) and skyfleet's
+# Python package (python/) with PettingZoo and pytest.
 # Fast when already done.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -28,5 +29,20 @@ fi
 TENSORBOARD_PY=2.21.0
 if [ "$(.venv/bin/python -c 'import importlib.metadata as m; print(m.version("tensorboard"))' 2>/dev/null)" != "$TENSORBOARD_PY" ]; then
   .venv/bin/python -m pip install -q --disable-pip-version-check "tensorboard==$TENSORBOARD_PY"
+fi
+# The Python package (python/, importable as `skyfleet`) and what its tests
+# use; reinstalled only when its sources change.
+PY_PINS="pettingzoo==1.25.0 gymnasium==1.4.0 numpy==2.4.6 pytest==9.2.0"
+for pin in $PY_PINS; do
+  if [ "$(.venv/bin/python -c "import importlib.metadata as m; print(m.version('${pin%%==*}'))" 2>/dev/null)" != "${pin##*==}" ]; then
+    .venv/bin/python -m pip install -q --disable-pip-version-check $PY_PINS
+    break
+  fi
+done
+PY_HASH="$(find python -path '*/__pycache__' -prune -o -path python/tests -prune -o -type f -print | sort | xargs sha256sum | sha256sum | cut -c1-16)"
+if [ "$(cat .venv/.skyfleet-python 2>/dev/null)" != "$PY_HASH" ]; then
+  .venv/bin/python -m pip install -q --disable-pip-version-check --no-deps --force-reinstall ./python
+  rm -rf python/build python/*.egg-info
+  echo "$PY_HASH" > .venv/.skyfleet-python
 fi
 echo "setup: $(cargo --version); python agent: $(.venv/bin/python -c 'import importlib.metadata as m; print("iceoryx2", m.version("iceoryx2"))')"

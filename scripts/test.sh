@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # README's test command: set-up, formatting, clippy and rustdoc with
-# warnings denied, every test of the default build, then the tests that
+# warnings denied, every test of the default build, the Python package's
+# tests (pytest) on the binaries it built, then the tests that
 # need burn's wgpu backend (on Mesa's software Vulkan device) with the
 # `gpu` feature. Both feature sets share one target
 # dir: cargo keeps each build, so neither rebuilds the other.
@@ -17,6 +18,8 @@ cargo clippy --workspace --all-targets -- -D warnings
 RUSTDOCFLAGS="-D warnings" cargo doc --workspace --no-deps
 cargo build --workspace --all-targets
 cargo test --workspace --all-targets
+# The Python package against the binaries just built.
+SKYFLEET_BIN_DIR="${CARGO_TARGET_DIR:-target}/debug" .venv/bin/python -m pytest -q -p no:cacheprovider python/tests
 # The GPU path: the same tests that need wgpu, built with the feature.
 # `--tests` builds every workspace binary the tests start (learner,
 # agent-worker) with the feature too. Both steps select the same targets

@@ -171,6 +171,10 @@ struct SnapshotArgs {
     /// The first active timestep at or after this dt is drawn.
     #[arg(long, default_value_t = 0)]
     time: u32,
+    /// Draw this saved world state (`env-daemon --snapshot-dir`'s
+    /// world-W.json) instead of playing up to --time.
+    #[arg(long, conflicts_with_all = ["episode", "time"])]
+    state: Option<PathBuf>,
     #[arg(long, default_value = "world.svg")]
     out: PathBuf,
 }
@@ -417,6 +421,25 @@ fn bench_rollouts(args: &BenchArgs, base: f64) -> Result<serde_json::Value, Stri
 
 fn snapshot(args: &SnapshotArgs) -> Result<(), String> {
     let cfg = load(&args.world)?;
+    if let Some(path) = &args.state {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| format!("reading {}: {e}", path.display()))?;
+        let snap: world::world::WorldSnapshot = serde_json::from_str(&text)
+            .map_err(|e| format!("{} is not a world state: {e}", path.display()))?;
+        let w = world::World::restore(cfg, snap).map_err(|e| format!("{}: {e}", path.display()))?;
+        let s = w.stats();
+        let title = format!(
+            "episode {} t = {}  requests {}  delivered {}  fleet reward {:.1}",
+            w.episode(),
+            w.time(),
+            s.requests,
+            s.delivered,
+            s.fleet_reward
+        );
+        render::snapshot_svg(&w, &title, &args.out)?;
+        println!("wrote {}", args.out.display());
+        return Ok(());
+    }
     let mut controller = args.policy.controller(None, "cpu", 0)?;
     let mut runner = world::Runner::new(&cfg, args.seed);
     if !runner.play_until(&mut controller, args.episode, args.time) {

@@ -310,7 +310,7 @@ fn network_policies_with_weights_and_devices() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// docs/protocol.md and the Python agent state the schema version and
+/// docs/protocol.md, the Python agent and the Python package state the schema version and
 /// layout hash the code has.
 #[test]
 fn the_protocol_doc_and_the_python_agent_name_the_layout_hash() {
@@ -333,6 +333,14 @@ fn the_protocol_doc_and_the_python_agent_name_the_layout_hash() {
         "agent.py should say {hash}"
     );
     assert!(agent.contains(&format!("SCHEMA_VERSION = {}", shm_schemas::SCHEMA_VERSION)));
+    let package = std::fs::read_to_string(root.join("python/skyfleet/_wire.py")).unwrap();
+    assert!(
+        package
+            .to_lowercase()
+            .contains(&format!("layout_hash = {hash}")),
+        "python/skyfleet/_wire.py should say {hash}"
+    );
+    assert!(package.contains(&format!("SCHEMA_VERSION = {}", shm_schemas::SCHEMA_VERSION)));
 }
 
 /// The doc's decision-key test vectors are what the Rust agents draw, so an

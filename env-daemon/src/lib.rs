@@ -44,6 +44,15 @@ pub struct RunPlan {
     pub checkpoint: Option<checkpoint::CheckpointPlan>,
     /// Training: the checkpoint this run continues from.
     pub resume: Option<checkpoint::Resumed>,
+    /// One `obs` sample per shard and pass, holding every observation of
+    /// the pass back to back, and `outcomes` for every ended episode: what
+    /// a batched agent (the Python `vector_env`) reads in one call.
+    pub batched: bool,
+    /// The index of the first episode played (episodes first..first + episodes).
+    pub first_episode: u64,
+    /// Writes each world's state (`world-W.json`) here before its
+    /// observations go out, for a renderer (the Python env's `render()`).
+    pub snapshot_dir: Option<std::path::PathBuf>,
 }
 
 impl RunPlan {
@@ -69,6 +78,8 @@ impl RunPlan {
             episodes: self.episodes,
             config_toml: self.config.to_toml(),
             trains: self.train_batch.is_some(),
+            batched: self.batched,
+            first_episode: self.first_episode,
         }
     }
 }
@@ -164,6 +175,9 @@ impl RunPlan {
             train_batch: None,
             checkpoint: None,
             resume: None,
+            batched: false,
+            first_episode: 0,
+            snapshot_dir: None,
         })
     }
 }
@@ -176,6 +190,9 @@ pub fn run(plan: &RunPlan, mut progress: impl FnMut(u64)) -> Result<RunResult, S
         eprintln!("env-daemon: removed what {cleaned} dead node(s) left in shared memory");
     }
     let shared = SharedRun::new();
+    shared
+        .next_episode
+        .store(plan.first_episode, Ordering::SeqCst);
     let threads = plan.threads.clamp(1, plan.shards);
     let outcome = std::thread::scope(|scope| -> Result<Vec<shard::ThreadResult>, String> {
         let handles: Vec<_> = (0..threads)
@@ -207,7 +224,14 @@ pub fn run(plan: &RunPlan, mut progress: impl FnMut(u64)) -> Result<RunResult, S
             Some(why) => Err(why),
             None => Ok(results),
         }
-    })?;
+    });
+    // A dead agent's ports and node stay in shared memory until someone
+    // removes them: the daemon does, whatever ended the run.
+    let cleaned = transport::cleanup_dead_nodes(&node);
+    if cleaned > 0 {
+        eprintln!("env-daemon: removed what {cleaned} dead node(s) left in shared memory");
+    }
+    let outcome = outcome?;
     // Decisions per second of play, the handshake left out.
     let started = shared
         .started

@@ -61,6 +61,17 @@ struct Args {
     /// Training: continue from the checkpoint of this version in --checkpoint-dir.
     #[arg(long, requires = "checkpoint_dir")]
     resume_version: Option<u64>,
+    /// One observation sample per shard and pass (every block of the pass,
+    /// back to back) and the `outcomes` stream: for batched agents.
+    #[arg(long, conflicts_with = "train_batch")]
+    batched: bool,
+    /// The index of the first episode played.
+    #[arg(long, default_value_t = 0)]
+    first_episode: u64,
+    /// Writes each world's state to DIR/world-W.json before its
+    /// observations go out (batched runs), for rendering.
+    #[arg(long, requires = "batched")]
+    snapshot_dir: Option<PathBuf>,
     /// Test hook: announce a different layout hash.
     #[arg(long, hide = true)]
     pretend_layout_hash: Option<u64>,
@@ -95,6 +106,9 @@ fn main() -> ExitCode {
     plan.hello_timeout = Duration::from_millis(a.hello_timeout_ms);
     plan.busy_poll = a.busy_poll;
     plan.pretend_layout_hash = a.pretend_layout_hash;
+    plan.batched = a.batched;
+    plan.first_episode = a.first_episode;
+    plan.snapshot_dir = a.snapshot_dir.clone();
     if let Some(batch) = a.train_batch {
         if batch == 0 {
             eprintln!("env-daemon: --train-batch = 0 is out of range: allowed 1..");

@@ -47,16 +47,17 @@ struct Slot {
     in_window: (u64, u64),
 }
 
-/// Training only: a shard's streams to the learner.
+/// Training only: a shard's boundary stream to the learner.
 struct TrainingPorts {
     boundary: WordsPublisher,
-    outcomes: WordsPublisher,
 }
 
 struct ShardPorts {
     shard: u32,
     obs: WordsPublisher,
     training: Option<TrainingPorts>,
+    /// Training and batched runs: every ended episode, a record a vehicle.
+    outcomes: Option<WordsPublisher>,
     obs_ready: EventNotifier,
     actions: WordsSubscriber,
     slots: Vec<Slot>,
@@ -94,7 +95,11 @@ pub fn run_thread(
             obs_words: layout.words(),
             max_outstanding: (worlds.len() * plan.config.n_vehicles() as usize).max(1),
         };
-        let obs = transport::create_obs(&node, &plan.run_id, shard, sizes)?;
+        let obs = if plan.batched {
+            transport::create_obs_batched(&node, &plan.run_id, shard)?
+        } else {
+            transport::create_obs(&node, &plan.run_id, shard, sizes)?
+        };
         let actions = transport::create_actions(&node, &plan.run_id, shard, sizes)?;
         let obs_ready = transport::create_event(&node, &run::obs_ready_event(&plan.run_id, shard))?;
         let actions_ready =
@@ -106,27 +111,39 @@ pub fn run_thread(
                     &run::boundary_service(&plan.run_id, shard),
                     sizes.max_outstanding,
                 )?;
-                let outcomes = transport::create_stream(
-                    &node,
-                    &run::outcomes_service(&plan.run_id, shard),
-                    64,
-                )?;
                 let ports = TrainingPorts {
                     boundary: transport::stream_publisher(&boundary, sizes.obs_words)?,
-                    outcomes: transport::stream_publisher(
-                        &outcomes,
-                        EPISODE_END_WORDS * plan.config.n_vehicles() as usize,
-                    )?,
                 };
-                training_services.push((boundary, outcomes));
+                training_services.push(boundary);
                 Some(ports)
             }
             None => None,
         };
+        let outcomes = if plan.train_batch.is_some() || plan.batched {
+            // A pass ends at most one episode a world: room for two passes.
+            let service = transport::create_stream(
+                &node,
+                &run::outcomes_service(&plan.run_id, shard),
+                (2 * worlds.len()).max(64),
+            )?;
+            let publisher = transport::stream_publisher(
+                &service,
+                EPISODE_END_WORDS * plan.config.n_vehicles() as usize,
+            )?;
+            training_services.push(service);
+            Some(publisher)
+        } else {
+            None
+        };
         let p = ShardPorts {
             shard,
-            obs: transport::obs_publisher(&obs, sizes)?,
+            obs: if plan.batched {
+                transport::obs_batch_publisher(&obs, sizes)?
+            } else {
+                transport::obs_publisher(&obs, sizes)?
+            },
             training,
+            outcomes,
             obs_ready: obs_ready
                 .notifier_builder()
                 .create()
@@ -195,12 +212,15 @@ pub fn run_thread(
         let mut all_held = true;
         for p in &mut ports {
             let mut sent = 0usize;
+            let mut pending = 0usize;
             for slot in &mut p.slots {
                 if slot.ready {
                     slot.ready = false;
-                    slot.unsent = advance(plan, shared, slot, p.training.as_ref(), &mut result)?;
+                    slot.unsent = advance(plan, shared, slot, p.outcomes.as_ref(), &mut result)?;
                 }
-                if slot.unsent {
+                if slot.unsent && plan.batched {
+                    pending += slot.outstanding.len();
+                } else if slot.unsent {
                     sent += offer(
                         plan,
                         shared,
@@ -214,6 +234,9 @@ pub fn run_thread(
                 busy |= slot.episode.is_some();
                 all_held &= slot.episode.is_none()
                     || (slot.unsent && slot.held_in.is_some() && slot.held_in == window);
+            }
+            if pending > 0 {
+                sent += offer_batch(plan, &mut p.slots, &p.obs, pending, &mut scratch)?;
             }
             if sent > 0 {
                 p.obs_ready
@@ -383,7 +406,7 @@ fn advance(
     plan: &RunPlan,
     shared: &SharedRun,
     slot: &mut Slot,
-    training: Option<&TrainingPorts>,
+    outcomes: Option<&WordsPublisher>,
     result: &mut ThreadResult,
 ) -> Result<bool, String> {
     loop {
@@ -394,7 +417,7 @@ fn advance(
                 Some(_) => slot.id as u64 + plan.worlds as u64 * slot.played,
                 None => shared.next_episode.fetch_add(1, Ordering::SeqCst),
             };
-            if next >= plan.episodes {
+            if next >= plan.first_episode.saturating_add(plan.episodes) {
                 return Ok(false);
             }
             slot.played += 1;
@@ -415,8 +438,8 @@ fn advance(
             }
             None => {
                 let episode = slot.episode.take().expect("an episode was playing");
-                if let Some(t) = training {
-                    send_episode_end(&slot.world, episode, slot.id, &t.outcomes)?;
+                if let Some(o) = outcomes {
+                    send_episode_end(&slot.world, episode, slot.id, o)?;
                     shared.window_episodes.fetch_add(1, Ordering::SeqCst);
                 }
                 result.episodes.push((episode, slot.world.stats().clone()));
@@ -519,6 +542,59 @@ fn offer(
     slot.unsent = false;
     slot.held_in = None;
     Ok(slot.outstanding.len())
+}
+
+/// A batched run: every waiting decider of the shard's worlds in one
+/// sample, blocks back to back in world then decider order. Returns how
+/// many observations went out.
+fn offer_batch(
+    plan: &RunPlan,
+    slots: &mut [Slot],
+    obs: &WordsPublisher,
+    pending: usize,
+    scratch: &mut ObsScratch,
+) -> Result<usize, String> {
+    let words = plan.layout.words();
+    let sample = obs
+        .loan_slice_uninit(pending * words)
+        .map_err(transport::ctx("loaning an observation batch"))?;
+    let mut sample = sample.write_from_fn(|_| 0u64);
+    let mut blocks = sample.payload_mut().chunks_exact_mut(words);
+    for slot in slots.iter_mut().filter(|s| s.unsent) {
+        if let Some(dir) = &plan.snapshot_dir {
+            write_state(dir, slot)?;
+        }
+        for o in slot.outstanding.iter_mut() {
+            let block = blocks
+                .next()
+                .expect("the batch holds every pending decider");
+            let mut writer = ObsWriter::new(&plan.layout, bytemuck::cast_slice_mut(block))
+                .map_err(|e| e.to_string())?;
+            slot.world.observe(o.vehicle, &mut writer, scratch);
+            if let Some(h) = plan.pretend_layout_hash {
+                writer.sections().0.layout_hash = h;
+            }
+            o.decision = slot.world.vehicles()[o.vehicle as usize].decisions;
+        }
+        slot.answered = 0;
+        slot.sent_at = Instant::now();
+        slot.unsent = false;
+    }
+    sample
+        .send()
+        .map_err(transport::ctx("sending an observation batch"))?;
+    Ok(pending)
+}
+
+/// The world's state as `world-W.json` in `dir`, whole or not at all
+/// (written aside, then renamed).
+fn write_state(dir: &std::path::Path, slot: &Slot) -> Result<(), String> {
+    let path = dir.join(format!("world-{}.json", slot.id));
+    let aside = dir.join(format!(".world-{}.json.part", slot.id));
+    let text = serde_json::to_string(&slot.world.snapshot()).expect("a snapshot serialises");
+    std::fs::write(&aside, text)
+        .and_then(|_| std::fs::rename(&aside, &path))
+        .map_err(|e| format!("writing {}: {e}", path.display()))
 }
 
 /// Every vehicle's observation at the window's boundary, its `prev_reward`

@@ -47,7 +47,7 @@ pub fn actions_service(run: &str, shard: u32) -> String {
 pub fn actions_ready_event(run: &str, shard: u32) -> String {
     format!("skyfleet/{run}/shard/{shard}/actions-ready")
 }
-/// Training only: the daemon's episode ends of a shard (for the learner).
+/// Training and batched runs: the daemon's episode ends of a shard.
 pub fn outcomes_service(run: &str, shard: u32) -> String {
     format!("skyfleet/{run}/shard/{shard}/outcomes")
 }
@@ -97,6 +97,14 @@ pub struct RunMeta {
     /// answer them, and agents take each version's weights from `weights`.
     #[serde(default)]
     pub trains: bool,
+    /// A batched run (`env-daemon --batched`): each `obs` sample holds
+    /// every observation a pass over the shard's worlds produced, blocks
+    /// back to back, and `outcomes` carries every ended episode.
+    #[serde(default)]
+    pub batched: bool,
+    /// The index of the run's first episode (episodes first..first + episodes).
+    #[serde(default)]
+    pub first_episode: u64,
 }
 
 /// Sent once by each agent on `hello` after it has opened its shard's services.
@@ -205,6 +213,8 @@ mod tests {
             episodes: 1,
             config_toml: String::new(),
             trains: false,
+            batched: false,
+            first_episode: 0,
         };
         let ok = Hello {
             run_id: "r".into(),

@@ -110,6 +110,46 @@ pub fn create_obs(
         .map_err(ctx(format!("creating {name}")))
 }
 
+/// A batched run's observation stream: a sample holds a whole pass's
+/// observations of the shard (up to `max_outstanding` blocks), so a few
+/// samples in flight cover the backlog; one subscriber, the agent.
+pub fn create_obs_batched(
+    node: &Node<Ipc>,
+    run_id: &str,
+    shard: u32,
+) -> Result<WordsService, String> {
+    let name = run::obs_service(run_id, shard);
+    node.service_builder(&service_name(&name)?)
+        .publish_subscribe::<[u64]>()
+        .enable_safe_overflow(false)
+        .subscriber_max_buffer_size(BATCHED_OBS_BUFFER)
+        .subscriber_max_borrowed_samples(BATCHED_OBS_BORROWED)
+        .history_size(0)
+        .max_publishers(1)
+        .max_subscribers(1)
+        .create()
+        .map_err(ctx(format!("creating {name}")))
+}
+
+/// Batches a batched run's agent may hold unread.
+pub const BATCHED_OBS_BUFFER: usize = 8;
+/// Batches a batched run's agent may hold at once (read, not yet released).
+pub const BATCHED_OBS_BORROWED: usize = 8;
+
+/// The batched stream's publisher: each sample sized for the shard's worst pass.
+pub fn obs_batch_publisher(
+    service: &WordsService,
+    s: ShardSizes,
+) -> Result<WordsPublisher, String> {
+    service
+        .publisher_builder()
+        .initial_max_slice_len(s.obs_words * s.max_outstanding)
+        .max_loaned_samples(2)
+        .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+        .create()
+        .map_err(ctx("creating the batched observation publisher"))
+}
+
 pub fn obs_publisher(service: &WordsService, s: ShardSizes) -> Result<WordsPublisher, String> {
     service
         .publisher_builder()

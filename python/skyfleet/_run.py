@@ -1,0 +1,369 @@
+"""One env-daemon run and this process's place in it, as the agent of its
+only shard: start the daemon, read `meta`, check it, open the shard's
+services, say hello; then receive observation batches and send actions.
+Ends the daemon and leaves nothing in shared memory when closed, collected,
+or when this process dies (the daemon gets SIGTERM and removes our node).
+"""
+
+import ctypes
+import itertools
+import json
+import os
+import shutil
+import signal
+import subprocess
+import tempfile
+import threading
+import time
+import weakref
+from pathlib import Path
+
+import numpy as np
+import iceoryx2 as iox2
+
+from . import _wire as wire
+from .errors import ConfigError, DaemonError, SkyfleetError
+
+_runs = itertools.count()
+_PR_SET_PDEATHSIG = 1
+# The daemon never gives up on the Python side's answer: a Python trainer
+# may think for minutes between steps. A dead process is noticed anyway.
+_NEVER_MS = 1 << 40
+
+
+def find_binary(name, given=None):
+    """`given`, $SKYFLEET_<NAME>, $SKYFLEET_BIN_DIR/name, PATH, or next to `skyfleet`."""
+    env = os.environ.get("SKYFLEET_" + name.upper().replace("-", "_"))
+    for candidate in (given, env):
+        if candidate:
+            if not (os.path.isfile(candidate) and os.access(candidate, os.X_OK)):
+                raise SkyfleetError(f"{name}: {candidate} is not an executable file")
+            return str(candidate)
+    bin_dir = os.environ.get("SKYFLEET_BIN_DIR")
+    if bin_dir and os.access(os.path.join(bin_dir, name), os.X_OK):
+        return os.path.join(bin_dir, name)
+    found = shutil.which(name)
+    if found:
+        return found
+    cli = shutil.which("skyfleet")
+    if cli and os.access(os.path.join(os.path.dirname(cli), name), os.X_OK):
+        return os.path.join(os.path.dirname(cli), name)
+    raise SkyfleetError(
+        f"cannot find {name}: install skyfleet's binaries (cargo install --path . and "
+        f"cargo install --path env-daemon), or set SKYFLEET_BIN_DIR to the folder that holds them"
+    )
+
+
+def _toml_value(v):
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise ConfigError(f"config value {v!r} is not a number, string, bool or list")
+
+
+def config_toml(config):
+    """A config dict ({section: {key: value}}) as TOML text."""
+    lines = []
+    for section, table in config.items():
+        if not isinstance(table, dict):
+            raise ConfigError(f"config[{section!r}] must be a table (a dict of fields), got {table!r}")
+        lines.append(f"[{section}]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in table.items()]
+    return "\n".join(lines) + "\n"
+
+
+def _pdeathsig():
+    # The daemon gets SIGTERM when this process dies, however it dies.
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    except OSError:
+        pass
+
+
+def _payload(sample, element_bytes=8):
+    """The sample's bytes as a ctypes array that keeps the sample borrowed
+    for as long as any numpy view of it lives."""
+    n = sample.header.number_of_elements
+    buf = (ctypes.c_uint8 * (n * element_bytes)).from_address(sample.payload_ptr)
+    buf._sample = sample
+    return buf
+
+
+def _keep_result(stream, found):
+    for line in stream:
+        if line.startswith(b"result "):
+            found.append(line)
+    stream.close()
+
+
+def _end(proc, files, tmp):
+    """Stops the daemon (SIGINT, then SIGKILL after 3 s) and removes the
+    run's temporary files; safe to call twice."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(3)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    for f in files:
+        f.close()
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
+class Run:
+    """A started env-daemon and the ports this process uses as its agent."""
+
+    def __init__(
+        self,
+        *,
+        preset=None,
+        config=None,
+        worlds=1,
+        seed=0,
+        episodes=None,
+        first_episode=0,
+        daemon=None,
+        render=False,
+        hello_timeout_s=30.0,
+        daemon_timeout_s=60.0,
+        spin_us=0,
+        busy_poll=False,
+    ):
+        if preset is not None and config is not None:
+            raise ConfigError("give preset= or config=, not both")
+        for name, value, low in (("num_worlds", worlds, 1), ("seed", seed, 0), ("first_episode", first_episode, 0)):
+            if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < low:
+                raise ConfigError(f"{name} = {value!r} is out of range: allowed integers >= {low}")
+        if worlds > 65536:
+            raise ConfigError(f"num_worlds = {worlds} is out of range: allowed 1..=65536")
+        if seed >= 1 << 64:
+            raise ConfigError(f"seed = {seed} is out of range: allowed 0..2**64")
+        if episodes is not None and (not isinstance(episodes, (int, np.integer)) or episodes < 1):
+            raise ConfigError(f"episodes = {episodes!r} is out of range: allowed integers >= 1, or None (no end)")
+        self.daemon_timeout_s = daemon_timeout_s
+        self.spin_s = spin_us / 1e6
+        self.run_id = f"py{os.getpid()}-{next(_runs)}-{os.urandom(3).hex()}"
+        self.tmp = tempfile.mkdtemp(prefix="skyfleet-py-")
+        self.daemon_path = find_binary("env-daemon", daemon)
+        if config is not None:
+            path = config
+            if isinstance(config, dict):
+                path = os.path.join(self.tmp, "config.toml")
+                Path(path).write_text(config_toml(config))
+            elif not os.path.isfile(config):
+                raise ConfigError(f"config file {config} does not exist")
+            self.config_args = ["--config", str(path)]
+        else:
+            self.config_args = ["--preset", preset or "table1-row2"]
+        args = [self.daemon_path, "--run-id", self.run_id, "--batched"] + self.config_args
+        if busy_poll:
+            args.append("--busy-poll")
+        self.snapshot_dir = None
+        if render:
+            self.snapshot_dir = os.path.join(self.tmp, "states")
+            os.mkdir(self.snapshot_dir)
+            args += ["--snapshot-dir", self.snapshot_dir]
+        args += [
+            "--envs", str(worlds), "--workers", "1", "--seed", str(seed),
+            "--episodes", str(episodes if episodes is not None else (1 << 64) - 1 - first_episode),
+            "--first-episode", str(first_episode),
+            "--policy-name", "python", "--action-timeout-ms", str(_NEVER_MS),
+            "--hello-timeout-ms", str(int(hello_timeout_s * 1000)),
+        ]
+        self.err = tempfile.TemporaryFile(dir=self.tmp)
+        # SIGTERM on our death only from the main thread: the kernel sends it
+        # when the forking *thread* ends. Either way the daemon stops when
+        # it sees our node die.
+        on_death = _pdeathsig if threading.current_thread() is threading.main_thread() else None
+        self.proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=self.err, stdin=subprocess.DEVNULL, preexec_fn=on_death)
+        # stdout carries a progress line an episode and the final result:
+        # read as it comes (a file would grow without end), keep the result.
+        self._result_line = []
+        self._reader = threading.Thread(target=_keep_result, args=(self.proc.stdout, self._result_line), daemon=True)
+        self._reader.start()
+        self._finalizer = weakref.finalize(self, _end, self.proc, (self.err,), self.tmp)
+        self.finished = False
+        self.result = None
+        try:
+            self._join()
+        except BaseException:
+            self.close()
+            raise
+
+    # -- joining ------------------------------------------------------------
+
+    def _daemon_failed(self, doing):
+        """The error for a daemon that exited: its own words from stderr."""
+        code = self.proc.wait()
+        self.err.seek(0)
+        words = self.err.read().decode(errors="replace").strip()
+        lines = [l.removeprefix("env-daemon: ") for l in words.splitlines() if l.strip()]
+        why = lines[-1] if lines else f"exit status {code}"
+        kind = ConfigError if code == 2 else DaemonError
+        return kind(f"env-daemon {doing}: {why}")
+
+    def _check_daemon(self, doing):
+        if self.proc.poll() is not None:
+            raise self._daemon_failed(doing)
+
+    def _join(self):
+        iox2.set_log_level_from_env_or(iox2.LogLevel.Fatal)
+        self.node = iox2.NodeBuilder.new().name(iox2.NodeName.new(f"skyfleet/{self.run_id}/agent/0")).create(iox2.ServiceType.Ipc)
+        deadline = time.monotonic() + 30
+        while True:
+            self._check_daemon("stopped before publishing the run's metadata")
+            try:
+                meta_service = self._pubsub(f"skyfleet/{self.run_id}/meta", ctypes.c_uint8)
+                break
+            except Exception:
+                if time.monotonic() > deadline:
+                    raise DaemonError(f"env-daemon published no metadata for run {self.run_id} within 30 s")
+                time.sleep(0.005)
+        meta_sub = meta_service.subscriber_builder().create()
+        while True:
+            sample = meta_sub.receive()
+            if sample is not None:
+                self.meta = json.loads(bytes(_payload(sample, 1)))
+                sample.delete()
+                break
+            self._check_daemon("stopped before its metadata arrived")
+            if time.monotonic() > deadline:
+                raise DaemonError("the run's metadata never arrived")
+            time.sleep(0.002)
+        m = self.meta
+        if m["schema_version"] != wire.SCHEMA_VERSION or m["layout_hash"] != wire.LAYOUT_HASH:
+            raise DaemonError(
+                f"env-daemon speaks schema {m['schema_version']} / layout hash {m['layout_hash']:#018x}; "
+                f"this package speaks {wire.SCHEMA_VERSION} / {wire.LAYOUT_HASH:#018x}: install matching versions"
+            )
+        if not m.get("batched"):
+            raise DaemonError("env-daemon did not start a batched run (too old a daemon?)")
+        self.dtype = wire.block_dtype(m["cap_vehicles"], m["cap_depots"], m["cap_payloads"], m["obs_words"])
+        base = f"skyfleet/{self.run_id}/shard/0"
+        self._services = [meta_service]
+        obs = self._pubsub(f"{base}/obs", ctypes.c_uint64)
+        actions = self._pubsub(f"{base}/actions", ctypes.c_uint64)
+        outcomes = self._pubsub(f"{base}/outcomes", ctypes.c_uint64)
+        obs_ready = self._event(f"{base}/obs-ready")
+        actions_ready = self._event(f"{base}/actions-ready")
+        self._services += [obs, actions, outcomes, obs_ready, actions_ready]
+        self.obs_sub = obs.subscriber_builder().create()
+        self.outcomes_sub = outcomes.subscriber_builder().create()
+        max_records = m["worlds"] * m["n_vehicles"]
+        self.actions_pub = actions.publisher_builder().initial_max_slice_len(wire.ACTION_WORDS * max_records).create()
+        self.listener = obs_ready.listener_builder().create()
+        self.notifier = actions_ready.notifier_builder().create()
+        hello = json.dumps(
+            {"run_id": self.run_id, "shard": 0, "schema_version": wire.SCHEMA_VERSION,
+             "layout_hash": wire.LAYOUT_HASH, "pid": os.getpid(), "agent": "skyfleet python env"}
+        ).encode()
+        hello_pub = self._pubsub(f"skyfleet/{self.run_id}/hello", ctypes.c_uint8).publisher_builder().initial_max_slice_len(4096).create()
+        out = hello_pub.loan_slice_uninit(len(hello))
+        ctypes.memmove(out.payload_ptr, hello, len(hello))
+        out.assume_init().send()
+        self._hello_pub = hello_pub
+        self._meta_sub = meta_sub
+
+    def _pubsub(self, name, element):
+        return self.node.service_builder(iox2.ServiceName.new(name)).publish_subscribe(iox2.Slice[element]).open()
+
+    def _event(self, name):
+        return self.node.service_builder(iox2.ServiceName.new(name)).event().open()
+
+    # -- playing ------------------------------------------------------------
+
+    def receive(self):
+        """The next observation batch (a record array, in place on shared
+        memory where one sample came) and the episode ends sent before it;
+        None once every episode is played."""
+        waited_since = time.monotonic()
+        stop = False
+        samples = []
+        while True:
+            try:
+                s = self.obs_sub.receive()
+            except Exception as e:
+                raise SkyfleetError(
+                    f"cannot take another observation batch ({e}): more than "
+                    f"{8} steps' observations are still referenced; copy what you keep "
+                    f"(np.copy), or make the env with copy=True"
+                ) from None
+            if s is not None:
+                samples.append(s)
+                continue
+            if samples:
+                break
+            if self.spin_s and time.monotonic() - waited_since < self.spin_s:
+                continue
+            for event in self.listener.timed_wait(iox2.Duration.from_millis(20)):
+                if event.id.as_value == wire.EVENT_STOP:
+                    stop = True
+            if stop and not self.obs_sub.has_samples():
+                self._finish()
+                return None, self._ends()
+            if self.proc.poll() is not None and not self.obs_sub.has_samples():
+                raise self._daemon_failed("stopped")
+            if time.monotonic() - waited_since > self.daemon_timeout_s:
+                raise DaemonError(
+                    f"env-daemon (pid {self.proc.pid}) sent nothing for {self.daemon_timeout_s:.0f} s: hung or stopped"
+                )
+        if len(samples) == 1:
+            batch = np.frombuffer(_payload(samples[0]), dtype=self.dtype)
+        else:
+            batch = np.concatenate([np.frombuffer(_payload(s), dtype=self.dtype) for s in samples])
+            for s in samples:
+                s.delete()
+        return batch, self._ends()
+
+    def _ends(self):
+        chunks = []
+        while True:
+            s = self.outcomes_sub.receive()
+            if s is None:
+                break
+            chunks.append(bytes(_payload(s)))
+            s.delete()
+        return np.frombuffer(b"".join(chunks), dtype=wire.EPISODE_END_DTYPE)
+
+    def send(self, records):
+        """One actions sample holding `records` (an ACTION_DTYPE array)."""
+        n = len(records)
+        out = self.actions_pub.loan_slice_uninit(n * wire.ACTION_WORDS)
+        ctypes.memmove(out.payload_ptr, records.ctypes.data, n * wire.ACTION_DTYPE.itemsize)
+        out.assume_init().send()
+        self.notifier.notify_with_custom_event_id(iox2.EventId.new(wire.EVENT_ACTIONS_READY))
+        self._check_daemon("stopped")
+
+    def _finish(self):
+        code = self.proc.wait()
+        if code != 0:
+            raise self._daemon_failed("stopped at the end of the run")
+        self._reader.join(5)
+        if self._result_line:
+            self.result = json.loads(self._result_line[-1][len(b"result "):])
+        self.finished = True
+
+    def close(self):
+        """Ends the daemon, drops every port and removes what is left."""
+        self._finalizer()
+        for name in ("_hello_pub", "_meta_sub", "obs_sub", "outcomes_sub", "actions_pub", "listener", "notifier"):
+            port = self.__dict__.pop(name, None)
+            if port is not None:
+                try:
+                    port.delete()
+                except Exception:
+                    pass
+        self.__dict__.pop("_services", None)
+        node = self.__dict__.pop("node", None)
+        if node is not None:
+            try:
+                node.try_cleanup_dead_nodes()
+            except Exception:
+                pass
+            node.delete() if hasattr(node, "delete") else None

@@ -1,0 +1,78 @@
+"""Errors a Python user understands: named, never a hang."""
+
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+
+import skyfleet
+
+
+def test_a_bad_preset_names_it():
+    with pytest.raises(skyfleet.ConfigError, match="no-such-preset"):
+        skyfleet.parallel_env(preset="no-such-preset")
+
+
+def test_a_bad_config_field_names_the_field_and_its_range():
+    with pytest.raises(skyfleet.ConfigError, match=r"world\.depots.*1\.\.=1024"):
+        skyfleet.vector_env(num_worlds=2, config={"world": {"depots": 0}})
+
+
+def test_bad_arguments_name_the_argument():
+    with pytest.raises(skyfleet.ConfigError, match="num_worlds"):
+        skyfleet.vector_env(num_worlds=0, preset="train-oneshot")
+    with pytest.raises(skyfleet.ConfigError, match="episodes"):
+        skyfleet.parallel_env(preset="train-oneshot", episodes=0)
+    with pytest.raises(ValueError, match="render_mode"):
+        skyfleet.parallel_env(preset="train-oneshot", render_mode="human")
+
+
+def test_actions_outside_the_mask_or_for_idle_vehicles_are_refused():
+    env = skyfleet.parallel_env(preset="train-oneshot", seed=0)
+    obs, _ = env.reset()
+    good = {a: skyfleet.greedy(o) for a, o in obs.items()}
+    a0 = next(iter(obs))
+    masked = np.flatnonzero(obs[a0]["action_mask"] == 0)
+    if masked.size:
+        with pytest.raises(skyfleet.ActionError, match="masked"):
+            env.step({**good, a0: int(masked[0])})
+    with pytest.raises(skyfleet.ActionError, match="not a depot id"):
+        env.step({**good, a0: env.n_depots})
+    with pytest.raises(skyfleet.ActionError, match="no action for"):
+        env.step({a: d for a, d in good.items() if a != a0})
+    # Play until some vehicle is not deciding, then act for it.
+    while set(env.agents) == set(env.possible_agents):
+        obs, *_ = env.step({a: skyfleet.greedy(o) for a, o in obs.items()})
+    idle = next(a for a in env.possible_agents if a not in env.agents)
+    with pytest.raises(skyfleet.ActionError, match="not deciding"):
+        env.step({**{a: skyfleet.greedy(o) for a, o in obs.items()}, idle: 0})
+    # Refused steps changed nothing: the env plays on.
+    env.step({a: skyfleet.greedy(o) for a, o in obs.items()})
+    env.close()
+
+
+def test_vector_env_refuses_bad_action_arrays():
+    venv = skyfleet.vector_env(num_worlds=3, preset="train-oneshot", seed=0)
+    b = venv.reset()
+    with pytest.raises(skyfleet.ActionError, match=f"{len(b)} integers"):
+        venv.step(np.zeros(len(b) + 1, dtype=int))
+    bad = skyfleet.greedy_batch(b.obs)
+    bad[0] = -1
+    with pytest.raises(skyfleet.ActionError, match="row 0"):
+        venv.step(bad)
+    venv.step(skyfleet.greedy_batch(b.obs))
+    venv.close()
+
+
+def test_a_killed_daemon_is_an_error_not_a_hang():
+    env = skyfleet.parallel_env(preset="train-oneshot", seed=0)
+    obs, _ = env.reset()
+    os.kill(env._run.proc.pid, signal.SIGKILL)
+    t0 = time.monotonic()
+    with pytest.raises(skyfleet.DaemonError, match="env-daemon"):
+        for _ in range(1000):
+            obs, *_ = env.step({a: skyfleet.greedy(o) for a, o in obs.items()})
+    assert time.monotonic() - t0 < 5
+    env.close()
