@@ -134,12 +134,16 @@ class Run:
         daemon_timeout_s=60.0,
         spin_us=0,
         busy_poll=False,
+        shards=1,
     ):
         if preset is not None and config is not None:
             raise ConfigError("give preset= or config=, not both")
         for name, value, low in (("num_worlds", worlds, 1), ("seed", seed, 0), ("first_episode", first_episode, 0)):
             if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < low:
                 raise ConfigError(f"{name} = {value!r} is out of range: allowed integers >= {low}")
+        if not isinstance(shards, int) or not 1 <= shards <= min(worlds, 256):
+            raise ConfigError(f"shards = {shards!r} is out of range: allowed 1..={min(worlds, 256)} (at most one a world)")
+        self.shards = shards
         if worlds > 65536:
             raise ConfigError(f"num_worlds = {worlds} is out of range: allowed 1..=65536")
         if seed >= 1 << 64:
@@ -170,7 +174,7 @@ class Run:
             os.mkdir(self.snapshot_dir)
             args += ["--snapshot-dir", self.snapshot_dir]
         args += [
-            "--envs", str(worlds), "--workers", "1", "--seed", str(seed),
+            "--envs", str(worlds), "--workers", str(shards), "--threads", str(shards), "--seed", str(seed),
             "--episodes", str(episodes if episodes is not None else (1 << 64) - 1 - first_episode),
             "--first-episode", str(first_episode),
             "--policy-name", "python", "--action-timeout-ms", str(_NEVER_MS),
@@ -245,36 +249,16 @@ class Run:
         if not m.get("batched"):
             raise DaemonError("env-daemon did not start a batched run (too old a daemon?)")
         self.dtype = wire.block_dtype(m["cap_vehicles"], m["cap_depots"], m["cap_payloads"], m["obs_words"])
-        base = f"skyfleet/{self.run_id}/shard/0"
         self._services = [meta_service]
-        obs = self._pubsub(f"{base}/obs", ctypes.c_uint64)
-        actions = self._pubsub(f"{base}/actions", ctypes.c_uint64)
-        outcomes = self._pubsub(f"{base}/outcomes", ctypes.c_uint64)
-        obs_ready = self._event(f"{base}/obs-ready")
-        actions_ready = self._event(f"{base}/actions-ready")
-        self._services += [obs, actions, outcomes, obs_ready, actions_ready]
-        self.obs_sub = obs.subscriber_builder().create()
-        self.outcomes_sub = outcomes.subscriber_builder().create()
-        max_records = m["worlds"] * m["n_vehicles"]
-        self.actions_pub = actions.publisher_builder().initial_max_slice_len(wire.ACTION_WORDS * max_records).create()
-        self.listener = obs_ready.listener_builder().create()
-        self.notifier = actions_ready.notifier_builder().create()
-        hello = json.dumps(
-            {"run_id": self.run_id, "shard": 0, "schema_version": wire.SCHEMA_VERSION,
-             "layout_hash": wire.LAYOUT_HASH, "pid": os.getpid(), "agent": "skyfleet python env"}
-        ).encode()
-        hello_pub = self._pubsub(f"skyfleet/{self.run_id}/hello", ctypes.c_uint8).publisher_builder().initial_max_slice_len(4096).create()
-        out = hello_pub.loan_slice_uninit(len(hello))
-        ctypes.memmove(out.payload_ptr, hello, len(hello))
-        out.assume_init().send()
-        self._hello_pub = hello_pub
         self._meta_sub = meta_sub
+        self._shards = [_Shard(self, s, self.node if s == 0 else None) for s in range(self.shards)]
+        self._expect = list(self._shards)
 
-    def _pubsub(self, name, element):
-        return self.node.service_builder(iox2.ServiceName.new(name)).publish_subscribe(iox2.Slice[element]).open()
+    def _pubsub(self, name, element, node=None):
+        return (node or self.node).service_builder(iox2.ServiceName.new(name)).publish_subscribe(iox2.Slice[element]).open()
 
-    def _event(self, name):
-        return self.node.service_builder(iox2.ServiceName.new(name)).event().open()
+    def _event(self, name, node=None):
+        return (node or self.node).service_builder(iox2.ServiceName.new(name)).event().open()
 
     # -- playing ------------------------------------------------------------
 
@@ -282,62 +266,84 @@ class Run:
         """The next observation batch (a record array, in place on shared
         memory where one sample came) and the episode ends sent before it;
         None once every episode is played."""
-        waited_since = time.monotonic()
-        stop = False
         samples = []
-        while True:
-            try:
-                s = self.obs_sub.receive()
-            except Exception as e:
-                raise SkyfleetError(
-                    f"cannot take another observation batch ({e}): more than "
-                    f"{8} steps' observations are still referenced; copy what you keep "
-                    f"(np.copy), or make the env with copy=True"
-                ) from None
-            if s is not None:
-                samples.append(s)
-                continue
-            if samples:
-                break
-            if self.spin_s and time.monotonic() - waited_since < self.spin_s:
-                continue
-            for event in self.listener.timed_wait(iox2.Duration.from_millis(20)):
-                if event.id.as_value == wire.EVENT_STOP:
-                    stop = True
-            if stop and not self.obs_sub.has_samples():
+        for shard in self._expect:
+            samples += self._wait(shard)
+        ends = self._ends()
+        if not samples:
+            if all(sh.stopped for sh in self._expect):
                 self._finish()
-                return None, self._ends()
-            if self.proc.poll() is not None and not self.obs_sub.has_samples():
-                raise self._daemon_failed("stopped")
-            if time.monotonic() - waited_since > self.daemon_timeout_s:
-                raise DaemonError(
-                    f"env-daemon (pid {self.proc.pid}) sent nothing for {self.daemon_timeout_s:.0f} s: hung or stopped"
-                )
+                return None, ends
+            raise DaemonError("env-daemon answered a step with no observations")
         if len(samples) == 1:
             batch = np.frombuffer(_payload(samples[0]), dtype=self.dtype)
         else:
             batch = np.concatenate([np.frombuffer(_payload(s), dtype=self.dtype) for s in samples])
             for s in samples:
                 s.delete()
-        return batch, self._ends()
+        return batch, ends
+
+    def _wait(self, shard):
+        """Every batch `shard` has sent, waiting for the first (or its stop)."""
+        waited_since = time.monotonic()
+        samples = []
+        while True:
+            try:
+                got = shard.obs_sub.receive()
+            except Exception as e:
+                raise SkyfleetError(
+                    f"cannot take another observation batch ({e}): more than 8 steps' "
+                    f"observations are still referenced; copy what you keep (np.copy), "
+                    f"or make the env with copy=True"
+                ) from None
+            if got is not None:
+                samples.append(got)
+                continue
+            if samples or shard.stopped:
+                return samples
+            if self.spin_s and time.monotonic() - waited_since < self.spin_s:
+                continue
+            for event in shard.listener.timed_wait(iox2.Duration.from_millis(20)):
+                if event.id.as_value == wire.EVENT_STOP:
+                    shard.stopped = True
+            if shard.obs_sub.has_samples():
+                continue
+            if shard.stopped:
+                return samples
+            if self.proc.poll() is not None:
+                raise self._daemon_failed("stopped")
+            if time.monotonic() - waited_since > self.daemon_timeout_s:
+                raise DaemonError(
+                    f"env-daemon (pid {self.proc.pid}) sent nothing for {self.daemon_timeout_s:.0f} s: hung or stopped"
+                )
 
     def _ends(self):
         chunks = []
-        while True:
-            s = self.outcomes_sub.receive()
-            if s is None:
-                break
-            chunks.append(bytes(_payload(s)))
-            s.delete()
+        for shard in self._shards:
+            while True:
+                s = shard.outcomes_sub.receive()
+                if s is None:
+                    break
+                chunks.append(bytes(_payload(s)))
+                s.delete()
         return np.frombuffer(b"".join(chunks), dtype=wire.EPISODE_END_DTYPE)
 
     def send(self, records):
-        """One actions sample holding `records` (an ACTION_DTYPE array)."""
-        n = len(records)
-        out = self.actions_pub.loan_slice_uninit(n * wire.ACTION_WORDS)
-        ctypes.memmove(out.payload_ptr, records.ctypes.data, n * wire.ACTION_DTYPE.itemsize)
-        out.assume_init().send()
-        self.notifier.notify_with_custom_event_id(iox2.EventId.new(wire.EVENT_ACTIONS_READY))
+        """`records` (an ACTION_DTYPE array) to the shards of their worlds,
+        one actions sample each."""
+        if self.shards == 1:
+            parts = [(self._shards[0], records)]
+        else:
+            of = records["world"] % self.shards
+            parts = [(sh, records[of == sh.index]) for sh in self._shards]
+            parts = [(sh, r) for sh, r in parts if len(r)]
+        for shard, part in parts:
+            n = len(part)
+            out = shard.actions_pub.loan_slice_uninit(n * wire.ACTION_WORDS)
+            ctypes.memmove(out.payload_ptr, part.ctypes.data, n * wire.ACTION_DTYPE.itemsize)
+            out.assume_init().send()
+            shard.notifier.notify_with_custom_event_id(iox2.EventId.new(wire.EVENT_ACTIONS_READY))
+        self._expect = [sh for sh, _ in parts]
         self._check_daemon("stopped")
 
     def _finish(self):
@@ -352,13 +358,12 @@ class Run:
     def close(self):
         """Ends the daemon, drops every port and removes what is left."""
         self._finalizer()
-        for name in ("_hello_pub", "_meta_sub", "obs_sub", "outcomes_sub", "actions_pub", "listener", "notifier"):
-            port = self.__dict__.pop(name, None)
-            if port is not None:
-                try:
-                    port.delete()
-                except Exception:
-                    pass
+        for shard in self.__dict__.pop("_shards", []):
+            shard.close()
+        self._expect = []
+        port = self.__dict__.pop("_meta_sub", None)
+        if port is not None:
+            port.delete()
         self.__dict__.pop("_services", None)
         node = self.__dict__.pop("node", None)
         if node is not None:
@@ -366,4 +371,45 @@ class Run:
                 node.try_cleanup_dead_nodes()
             except Exception:
                 pass
-            node.delete() if hasattr(node, "delete") else None
+
+
+class _Shard:
+    """This process as the agent of one shard: its node (the daemon watches
+    it by name), its four services' ports, its hello."""
+
+    def __init__(self, run, index, node):
+        self.index = index
+        self.stopped = False
+        self.node = node or iox2.NodeBuilder.new().name(iox2.NodeName.new(f"skyfleet/{run.run_id}/agent/{index}")).create(iox2.ServiceType.Ipc)
+        base = f"skyfleet/{run.run_id}/shard/{index}"
+        obs = run._pubsub(f"{base}/obs", ctypes.c_uint64, self.node)
+        actions = run._pubsub(f"{base}/actions", ctypes.c_uint64, self.node)
+        outcomes = run._pubsub(f"{base}/outcomes", ctypes.c_uint64, self.node)
+        obs_ready = run._event(f"{base}/obs-ready", self.node)
+        actions_ready = run._event(f"{base}/actions-ready", self.node)
+        self.services = [obs, actions, outcomes, obs_ready, actions_ready]
+        self.obs_sub = obs.subscriber_builder().create()
+        self.outcomes_sub = outcomes.subscriber_builder().create()
+        max_records = run.meta["worlds"] * run.meta["n_vehicles"]
+        self.actions_pub = actions.publisher_builder().initial_max_slice_len(wire.ACTION_WORDS * max_records).create()
+        self.listener = obs_ready.listener_builder().create()
+        self.notifier = actions_ready.notifier_builder().create()
+        hello = json.dumps(
+            {"run_id": run.run_id, "shard": index, "schema_version": wire.SCHEMA_VERSION,
+             "layout_hash": wire.LAYOUT_HASH, "pid": os.getpid(), "agent": "skyfleet python env"}
+        ).encode()
+        self.hello_pub = run._pubsub(f"skyfleet/{run.run_id}/hello", ctypes.c_uint8, self.node).publisher_builder().initial_max_slice_len(4096).create()
+        out = self.hello_pub.loan_slice_uninit(len(hello))
+        ctypes.memmove(out.payload_ptr, hello, len(hello))
+        out.assume_init().send()
+
+    def close(self):
+        for name in ("hello_pub", "obs_sub", "outcomes_sub", "actions_pub", "listener", "notifier"):
+            port = self.__dict__.pop(name, None)
+            if port is not None:
+                try:
+                    port.delete()
+                except Exception:
+                    pass
+        self.services = []
+        self.node = None

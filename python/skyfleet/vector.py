@@ -52,6 +52,11 @@ class Batch:
 class VectorEnv:
     """N worlds of one preset or config, played by one env-daemon.
 
+    `shards=2` splits the worlds over two daemon threads (on two cores),
+    this process the agent of both: more decisions a second where the
+    daemon is the bottleneck, at the price of one copy a step (the two
+    shards' samples are joined), so the batch is then not in place.
+
     `reset()` returns the first batch; `step(actions)` takes one depot id a
     row of the last batch and returns the next batch. Worlds go on to
     their next episode by themselves (episode i's seed derives from

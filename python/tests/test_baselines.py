@@ -25,9 +25,10 @@ def test_greedy_through_parallel_env_is_evals_greedy(preset, episodes, eval_repo
     env.close()
 
 
+@pytest.mark.parametrize("shards", [1, 2])
 @pytest.mark.parametrize("preset,episodes,worlds", [("train-oneshot", 24, 5), ("table1-row2", 3, 2)])
-def test_greedy_through_vector_env_is_evals_greedy(preset, episodes, worlds, eval_report):
-    venv = skyfleet.vector_env(num_worlds=worlds, preset=preset, seed=5, episodes=episodes)
+def test_greedy_through_vector_env_is_evals_greedy(preset, episodes, worlds, shards, eval_report):
+    venv = skyfleet.vector_env(num_worlds=worlds, preset=preset, seed=5, episodes=episodes, shards=shards)
     batch = venv.reset()
     ends = []
     while not batch.finished:
