@@ -10,7 +10,7 @@ import numpy as np
 
 import skyfleet
 
-WORLDS, UPDATES, STEPS_PER_UPDATE, LR = 64, 30, 50, 0.05
+WORLDS, UPDATES, STEPS_PER_UPDATE, LR = 64, 30, 50, 0.5
 rng = np.random.default_rng(0)
 
 
