@@ -325,22 +325,19 @@ fn the_protocol_doc_and_the_python_agent_name_the_layout_hash() {
         "Schema version **{}**",
         shm_schemas::SCHEMA_VERSION
     )));
-    let agent = std::fs::read_to_string(root.join("examples/python-agent/agent.py")).unwrap();
-    assert!(
-        agent
-            .to_lowercase()
-            .contains(&format!("layout_hash = {hash}")),
-        "agent.py should say {hash}"
-    );
-    assert!(agent.contains(&format!("SCHEMA_VERSION = {}", shm_schemas::SCHEMA_VERSION)));
-    let package = std::fs::read_to_string(root.join("python/skyfleet/_wire.py")).unwrap();
-    assert!(
-        package
-            .to_lowercase()
-            .contains(&format!("layout_hash = {hash}")),
-        "python/skyfleet/_wire.py should say {hash}"
-    );
-    assert!(package.contains(&format!("SCHEMA_VERSION = {}", shm_schemas::SCHEMA_VERSION)));
+    for file in ["examples/python-agent/agent.py", "python/skyfleet/_wire.py"] {
+        let text = std::fs::read_to_string(root.join(file)).unwrap();
+        assert!(
+            text.to_lowercase()
+                .contains(&format!("layout_hash = {hash}")),
+            "{file} should say {hash}"
+        );
+        assert!(
+            text.contains(&format!("SCHEMA_VERSION = {}", shm_schemas::SCHEMA_VERSION)),
+            "{file} should say schema version {}",
+            shm_schemas::SCHEMA_VERSION
+        );
+    }
 }
 
 /// The doc's decision-key test vectors are what the Rust agents draw, so an

@@ -43,24 +43,6 @@ HEADER = [
     ("policy_version", "<u4"),
 ]
 
-# The HIG's node and edge sections an observation dict carries, with the
-# header count that says how many of each section's rows are meaningful.
-COUNTS = {
-    "vehicle_features": "n_vehicles",
-    "vehicle_ids": "n_vehicles",
-    "depot_features": "n_depots",
-    "depot_in_view": "n_depots",
-    "action_mask": "n_depots",
-    "payload_features": "n_payloads",
-    "payload_ids": "n_payloads",
-    "communicates": "n_communicates",
-    "visits": "n_visits",
-    "has": "n_has",
-    "assigned_to": "n_assigned_to",
-    "depends": "n_depends",
-}
-
-
 def sections(cap_v, cap_d, cap_p):
     """(name, dtype, shape) of every section, in protocol order."""
     return [
