@@ -130,6 +130,8 @@ pub fn run(r: &Rollout, bar: &ProgressBar) -> Result<DaemonResult, String> {
             "run id `{run_id}` must be 1 to 32 characters of [A-Za-z0-9_-]"
         ));
     }
+    // Only the agents started here may greet the daemon (docs/protocol.md).
+    let token = shm_schemas::run::fresh_run_token()?;
     let _ = ctrlc::set_handler(|| INTERRUPTED.store(true, Ordering::SeqCst));
     let mut daemon_cmd = Command::new(binary("env-daemon")?);
     daemon_cmd
@@ -150,6 +152,7 @@ pub fn run(r: &Rollout, bar: &ProgressBar) -> Result<DaemonResult, String> {
         .args(["--seed", &r.seed.to_string(), "--policy-name", &r.policy])
         .args(["--action-timeout-ms", &r.action_timeout_ms.to_string()])
         .args(&r.daemon_args)
+        .env(shm_schemas::run::RUN_TOKEN_ENV, &token)
         .stdout(Stdio::piped())
         .stdin(Stdio::null());
     if r.busy_poll {
@@ -198,6 +201,7 @@ pub fn run(r: &Rollout, bar: &ProgressBar) -> Result<DaemonResult, String> {
             }
         };
         cmd.env("SKYFLEET_RUN_ID", &run_id)
+            .env(shm_schemas::run::RUN_TOKEN_ENV, &token)
             .env("SKYFLEET_SHARD", shard.to_string())
             .env("SKYFLEET_POLICY", &r.policy);
         cmd.stdin(Stdio::null());

@@ -118,6 +118,8 @@ pub fn run(
     mut on_progress: impl FnMut(&serde_json::Value),
 ) -> Result<serde_json::Value, String> {
     let run_id = fresh_run_id();
+    // Only the agents started here may greet the daemon (docs/protocol.md).
+    let token = shm_schemas::run::fresh_run_token()?;
     let _ = ctrlc::set_handler(|| INTERRUPTED.store(true, Ordering::SeqCst));
     let mut children: Vec<(String, Child)> = Vec::new();
     let mut daemon = Command::new(binary("env-daemon")?);
@@ -132,6 +134,7 @@ pub fn run(
         ])
         .args(["--seed", &t.seed.to_string(), "--policy-name", &t.policy])
         .args(["--train-batch", &t.batch.to_string()])
+        .env(shm_schemas::run::RUN_TOKEN_ENV, &token)
         .stdout(Stdio::null());
     if t.checkpoint_every > 0 {
         daemon
@@ -156,6 +159,7 @@ pub fn run(
                 &t.policy,
             ])
             .args(["--device", "cpu"])
+            .env(shm_schemas::run::RUN_TOKEN_ENV, &token)
             .stdout(Stdio::null());
             children.push((
                 format!("agent of shard {shard}"),

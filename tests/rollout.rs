@@ -497,3 +497,211 @@ fn a_network_policy_plays_the_same_over_shared_memory() {
     assert_eq!(metrics(&got), metrics(&json_of(&out)));
     assert_clean(&run);
 }
+
+/// Starts a rollout in the background; its stdout and stderr are piped.
+fn spawn_rollout(
+    run: &str,
+    preset: &str,
+    workers: u32,
+    episodes: u64,
+    extra: &[&str],
+) -> std::process::Child {
+    skyfleet()
+        .args([
+            "rollout", "--preset", preset, "--policy", "greedy", "--json",
+        ])
+        .args(["--run-id", run, "--workers", &workers.to_string()])
+        .args([
+            "--envs",
+            &workers.to_string(),
+            "--episodes",
+            &episodes.to_string(),
+        ])
+        .args(["--seed", "5"])
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+/// Waits until the run's metadata is out (its hello subscriber exists by then).
+fn await_meta(run: &str) -> iceoryx2::node::Node<shm_schemas::transport::Ipc> {
+    let node = shm_schemas::transport::node(&format!("skyfleet/{run}/rogue")).unwrap();
+    shm_schemas::transport::read_meta(&node, run, Duration::from_secs(20))
+        .expect("the run's metadata");
+    node
+}
+
+#[test]
+fn an_agent_that_reads_nothing_is_named_and_the_run_stops() {
+    for (tag, timeout) in [("deaf", "50"), ("deafslow", "1000")] {
+        let run = run_id(tag);
+        let t0 = Instant::now();
+        let out = spawn_rollout(
+            &run,
+            "train-oneshot",
+            2,
+            1000,
+            &[
+                "--action-timeout-ms",
+                timeout,
+                "--agent-arg=--misbehave",
+                "--agent-arg=deaf",
+                "--daemon-arg=--stall-timeout-ms",
+                "--daemon-arg=1500",
+            ],
+        )
+        .wait_with_output()
+        .unwrap();
+        let took = t0.elapsed();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{tag}: a deaf agent fails the run");
+        assert!(
+            err.contains("the agent of shard") && err.contains("answered nothing"),
+            "{tag}: the stuck agent is named: {err}"
+        );
+        // The stall bound (1.5 s, and the action timeout's four) plus start and stop.
+        assert!(
+            took < Duration::from_secs(30),
+            "{tag}: stopped after {took:?}"
+        );
+        assert_clean(&run);
+    }
+}
+
+#[test]
+fn a_stopped_agent_is_named_and_the_run_stops() {
+    let run = run_id("sigstop");
+    let child = spawn_rollout(
+        &run,
+        "table1-row6",
+        2,
+        100_000,
+        &[
+            "--action-timeout-ms",
+            "100",
+            "--daemon-arg=--stall-timeout-ms",
+            "--daemon-arg=1000",
+        ],
+    );
+    let needle = format!("--run-id {run} --shard 1");
+    let t0 = Instant::now();
+    let pid = loop {
+        if let Some(&p) = pids_with(&needle).first() {
+            break p;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "shard 1's agent never started"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    std::thread::sleep(Duration::from_millis(500));
+    let stopped_at = Instant::now();
+    unsafe { libc::kill(pid, libc::SIGSTOP) };
+    let out = child.wait_with_output().unwrap();
+    let took = stopped_at.elapsed();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains(&format!(
+            "the agent of shard 1 (pid {pid}) is alive but has answered nothing"
+        )),
+        "{err}"
+    );
+    // 1 s of silence, the launcher's 3 s for the stopped agent to exit, then its kill.
+    assert!(
+        took < Duration::from_secs(15),
+        "noticed and stopped after {took:?}"
+    );
+    assert_clean(&run);
+}
+
+#[test]
+fn foreign_hellos_are_refused_counted_and_the_run_plays_on() {
+    use shm_schemas::run::{Hello, hello_service};
+    let run = run_id("rogue");
+    let child = spawn_rollout(&run, "table1-row2", 1, 30, &[]);
+    let node = await_meta(&run);
+    let service = shm_schemas::transport::open_bytes(&node, &hello_service(&run)).unwrap();
+    let publisher = service
+        .publisher_builder()
+        .initial_max_slice_len(4096)
+        .create()
+        .unwrap();
+    let forged = |h: Hello| serde_json::to_vec(&h).unwrap();
+    let honest_looking = Hello::new(&run, 0, "rogue");
+    assert!(honest_looking.token.is_empty(), "the test knows no token");
+    let rogue = [
+        b"{not json".to_vec(),
+        forged(honest_looking.clone()),
+        forged(Hello {
+            shard: 7,
+            ..honest_looking.clone()
+        }),
+        forged(Hello {
+            schema_version: 99,
+            ..honest_looking
+        }),
+    ];
+    for bytes in &rogue {
+        shm_schemas::transport::send_bytes(&publisher, bytes).unwrap();
+    }
+    // Nobody but the daemon may read hellos (they carry the token).
+    assert!(
+        service.subscriber_builder().create().is_err(),
+        "a second hello reader"
+    );
+    let got = json_of(&child.wait_with_output().unwrap());
+    assert_eq!(
+        got["rejected"]["bad_hello"],
+        rogue.len() as u64,
+        "{}",
+        got["rejected"]
+    );
+    assert_eq!(
+        metrics(&got),
+        metrics(&eval("table1-row2", "greedy", 30, 5))
+    );
+    drop((publisher, service, node));
+    assert_clean(&run);
+}
+
+#[test]
+fn no_other_process_can_read_or_act_for_a_shard() {
+    use shm_schemas::run::{actions_service, obs_service};
+    let run = run_id("imp");
+    let child = spawn_rollout(&run, "table1-row2", 1, 30, &[]);
+    let node = await_meta(&run);
+    let actions = shm_schemas::transport::open_words(&node, &actions_service(&run, 0)).unwrap();
+    // Once the agent holds its shard's one publisher, no other can be made.
+    let t0 = Instant::now();
+    loop {
+        use iceoryx2::service::port_factory::PortFactory as _;
+        if actions.dynamic_config().number_of_publishers() == 1 {
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "the agent never opened its publisher"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    assert!(
+        actions.publisher_builder().create().is_err(),
+        "a second actions publisher"
+    );
+    let obs = shm_schemas::transport::open_words(&node, &obs_service(&run, 0)).unwrap();
+    assert!(
+        obs.subscriber_builder().create().is_err(),
+        "a second observation reader"
+    );
+    let got = json_of(&child.wait_with_output().unwrap());
+    assert_eq!(
+        metrics(&got),
+        metrics(&eval("table1-row2", "greedy", 30, 5))
+    );
+    drop((actions, obs, node));
+    assert_clean(&run);
+}

@@ -22,6 +22,8 @@ enum Misbehave {
     Silent,
     /// Answers everything twice as late as the daemon's timeout.
     Late,
+    /// Greets, then never reads an observation (alive until stopped).
+    Deaf,
 }
 
 #[derive(Parser)]
@@ -252,8 +254,15 @@ fn serve(args: &Args) -> Result<u64, String> {
         layout_hash: our_hash,
         pid: std::process::id(),
         agent: format!("agent-worker {}", args.policy),
+        token: run::run_token_from_env(),
     };
     let _hello = transport::send_hello(&node, &hello)?;
+    if args.misbehave == Some(Misbehave::Deaf) {
+        loop {
+            node.wait(Duration::from_millis(100))
+                .map_err(|_| "interrupted (SIGINT or SIGTERM)".to_string())?;
+        }
+    }
 
     let daemon = [run::daemon_node(&args.run_id)];
     let mut last_check = Instant::now();
@@ -377,5 +386,6 @@ fn misbehave(m: Misbehave, records: &mut Vec<ActionRecord>, meta: &RunMeta, dela
         Misbehave::Duplicate => records.push(records[0]),
         Misbehave::Silent => records.retain(|r| r.vehicle != 0),
         Misbehave::Late => std::thread::sleep(Duration::from_millis(delay_ms)),
+        Misbehave::Deaf => {}
     }
 }

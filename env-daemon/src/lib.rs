@@ -7,14 +7,15 @@
 //! every service, publish the run's metadata, wait for one hello per shard
 //! and check it, then play; at the end notify STOP on every shard.
 
+pub mod backpressure;
 pub mod checkpoint;
 pub mod shard;
 
 use shm_schemas::run::{self, Hello, RunMeta};
 use shm_schemas::transport::{self, Liveness};
 use shm_schemas::{LAYOUT_HASH, ObsLayout, SCHEMA_VERSION};
-use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
 
 use std::time::{Duration, Instant};
 use world::observation::layout_for;
@@ -34,6 +35,14 @@ pub struct RunPlan {
     pub policy_name: String,
     pub action_timeout: Duration,
     pub hello_timeout: Duration,
+    /// An agent sent observations that answers nothing for this long is
+    /// hung: it is named and the run stops.
+    pub stall_timeout: Duration,
+    /// How long the learner may keep a send to it waiting.
+    pub learner_stall_timeout: Duration,
+    /// The run's secret ([`run::RUN_TOKEN_ENV`]); a hello without it is
+    /// refused and counted. Empty: any hello of the run is taken.
+    pub token: String,
     pub busy_poll: bool,
     /// Test hook: stamp this layout hash into the metadata and every block.
     pub pretend_layout_hash: Option<u64>,
@@ -55,7 +64,31 @@ pub struct RunPlan {
     pub snapshot_dir: Option<std::path::PathBuf>,
 }
 
+/// An action timeout this long or longer never fires in practice: the run
+/// has none (a Python trainer may think for minutes).
+pub const NO_ACTION_TIMEOUT: Duration = Duration::from_secs(24 * 3600);
+
 impl RunPlan {
+    /// Whether an unanswered observation falls back after the action timeout.
+    pub fn falls_back(&self) -> bool {
+        self.action_timeout < NO_ACTION_TIMEOUT
+    }
+
+    /// The default stall bound: at least [`run::STALL_TIMEOUT_MS`] and four
+    /// action timeouts, so a slow agent is never taken for a hung one.
+    pub fn default_stall_timeout(action_timeout: Duration) -> Duration {
+        Duration::from_millis(run::STALL_TIMEOUT_MS).max(action_timeout.saturating_mul(4))
+    }
+
+    /// How long each reader may hold the daemon's sends.
+    pub fn bounds(&self) -> backpressure::Bounds {
+        backpressure::Bounds {
+            agent_drops: self.falls_back(),
+            agent: self.stall_timeout,
+            learner: self.learner_stall_timeout,
+        }
+    }
+
     /// Training: the first window (policy version) this run plays.
     pub fn first_window(&self) -> u64 {
         self.resume.as_ref().map_or(0, |r| r.version)
@@ -91,7 +124,11 @@ pub struct SharedRun {
     pub episodes_done: AtomicU64,
     pub services_ready: AtomicUsize,
     pub go: AtomicBool,
-    abort: AtomicBool,
+    /// Shared with the publishers' backpressure handlers: a stopping run
+    /// fails a send that waits for a reader.
+    abort: Arc<AtomicBool>,
+    /// Each shard's agent's pid, from its hello.
+    pub agent_pids: Mutex<Vec<u32>>,
     reason: Mutex<Option<String>>,
     /// When the handshake ended and play began.
     started: Mutex<Option<Instant>>,
@@ -106,6 +143,11 @@ pub struct SharedRun {
     pub window_fallbacks: AtomicU64,
     /// Training: the learner's last version came; threads end.
     pub finish: AtomicBool,
+    /// The daemon's threads, and how many have played all their worlds.
+    pub threads: AtomicUsize,
+    pub threads_done: AtomicUsize,
+    /// Shards told STOP: their agents may exit, which is then no death.
+    stopped: Mutex<Vec<u32>>,
 }
 
 /// No training window has opened yet.
@@ -128,6 +170,24 @@ impl SharedRun {
     }
     pub fn aborted(&self) -> bool {
         self.abort.load(Ordering::SeqCst)
+    }
+    pub fn abort_flag(&self) -> Arc<AtomicBool> {
+        self.abort.clone()
+    }
+    pub fn shard_stopped(&self, shard: u32) {
+        self.stopped
+            .lock()
+            .expect("no thread panics holding it")
+            .push(shard);
+    }
+    fn is_stopped(&self, shard: usize) -> bool {
+        let stopped = self.stopped.lock().expect("no thread panics holding it");
+        stopped.contains(&(shard as u32))
+    }
+    /// The pid the agent of `shard` gave in its hello (0 before it).
+    pub fn agent_pid(&self, shard: u32) -> u32 {
+        let pids = self.agent_pids.lock().expect("no thread panics holding it");
+        pids.get(shard as usize).copied().unwrap_or(0)
     }
     pub fn reason(&self) -> Option<String> {
         self.reason
@@ -170,6 +230,11 @@ impl RunPlan {
             policy_name: "agent".into(),
             action_timeout: Duration::from_millis(run::ACTION_TIMEOUT_MS),
             hello_timeout: Duration::from_millis(run::HELLO_TIMEOUT_MS),
+            stall_timeout: RunPlan::default_stall_timeout(Duration::from_millis(
+                run::ACTION_TIMEOUT_MS,
+            )),
+            learner_stall_timeout: Duration::from_millis(run::LEARNER_STALL_TIMEOUT_MS),
+            token: String::new(),
             busy_poll: false,
             pretend_layout_hash: None,
             train_batch: None,
@@ -194,6 +259,7 @@ pub fn run(plan: &RunPlan, mut progress: impl FnMut(u64)) -> Result<RunResult, S
         .next_episode
         .store(plan.first_episode, Ordering::SeqCst);
     let threads = plan.threads.clamp(1, plan.shards);
+    shared.threads.store(threads as usize, Ordering::SeqCst);
     let outcome = std::thread::scope(|scope| -> Result<Vec<shard::ThreadResult>, String> {
         let handles: Vec<_> = (0..threads)
             .map(|t| {
@@ -208,11 +274,23 @@ pub fn run(plan: &RunPlan, mut progress: impl FnMut(u64)) -> Result<RunResult, S
                 })
             })
             .collect();
-        let conducted = conduct(plan, &node, &shared, threads as usize, &mut progress);
+        let mut hellos = Rejections::default();
+        let conducted = conduct(
+            plan,
+            &node,
+            &shared,
+            threads as usize,
+            &mut hellos,
+            &mut progress,
+        );
         if let Err(e) = &conducted {
             shared.abort(e.clone());
         }
-        let mut results = Vec::new();
+        let mut results = vec![shard::ThreadResult {
+            episodes: Vec::new(),
+            rejections: hellos,
+            round_trips: 0,
+        }];
         for h in handles {
             match h.join() {
                 Ok(Ok(r)) => results.push(r),
@@ -267,6 +345,7 @@ fn conduct(
     node: &iceoryx2::node::Node<transport::Ipc>,
     shared: &SharedRun,
     threads: usize,
+    hellos_refused: &mut Rejections,
     progress: &mut impl FnMut(u64),
 ) -> Result<(), String> {
     let agents = plan.shards as usize;
@@ -316,13 +395,18 @@ fn conduct(
     )?;
 
     // Handshake: one hello per shard, each checked against the metadata.
+    let mut greeter = Greeter {
+        token: &plan.token,
+        meta: &meta,
+        pids: vec![0; agents],
+        refused: hellos_refused,
+    };
     let agent_nodes: Vec<String> = (0..plan.shards)
         .map(|s| run::agent_node(&plan.run_id, s))
         .collect();
-    let mut greeted = vec![false; agents];
-    while greeted.iter().any(|g| !g) {
+    while greeter.pids.contains(&0) {
         if t0.elapsed() > plan.hello_timeout {
-            let missing: Vec<usize> = (0..agents).filter(|&s| !greeted[s]).collect();
+            let missing: Vec<usize> = (0..agents).filter(|&s| greeter.pids[s] == 0).collect();
             return Err(format!(
                 "no hello from the agents of shards {missing:?} within {:?}",
                 plan.hello_timeout
@@ -331,19 +415,13 @@ fn conduct(
         // New subscribers get the metadata from history once we update.
         let _ =
             iceoryx2::port::update_connections::UpdateConnections::update_connections(&meta_pub);
-        while let Some(sample) = hellos
-            .receive()
-            .map_err(transport::ctx("receiving hellos"))?
-        {
-            let hello: Hello = serde_json::from_slice(sample.payload())
-                .map_err(|e| format!("an agent sent a hello that is not valid JSON: {e}"))?;
-            if let Some(why) = hello.mismatch(&meta) {
-                return Err(format!("refused: {why}"));
-            }
-            greeted[hello.shard as usize] = true;
-        }
+        greeter.read(&hellos)?;
         wait("during the handshake")?;
     }
+    *shared
+        .agent_pids
+        .lock()
+        .expect("no thread panics holding it") = greeter.pids.clone();
     *shared.started.lock().expect("no thread panics holding it") = Some(Instant::now());
     shared.go.store(true, std::sync::atomic::Ordering::SeqCst);
 
@@ -351,10 +429,12 @@ fn conduct(
     let mut trainer = plan.train_batch.map(|_| Trainer::Connecting {
         since: Instant::now(),
     });
+    let readers = backpressure::Readers::new(&plan.run_id, shared.abort_flag(), plan.bounds());
     let window_pub = match &window_service {
         Some(w) => Some(transport::stream_publisher(
             w,
             shm_schemas::training::WINDOW_END_WORDS,
+            readers.on_full("the window stream".into(), false),
         )?),
         None => None,
     };
@@ -374,9 +454,14 @@ fn conduct(
         if shared.aborted() || done >= plan.episodes || shared.finish.load(Ordering::SeqCst) {
             return Ok(());
         }
+        // A hello now is for a shard that has its agent: refused, counted.
+        greeter.read(&hellos)?;
         if let (Some(t), Some(w)) = (&mut trainer, &window_pub) {
             let was_connecting = matches!(t, Trainer::Connecting { .. });
-            t.advance(plan, node, shared, threads, w)?;
+            if let Err(e) = t.advance(plan, node, shared, threads, w) {
+                let services: Vec<_> = window_service.iter().collect();
+                return Err(readers.stalled(&services).unwrap_or(e));
+            }
             if was_connecting && !matches!(t, Trainer::Connecting { .. }) {
                 watched.push(run::learner_node(&plan.run_id));
             }
@@ -384,7 +469,7 @@ fn conduct(
         if last_check.elapsed() >= Duration::from_millis(200) {
             last_check = Instant::now();
             for (s, state) in transport::liveness(&watched).into_iter().enumerate() {
-                unseen[s] = if state == Liveness::Alive {
+                unseen[s] = if state == Liveness::Alive || (s < agents && shared.is_stopped(s)) {
                     0
                 } else {
                     unseen[s] + 1
@@ -405,6 +490,68 @@ fn conduct(
             }
         }
         wait("while playing")?;
+    }
+}
+
+/// Reads hellos: each must be JSON, carry the run's token and greet a shard
+/// of this run that has no agent yet; any other is refused and counted
+/// (the run waits for the real one). A hello with the token but another
+/// schema is the launched agent itself: the run cannot be played.
+struct Greeter<'a> {
+    token: &'a str,
+    meta: &'a RunMeta,
+    /// Each shard's agent's pid; 0 while it has not greeted.
+    pids: Vec<u32>,
+    refused: &'a mut Rejections,
+}
+
+impl Greeter<'_> {
+    fn read(&mut self, hellos: &transport::BytesSubscriber) -> Result<(), String> {
+        while let Some(sample) = hellos
+            .receive()
+            .map_err(transport::ctx("receiving hellos"))?
+        {
+            self.take(sample.payload())?;
+        }
+        Ok(())
+    }
+
+    /// One hello's bytes: taken, refused and counted, or (a launched agent
+    /// of another schema) the end of the run.
+    fn take(&mut self, bytes: &[u8]) -> Result<(), String> {
+        use shm_schemas::result::Refusal::BadHello;
+        let hello: Hello = match serde_json::from_slice(bytes) {
+            Ok(h) => h,
+            Err(e) => {
+                self.refused
+                    .refuse(BadHello, format!("a hello that is not valid JSON: {e}"));
+                return Ok(());
+            }
+        };
+        let who = format!("hello for shard {} from pid {}", hello.shard, hello.pid);
+        if hello.token != self.token {
+            self.refused
+                .refuse(BadHello, format!("{who}: without the run's token"));
+            return Ok(());
+        }
+        if hello.run_id != self.meta.run_id || hello.shard >= self.meta.shards {
+            let why = hello.mismatch(self.meta).unwrap_or_default();
+            self.refused.refuse(BadHello, format!("{who}: {why}"));
+            return Ok(());
+        }
+        if let Some(why) = hello.mismatch(self.meta) {
+            return Err(format!("refused: {why}"));
+        }
+        let pid = &mut self.pids[hello.shard as usize];
+        if *pid != 0 {
+            self.refused.refuse(
+                BadHello,
+                format!("{who}: the shard has its agent (pid {pid})"),
+            );
+            return Ok(());
+        }
+        *pid = hello.pid.max(1);
+        Ok(())
     }
 }
 
@@ -559,5 +706,80 @@ impl Trainer {
             }
         };
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn plan() -> RunPlan {
+        let mut plan = RunPlan::new(Config::preset("table1-row2").unwrap(), "r", 3, 3).unwrap();
+        plan.token = "0123456789abcdef".into();
+        plan
+    }
+
+    fn hello(run: &str, shard: u32, schema: u32, token: &str) -> Vec<u8> {
+        let mut h = Hello::new(run, shard, "fuzz");
+        h.schema_version = schema;
+        h.token = token.into();
+        serde_json::to_vec(&h).unwrap()
+    }
+
+    #[test]
+    fn only_a_launched_agent_greets_and_each_shard_once() {
+        let plan = plan();
+        let meta = plan.meta();
+        let mut refused = Rejections::default();
+        let mut g = Greeter {
+            token: &plan.token,
+            meta: &meta,
+            pids: vec![0; 3],
+            refused: &mut refused,
+        };
+        g.take(&hello("r", 1, SCHEMA_VERSION, "0123456789abcdef"))
+            .unwrap();
+        assert_ne!(g.pids[1], 0);
+        for forged in [
+            b"{".to_vec(),
+            hello("r", 2, SCHEMA_VERSION, ""),
+            hello("r", 1, SCHEMA_VERSION, "0123456789abcdef"),
+            hello("r", 3, SCHEMA_VERSION, "0123456789abcdef"),
+            hello("q", 2, SCHEMA_VERSION, "0123456789abcdef"),
+        ] {
+            g.take(&forged).unwrap();
+        }
+        assert_eq!((g.pids[0], g.pids[2]), (0, 0));
+        let e = g.take(&hello("r", 2, 99, "0123456789abcdef")).unwrap_err();
+        assert!(e.contains("schema version mismatch"), "{e}");
+        assert_eq!(refused.bad_hello, 5);
+    }
+
+    proptest! {
+        // A hello is bytes any local process can send: it is taken, or
+        // refused and counted; only the token's holder of another schema
+        // ends the run.
+        #[test]
+        fn any_hello_is_taken_refused_or_of_the_launched_agent(
+            garbage in proptest::collection::vec(any::<u8>(), 0..300),
+            shard in 0u32..5,
+            schema in prop_oneof![Just(SCHEMA_VERSION), any::<u32>()],
+            token in prop_oneof![Just("0123456789abcdef".to_string()), "[0-9a-f]{0,17}"],
+            run in prop_oneof![Just("r".to_string()), "[a-z]{1,3}"],
+        ) {
+            let plan = plan();
+            let meta = plan.meta();
+            let mut refused = Rejections::default();
+            let mut g = Greeter { token: &plan.token, meta: &meta, pids: vec![0; 3], refused: &mut refused };
+            prop_assert!(g.take(&garbage).is_ok());
+            let outcome = g.take(&hello(&run, shard, schema, &token));
+            let launched = token == plan.token && run == "r" && shard < 3;
+            prop_assert_eq!(outcome.is_err(), launched && schema != SCHEMA_VERSION);
+            let greeted = g.pids.iter().filter(|&&p| p != 0).count() as u64;
+            prop_assert_eq!(greeted, (launched && schema == SCHEMA_VERSION) as u64);
+            // Each of the two hellos is counted once: refused, greeted or fatal.
+            prop_assert_eq!(refused.bad_hello + greeted + outcome.is_err() as u64, 2);
+        }
     }
 }

@@ -44,6 +44,10 @@ struct Args {
     /// How long to wait for every agent's hello.
     #[arg(long, default_value_t = shm_schemas::run::HELLO_TIMEOUT_MS)]
     hello_timeout_ms: u64,
+    /// An agent sent observations that answers nothing for this long is
+    /// named and the run stops (default: 10 s, at least four action timeouts).
+    #[arg(long)]
+    stall_timeout_ms: Option<u64>,
     /// Spin instead of sleeping on events (benchmarks only).
     #[arg(long)]
     busy_poll: bool,
@@ -104,6 +108,20 @@ fn main() -> ExitCode {
     plan.policy_name = a.policy_name.clone();
     plan.action_timeout = Duration::from_millis(a.action_timeout_ms);
     plan.hello_timeout = Duration::from_millis(a.hello_timeout_ms);
+    plan.stall_timeout = match a.stall_timeout_ms {
+        Some(ms) if ms < 100.max(a.action_timeout_ms) => {
+            eprintln!(
+                "env-daemon: --stall-timeout-ms = {ms} is out of range: allowed {}.. \
+                 (at least 100 and the action timeout)",
+                100.max(a.action_timeout_ms)
+            );
+            return ExitCode::from(2);
+        }
+        Some(ms) => Duration::from_millis(ms),
+        None => env_daemon::RunPlan::default_stall_timeout(plan.action_timeout),
+    };
+    // From the environment, not the command line, where any user's `ps` sees it.
+    plan.token = shm_schemas::run::run_token_from_env();
     plan.busy_poll = a.busy_poll;
     plan.pretend_layout_hash = a.pretend_layout_hash;
     plan.batched = a.batched;

@@ -2,6 +2,7 @@
 //! out and action streams in. A world waits only for its own vehicles'
 //! actions; whichever world is answered first moves on first.
 
+use crate::backpressure::Readers;
 use crate::checkpoint::{self, WorldState};
 use crate::{Refusal, Rejections, RunPlan, SharedRun};
 use iceoryx2::prelude::*;
@@ -9,7 +10,7 @@ use iceoryx2::waitset::WaitSetRunResult;
 use shm_schemas::run::{self, ACTION_WORDS, EVENT_OBS_READY, EVENT_STOP};
 use shm_schemas::training::{EPISODE_END_WORDS, EpisodeEnd};
 use shm_schemas::transport::{
-    self, EventListener, EventNotifier, ShardSizes, WordsPublisher, WordsSubscriber,
+    self, EventListener, EventNotifier, ShardSizes, WordsPublisher, WordsService, WordsSubscriber,
 };
 use shm_schemas::{ActionRecord, FLAG_BOUNDARY, ObsLayout, ObsWriter};
 use std::sync::atomic::Ordering;
@@ -61,6 +62,43 @@ struct ShardPorts {
     obs_ready: EventNotifier,
     actions: WordsSubscriber,
     slots: Vec<Slot>,
+    /// Who reads this shard's streams, and what their full buffers cost.
+    readers: Readers,
+    /// Since when the agent has been silent while observations of its
+    /// shard were outstanding: its last action batch, or the send that
+    /// ended a time with nothing outstanding.
+    quiet_since: Instant,
+    /// An observation fell back for want of an answer, and no batch has
+    /// come since: the agent's silence goes on counting across the resend.
+    owes: bool,
+    /// The streams the daemon publishes (obs, then boundary and outcomes
+    /// when present); declared last, so they outlive the ports above.
+    streams: Vec<WordsService>,
+}
+
+impl ShardPorts {
+    /// Whether any of the shard's worlds waits for an answer.
+    fn awaits_answers(&self) -> bool {
+        self.slots
+            .iter()
+            .any(|s| s.episode.is_some() && !s.ready && !s.unsent && !s.outstanding.is_empty())
+    }
+
+    /// Learns who reads the shard's streams.
+    fn learn_readers(&self) {
+        for s in &self.streams {
+            self.readers.learn(s);
+        }
+    }
+}
+
+/// A failed send of `shard`'s, in words: the reader that held it, if one did.
+fn explain(readers: &Readers, streams: &[WordsService], shard: u32, e: String) -> String {
+    let streams: Vec<&WordsService> = streams.iter().collect();
+    match readers.stalled(&streams) {
+        Some(why) => format!("shard {shard}: {why}"),
+        None => e,
+    }
 }
 
 /// What a thread hands back: finished episodes, and what it refused.
@@ -86,7 +124,6 @@ pub fn run_thread(
     let mut listeners: Vec<EventListener> = Vec::new();
     // The services must outlive the ports made from them.
     let mut services = Vec::new();
-    let mut training_services = Vec::new();
     for &shard in &shards {
         let worlds: Vec<u32> = (0..plan.worlds)
             .filter(|w| w % plan.shards == shard)
@@ -95,15 +132,24 @@ pub fn run_thread(
             obs_words: layout.words(),
             max_outstanding: (worlds.len() * plan.config.n_vehicles() as usize).max(1),
         };
+        let readers = Readers::new(&plan.run_id, shared.abort_flag(), plan.bounds());
         let obs = if plan.batched {
             transport::create_obs_batched(&node, &plan.run_id, shard)?
         } else {
-            transport::create_obs(&node, &plan.run_id, shard, sizes)?
+            let readers = if plan.train_batch.is_some() { 2 } else { 1 };
+            transport::create_obs(&node, &plan.run_id, shard, sizes, readers)?
         };
         let actions = transport::create_actions(&node, &plan.run_id, shard, sizes)?;
         let obs_ready = transport::create_event(&node, &run::obs_ready_event(&plan.run_id, shard))?;
         let actions_ready =
             transport::create_event(&node, &run::actions_ready_event(&plan.run_id, shard))?;
+        let on_full = |what: &str, drops| readers.on_full(format!("shard {shard}'s {what}"), drops);
+        let obs_publisher = if plan.batched {
+            transport::obs_batch_publisher(&obs, sizes, on_full("observations", true))?
+        } else {
+            transport::obs_publisher(&obs, sizes, on_full("observations", true))?
+        };
+        let mut streams = vec![obs];
         let training = match plan.train_batch {
             Some(_) => {
                 let boundary = transport::create_stream(
@@ -112,9 +158,13 @@ pub fn run_thread(
                     sizes.max_outstanding,
                 )?;
                 let ports = TrainingPorts {
-                    boundary: transport::stream_publisher(&boundary, sizes.obs_words)?,
+                    boundary: transport::stream_publisher(
+                        &boundary,
+                        sizes.obs_words,
+                        on_full("boundary observations", false),
+                    )?,
                 };
-                training_services.push(boundary);
+                streams.push(boundary);
                 Some(ports)
             }
             None => None,
@@ -129,19 +179,16 @@ pub fn run_thread(
             let publisher = transport::stream_publisher(
                 &service,
                 EPISODE_END_WORDS * plan.config.n_vehicles() as usize,
+                on_full("episode outcomes", false),
             )?;
-            training_services.push(service);
+            streams.push(service);
             Some(publisher)
         } else {
             None
         };
         let p = ShardPorts {
             shard,
-            obs: if plan.batched {
-                transport::obs_batch_publisher(&obs, sizes)?
-            } else {
-                transport::obs_publisher(&obs, sizes)?
-            },
+            obs: obs_publisher,
             training,
             outcomes,
             obs_ready: obs_ready
@@ -156,6 +203,10 @@ pub fn run_thread(
                 .iter()
                 .map(|&id| new_slot(plan, id))
                 .collect::<Result<_, _>>()?,
+            readers,
+            quiet_since: Instant::now(),
+            owes: false,
+            streams,
         };
         listeners.push(
             actions_ready
@@ -163,7 +214,7 @@ pub fn run_thread(
                 .create()
                 .map_err(transport::ctx("actions-ready listener"))?,
         );
-        services.push((obs, actions, obs_ready, actions_ready));
+        services.push((actions, obs_ready, actions_ready));
         ports.push(p);
     }
     shared.services_ready.fetch_add(1, Ordering::SeqCst);
@@ -182,6 +233,12 @@ pub fn run_thread(
         .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
         .create::<transport::Ipc>()
         .map_err(transport::ctx("creating the waitset"))?;
+    for p in &mut ports {
+        p.learn_readers();
+        p.quiet_since = Instant::now();
+    }
+    // Training: the window whose readers were learnt (the learner joins before it opens).
+    let mut learnt_for: Option<u64> = None;
     let mut guards = Vec::new();
     for l in &listeners {
         guards.push(
@@ -207,16 +264,23 @@ pub fn run_thread(
         let window = plan
             .train_batch
             .map(|_| shared.window.load(Ordering::SeqCst));
+        if window.is_some() && window != learnt_for && window != Some(crate::NO_WINDOW) {
+            learnt_for = window;
+            ports.iter().for_each(ShardPorts::learn_readers);
+        }
         // Step every world whose decisions were applied; send observations.
         let mut busy = false;
         let mut all_held = true;
         for p in &mut ports {
             let mut sent = 0usize;
             let mut pending = 0usize;
+            let was_waiting = p.awaits_answers();
             for slot in &mut p.slots {
+                let why = |e| explain(&p.readers, &p.streams, p.shard, e);
                 if slot.ready {
                     slot.ready = false;
-                    slot.unsent = advance(plan, shared, slot, p.outcomes.as_ref(), &mut result)?;
+                    slot.unsent = advance(plan, shared, slot, p.outcomes.as_ref(), &mut result)
+                        .map_err(why)?;
                 }
                 if slot.unsent && plan.batched {
                     pending += slot.outstanding.len();
@@ -229,14 +293,25 @@ pub fn run_thread(
                         p.training.as_ref(),
                         window,
                         &mut scratch,
-                    )?;
+                    )
+                    .map_err(why)?;
                 }
                 busy |= slot.episode.is_some();
                 all_held &= slot.episode.is_none()
                     || (slot.unsent && slot.held_in.is_some() && slot.held_in == window);
             }
             if pending > 0 {
-                sent += offer_batch(plan, &mut p.slots, &p.obs, pending, &mut scratch)?;
+                sent += offer_batch(plan, &mut p.slots, &p.obs, pending, &mut scratch)
+                    .map_err(|e| explain(&p.readers, &p.streams, p.shard, e))?;
+            }
+            for _ in 0..p.readers.take_undelivered() {
+                result.rejections.refuse(
+                    Refusal::Undelivered,
+                    format!("shard {}: the agent's buffer is full", p.shard),
+                );
+            }
+            if sent > 0 && !was_waiting && !p.owes {
+                p.quiet_since = Instant::now();
             }
             if sent > 0 {
                 p.obs_ready
@@ -304,7 +379,20 @@ pub fn run_thread(
         }
         let now = Instant::now();
         for p in &mut ports {
-            receive_actions(plan, shared, p, &mut result.rejections)?;
+            if receive_actions(plan, shared, p, &mut result.rejections)? {
+                p.quiet_since = now;
+                p.owes = false;
+            } else if p.awaits_answers() && now.duration_since(p.quiet_since) >= plan.stall_timeout
+            {
+                return Err(format!(
+                    "the agent of shard {} (pid {}) is alive but has answered nothing for {:.1} s \
+                     while its observations waited (hung, or not reading them); stopping the run",
+                    p.shard,
+                    shared.agent_pid(p.shard),
+                    now.duration_since(p.quiet_since).as_secs_f64()
+                ));
+            }
+            let mut timed_out = false;
             for slot in &mut p.slots {
                 if slot.episode.is_none() || slot.ready || slot.unsent {
                     continue;
@@ -325,6 +413,7 @@ pub fn run_thread(
                         shared.window_fallbacks.fetch_add(1, Ordering::SeqCst);
                     }
                     slot.answered = slot.outstanding.len();
+                    timed_out = true;
                 }
                 if slot.answered == slot.outstanding.len() {
                     decisions.clear();
@@ -342,12 +431,23 @@ pub fn run_thread(
                     result.round_trips += 1;
                 }
             }
+            p.owes |= timed_out;
         }
     }
+    // STOP at once (a batched agent waits for it), but the ports stay until
+    // every thread is done: a sample is not lost with its publisher before
+    // the agent has read it.
     for p in &ports {
+        shared.shard_stopped(p.shard);
         let _ = p
             .obs_ready
             .notify_with_custom_event_id(EventId::new(EVENT_STOP));
+    }
+    shared.threads_done.fetch_add(1, Ordering::SeqCst);
+    while shared.threads_done.load(Ordering::SeqCst) < shared.threads.load(Ordering::SeqCst)
+        && !shared.aborted()
+    {
+        std::thread::sleep(Duration::from_millis(2));
     }
     Ok(result)
 }
@@ -626,94 +726,195 @@ fn send_boundary(
 }
 
 /// Drains the shard's action batches, refusing (and counting) every record
-/// that does not answer an outstanding observation exactly.
+/// that does not answer an outstanding observation exactly. Returns whether
+/// any batch came.
 fn receive_actions(
     plan: &RunPlan,
     shared: &SharedRun,
     p: &mut ShardPorts,
     rej: &mut Rejections,
-) -> Result<(), String> {
-    let n_depots = plan.config.world.depots;
-    let n_vehicles = plan.config.n_vehicles();
+) -> Result<bool, String> {
+    let mut heard = false;
     while let Some(sample) = p
         .actions
         .receive()
         .map_err(transport::ctx("receiving actions"))?
     {
-        let words = sample.payload();
-        if words.len() % ACTION_WORDS != 0 {
+        heard = true;
+        let fallbacks = take_batch(plan, p.shard, &mut p.slots, sample.payload(), rej);
+        shared
+            .window_fallbacks
+            .fetch_add(fallbacks, Ordering::SeqCst);
+    }
+    Ok(heard)
+}
+
+/// One action batch (any words a foreign process may send) against the
+/// shard's worlds: each whole record answers an outstanding observation or
+/// is refused and counted. Returns how many answers fell back.
+fn take_batch(
+    plan: &RunPlan,
+    shard: u32,
+    slots: &mut [Slot],
+    words: &[u64],
+    rej: &mut Rejections,
+) -> u64 {
+    let n_depots = plan.config.world.depots;
+    let n_vehicles = plan.config.n_vehicles();
+    let mut fallbacks = 0;
+    if !words.len().is_multiple_of(ACTION_WORDS) {
+        rej.refuse(
+            Refusal::Malformed,
+            format!(
+                "shard {shard}: batch of {} words is not whole records",
+                words.len()
+            ),
+        );
+    }
+    let records: &[ActionRecord] =
+        bytemuck::cast_slice(&words[..words.len() / ACTION_WORDS * ACTION_WORDS]);
+    for r in records {
+        let Some(slot) = slots.iter_mut().find(|s| s.id == r.world) else {
             rej.refuse(
-                Refusal::Malformed,
+                Refusal::UnknownWorld,
                 format!(
-                    "shard {}: batch of {} words is not whole records",
-                    p.shard,
-                    words.len()
+                    "shard {shard}: action for world {} it does not hold",
+                    r.world
                 ),
             );
+            continue;
+        };
+        if r.vehicle >= n_vehicles {
+            rej.refuse(
+                Refusal::UnknownVehicle,
+                format!(
+                    "world {}: vehicle {} (the fleet has {n_vehicles})",
+                    r.world, r.vehicle
+                ),
+            );
+            continue;
         }
-        let records: &[ActionRecord] =
-            bytemuck::cast_slice(&words[..words.len() / ACTION_WORDS * ACTION_WORDS]);
-        for r in records {
-            let Some(slot) = p.slots.iter_mut().find(|s| s.id == r.world) else {
-                rej.refuse(
-                    Refusal::UnknownWorld,
-                    format!(
-                        "shard {}: action for world {} it does not hold",
-                        p.shard, r.world
-                    ),
-                );
-                continue;
-            };
-            if r.vehicle >= n_vehicles {
-                rej.refuse(
-                    Refusal::UnknownVehicle,
-                    format!(
-                        "world {}: vehicle {} (the fleet has {n_vehicles})",
-                        r.world, r.vehicle
-                    ),
-                );
-                continue;
+        // An observation not yet sent (a training window is full) is not awaited either.
+        let awaited = slot.episode == Some(r.episode) && !slot.ready && !slot.unsent;
+        let found = slot
+            .outstanding
+            .iter_mut()
+            .find(|o| o.vehicle == r.vehicle && o.decision == r.decision);
+        let (true, Some(o)) = (awaited, found) else {
+            rej.refuse(
+                Refusal::Late,
+                format!(
+                    "world {} episode {} vehicle {} decision {}: not awaited",
+                    r.world, r.episode, r.vehicle, r.decision
+                ),
+            );
+            continue;
+        };
+        if o.answer.is_some() {
+            rej.refuse(
+                Refusal::Duplicate,
+                format!(
+                    "world {} vehicle {} decision {}: answered twice",
+                    r.world, r.vehicle, r.decision
+                ),
+            );
+            continue;
+        }
+        if r.depot >= n_depots {
+            rej.refuse(
+                Refusal::BadDepot,
+                format!(
+                    "world {} vehicle {}: depot {} of {n_depots}; falling back",
+                    r.world, r.vehicle, r.depot
+                ),
+            );
+            o.answer = Some(fallback(&mut slot.world, r.vehicle));
+            fallbacks += 1;
+        } else {
+            o.answer = Some(r.depot as NodeId);
+        }
+        slot.answered += 1;
+    }
+    fallbacks
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    /// A shard of three worlds at their first active timestep: worlds 0 and
+    /// 1 have their observations out, world 2's are held unsent.
+    fn shard() -> (RunPlan, Vec<Slot>) {
+        let config = world::Config::preset("table1-row2").unwrap();
+        let mut plan = RunPlan::new(config, "fuzz", 1, 3).unwrap();
+        plan.episodes = 3;
+        let shared = SharedRun::new();
+        let mut result = ThreadResult {
+            episodes: Vec::new(),
+            rejections: Rejections::default(),
+            round_trips: 0,
+        };
+        let mut slots: Vec<Slot> = (0..3).map(|id| new_slot(&plan, id).unwrap()).collect();
+        for (i, slot) in slots.iter_mut().enumerate() {
+            slot.ready = false;
+            slot.unsent = advance(&plan, &shared, slot, None, &mut result).unwrap();
+            assert!(slot.unsent, "world {i} has deciders");
+            if i < 2 {
+                for o in slot.outstanding.iter_mut() {
+                    o.decision = slot.world.vehicles()[o.vehicle as usize].decisions;
+                }
+                slot.unsent = false;
             }
-            let awaited = slot.episode == Some(r.episode) && !slot.ready;
-            let found = slot
-                .outstanding
-                .iter_mut()
-                .find(|o| o.vehicle == r.vehicle && o.decision == r.decision);
-            let (true, Some(o)) = (awaited, found) else {
-                rej.refuse(
-                    Refusal::Late,
-                    format!(
-                        "world {} episode {} vehicle {} decision {}: not awaited",
-                        r.world, r.episode, r.vehicle, r.decision
-                    ),
-                );
-                continue;
-            };
-            if o.answer.is_some() {
-                rej.refuse(
-                    Refusal::Duplicate,
-                    format!(
-                        "world {} vehicle {} decision {}: answered twice",
-                        r.world, r.vehicle, r.decision
-                    ),
-                );
-                continue;
+        }
+        (plan, slots)
+    }
+
+    fn record() -> impl Strategy<Value = ActionRecord> {
+        // Near the real values, so some are taken and every refusal is tried.
+        (0u32..4, 0u64..4, 0u32..10, 0u32..3, 0u32..14, any::<u64>()).prop_map(
+            |(world, episode, vehicle, decision, depot, noise)| ActionRecord {
+                episode,
+                world,
+                vehicle,
+                decision,
+                depot,
+                log_prob: f32::from_bits(noise as u32),
+                value: f32::from_bits((noise >> 32) as u32),
+                policy_version: noise as u32,
+                _reserved: 0,
+            },
+        )
+    }
+
+    proptest! {
+        // An action batch is words any process holding the shard's publisher
+        // can send: every whole record is taken or refused and counted, a
+        // taken answer is a depot, and nothing unsent is answered.
+        #[test]
+        fn any_action_batch_is_taken_or_refused_and_counted(
+            records in proptest::collection::vec(record(), 0..40),
+            tail in proptest::collection::vec(any::<u64>(), 0..5),
+        ) {
+            let (plan, mut slots) = shard();
+            let mut words: Vec<u64> = bytemuck::cast_slice(&records).to_vec();
+            words.extend(&tail);
+            let mut rej = Rejections::default();
+            take_batch(&plan, 0, &mut slots, &words, &mut rej);
+            let whole = (words.len() / ACTION_WORDS) as u64;
+            let taken: usize = slots.iter().map(|s| s.answered).sum();
+            prop_assert_eq!(
+                whole,
+                taken as u64 + rej.unknown_world + rej.unknown_vehicle + rej.late + rej.duplicate
+            );
+            prop_assert_eq!(rej.malformed, !words.len().is_multiple_of(ACTION_WORDS) as u64);
+            let n_depots = plan.config.world.depots as NodeId;
+            for slot in &slots {
+                let answers = slot.outstanding.iter().filter_map(|o| o.answer);
+                prop_assert_eq!(answers.clone().count(), slot.answered);
+                prop_assert!(answers.clone().all(|a| a < n_depots));
+                prop_assert!(!slot.unsent || slot.answered == 0);
             }
-            if r.depot >= n_depots {
-                rej.refuse(
-                    Refusal::BadDepot,
-                    format!(
-                        "world {} vehicle {}: depot {} of {n_depots}; falling back",
-                        r.world, r.vehicle, r.depot
-                    ),
-                );
-                o.answer = Some(fallback(&mut slot.world, r.vehicle));
-                shared.window_fallbacks.fetch_add(1, Ordering::SeqCst);
-            } else {
-                o.answer = Some(r.depot as NodeId);
-            }
-            slot.answered += 1;
         }
     }
-    Ok(())
 }

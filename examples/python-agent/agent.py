@@ -19,7 +19,7 @@ import sys
 
 import iceoryx2 as iox2
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 LAYOUT_HASH = 0x6DC423C5B8A4F124
 EVENT_OBS_READY = 1
 EVENT_STOP = 2
@@ -165,6 +165,8 @@ def main():
             "layout_hash": LAYOUT_HASH,
             "pid": os.getpid(),
             "agent": "python greedy",
+            # The launcher's secret for this run: without it the hello is refused.
+            "token": os.environ.get("SKYFLEET_RUN_TOKEN", ""),
         }
     ).encode()
     hello_pub = open_pubsub(node, f"skyfleet/{run}/hello", ctypes.c_uint8).publisher_builder().initial_max_slice_len(4096).create()

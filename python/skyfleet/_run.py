@@ -9,6 +9,7 @@ import ctypes
 import itertools
 import json
 import os
+import secrets
 import shutil
 import signal
 import subprocess
@@ -185,7 +186,10 @@ class Run:
         # when the forking *thread* ends. Either way the daemon stops when
         # it sees our node die.
         on_death = _pdeathsig if threading.current_thread() is threading.main_thread() else None
-        self.proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=self.err, stdin=subprocess.DEVNULL, preexec_fn=on_death)
+        # The run's secret: the daemon refuses a hello without it (docs/protocol.md).
+        self.token = secrets.token_hex(16)
+        env = dict(os.environ, SKYFLEET_RUN_TOKEN=self.token)
+        self.proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=self.err, stdin=subprocess.DEVNULL, preexec_fn=on_death, env=env)
         # stdout carries a progress line an episode and the final result:
         # read as it comes (a file would grow without end), keep the result.
         self._result_line = []
@@ -396,7 +400,8 @@ class _Shard:
         self.notifier = actions_ready.notifier_builder().create()
         hello = json.dumps(
             {"run_id": run.run_id, "shard": index, "schema_version": wire.SCHEMA_VERSION,
-             "layout_hash": wire.LAYOUT_HASH, "pid": os.getpid(), "agent": "skyfleet python env"}
+             "layout_hash": wire.LAYOUT_HASH, "pid": os.getpid(), "agent": "skyfleet python env",
+             "token": run.token}
         ).encode()
         self.hello_pub = run._pubsub(f"skyfleet/{run.run_id}/hello", ctypes.c_uint8, self.node).publisher_builder().initial_max_slice_len(4096).create()
         out = self.hello_pub.loan_slice_uninit(len(hello))

@@ -7,7 +7,7 @@ on shared memory, no copy.
 
 import numpy as np
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 LAYOUT_HASH = 0x6DC423C5B8A4F124
 EVENT_OBS_READY = 1
 EVENT_STOP = 2

@@ -22,8 +22,9 @@ pub use observation::{
     ObsSectionsMut, ObsWriter, PAYLOAD_FEATURES, SchemaError, VEHICLE_FEATURES,
 };
 
-/// Bumped whenever any byte of the wire layout changes meaning.
-pub const SCHEMA_VERSION: u32 = 2;
+/// Bumped whenever any byte of the wire layout or a handshake message
+/// changes meaning (3: the hello carries the run token).
+pub const SCHEMA_VERSION: u32 = 3;
 
 /// FNV-1a over the textual layout description: a reader built from another
 /// description (a field added, reordered or retyped) sees another hash.

@@ -530,4 +530,76 @@ mod tests {
         }
         assert!(ObsReader::new(&b.bytes()[..50]).is_err());
     }
+
+    /// Every accessor of a reader that accepted the block.
+    fn read_everything(r: &ObsReader) -> usize {
+        let h = r.header();
+        let edges = [
+            r.communicates(),
+            r.visits(),
+            r.has(),
+            r.assigned_to(),
+            r.depends(),
+        ];
+        let (nv, nd, np) = (h.n_vehicles, h.n_depots, h.n_payloads);
+        let ends = [(nv, nv), (nv, nd), (np, nd), (np, nv), (np, np)];
+        for (es, (src_n, dst_n)) in edges.iter().zip(ends) {
+            assert!(es.iter().all(|e| e.src < src_n && e.dst < dst_n));
+        }
+        r.vehicle_features().len()
+            + r.vehicle_ids().len()
+            + r.depot_features().len()
+            + r.depot_in_view().len()
+            + r.action_mask().len()
+            + r.payload_features().len()
+            + r.payload_ids().len()
+    }
+
+    use proptest::prelude::*;
+
+    proptest! {
+        // What a daemon of another version, or any process, might write:
+        // the reader refuses it or every accessor stays inside the block.
+        #[test]
+        fn any_bytes_are_refused_or_read_in_bounds(words in proptest::collection::vec(any::<u64>(), 0..600)) {
+            let bytes: &[u8] = bytemuck::cast_slice(&words);
+            if let Ok(r) = ObsReader::new(bytes) {
+                read_everything(&r);
+            }
+        }
+
+        #[test]
+        fn a_block_with_any_header_is_refused_or_read_in_bounds(
+            header in proptest::collection::vec(any::<u16>(), 44),
+            keep_version in any::<bool>(),
+            body in proptest::collection::vec(any::<u64>(), 0..64),
+            truncate in 0usize..2048,
+        ) {
+            let mut b = small();
+            let layout = *b.layout();
+            {
+                let mut w = b.writer();
+                let (h, _) = w.sections();
+                let raw: &mut [u16] = bytemuck::cast_slice_mut(std::slice::from_mut(h));
+                raw.copy_from_slice(&header);
+                if keep_version {
+                    // Past the version and hash checks, so the counts are what is tried.
+                    h.schema_version = SCHEMA_VERSION;
+                    h.layout_hash = LAYOUT_HASH;
+                    h.cap_vehicles = layout.capacity.vehicles;
+                    h.cap_depots = layout.capacity.depots;
+                    h.cap_payloads = layout.capacity.payloads;
+                }
+            }
+            let hsize = std::mem::size_of::<ObsHeader>();
+            let bytes = b.bytes_mut();
+            let rest: &[u8] = bytemuck::cast_slice(&body);
+            let n = rest.len().min(bytes.len() - hsize);
+            bytes[hsize..hsize + n].copy_from_slice(&rest[..n]);
+            let len = bytes.len().saturating_sub(truncate % 64 * 8);
+            if let Ok(r) = ObsReader::new(&b.bytes()[..len]) {
+                read_everything(&r);
+            }
+        }
+    }
 }

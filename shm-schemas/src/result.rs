@@ -16,6 +16,12 @@ pub struct Rejections {
     pub malformed: u64,
     /// Observations not answered within the action timeout (fallback applied).
     pub missing: u64,
+    /// Hellos refused: not JSON, without the run's token, for a shard that
+    /// does not exist or already has its agent.
+    pub bad_hello: u64,
+    /// Observations not delivered to a reader whose buffer was full (an
+    /// agent that stopped reading; its decisions then fall back as missing).
+    pub undelivered: u64,
     #[serde(skip)]
     logged: u64,
 }
@@ -30,6 +36,8 @@ pub enum Refusal {
     Late,
     Malformed,
     Missing,
+    BadHello,
+    Undelivered,
 }
 
 impl Rejections {
@@ -43,6 +51,8 @@ impl Rejections {
             Refusal::Late => &mut self.late,
             Refusal::Malformed => &mut self.malformed,
             Refusal::Missing => &mut self.missing,
+            Refusal::BadHello => &mut self.bad_hello,
+            Refusal::Undelivered => &mut self.undelivered,
         };
         *counter += 1;
         self.log(&format!("{kind:?}"), what);
@@ -64,6 +74,8 @@ impl Rejections {
         self.late += o.late;
         self.malformed += o.malformed;
         self.missing += o.missing;
+        self.bad_hello += o.bad_hello;
+        self.undelivered += o.undelivered;
     }
     pub fn total(&self) -> u64 {
         self.unknown_world
@@ -73,6 +85,8 @@ impl Rejections {
             + self.late
             + self.malformed
             + self.missing
+            + self.bad_hello
+            + self.undelivered
     }
 }
 

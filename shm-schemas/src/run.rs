@@ -10,6 +10,31 @@ pub const ACTION_TIMEOUT_MS: u64 = 2_000;
 /// How long the daemon waits for every agent's hello, and an agent for the
 /// run's metadata, unless told otherwise.
 pub const HELLO_TIMEOUT_MS: u64 = 30_000;
+/// An agent that is sent observations and answers nothing for this long
+/// (and at least four action timeouts) is hung: the run names it and stops.
+pub const STALL_TIMEOUT_MS: u64 = 10_000;
+/// How long the learner may keep the daemon's send to it waiting (it reads
+/// between updates; an update itself never holds a send).
+pub const LEARNER_STALL_TIMEOUT_MS: u64 = 60_000;
+/// The environment variable through which a launcher hands the daemon and
+/// each agent it starts the run's secret; an agent's hello carries it, and
+/// the daemon refuses (and counts) a hello without it.
+pub const RUN_TOKEN_ENV: &str = "SKYFLEET_RUN_TOKEN";
+
+/// This process's run token (empty when it was started without one).
+pub fn run_token_from_env() -> String {
+    std::env::var(RUN_TOKEN_ENV).unwrap_or_default()
+}
+
+/// A fresh run token: 128 bits from the kernel's random source, as hex.
+pub fn fresh_run_token() -> Result<String, String> {
+    use std::io::Read;
+    let mut bytes = [0u8; 16];
+    std::fs::File::open("/dev/urandom")
+        .and_then(|mut f| f.read_exact(&mut bytes))
+        .map_err(|e| format!("reading /dev/urandom for the run token: {e}"))?;
+    Ok(bytes.iter().map(|b| format!("{b:02x}")).collect())
+}
 
 pub const EVENT_OBS_READY: usize = 1;
 /// Event id on `obs-ready`: the run is over; agents exit.
@@ -117,6 +142,9 @@ pub struct Hello {
     pub pid: u32,
     /// A free-form name of the agent program.
     pub agent: String,
+    /// The run's secret as the launcher handed it ([`RUN_TOKEN_ENV`]).
+    #[serde(default)]
+    pub token: String,
 }
 
 impl Hello {
@@ -129,6 +157,7 @@ impl Hello {
             layout_hash: crate::LAYOUT_HASH,
             pid: std::process::id(),
             agent: agent.into(),
+            token: run_token_from_env(),
         }
     }
 
@@ -223,6 +252,7 @@ mod tests {
             layout_hash: 7,
             pid: 1,
             agent: "a".into(),
+            token: String::new(),
         };
         assert_eq!(ok.mismatch(&meta), None);
         let e = Hello {

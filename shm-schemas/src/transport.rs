@@ -3,6 +3,7 @@
 
 use crate::run;
 use iceoryx2::node::NodeView;
+use iceoryx2::port::BackpressureFn;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -80,6 +81,33 @@ pub fn liveness(names: &[String]) -> Vec<Liveness> {
     out
 }
 
+/// Every subscriber of `service`: its port id (what a backpressure handler
+/// is told) and the name and pid of its node (empty and 0 if not listed).
+pub fn subscribers_of(service: &WordsService) -> Vec<(u128, String, u32)> {
+    use iceoryx2::service::port_factory::PortFactory as _;
+    let mut subs = Vec::new();
+    service.dynamic_config().list_subscribers(|d| {
+        subs.push((d.subscriber_id.value(), d.node_id.value()));
+        CallbackProgression::Continue
+    });
+    let mut nodes = Vec::new();
+    let _ = Node::<Ipc>::list(Config::global_config(), |state| {
+        if let NodeState::Alive(view) = &state
+            && let Some(d) = view.details()
+        {
+            let pid = view.id().pid::<Ipc>().map_or(0, |p| p.value() as u32);
+            nodes.push((view.id().value(), d.name().as_str().to_string(), pid));
+        }
+        CallbackProgression::Continue
+    });
+    subs.into_iter()
+        .map(|(port, node)| match nodes.iter().find(|n| n.0 == node) {
+            Some((_, name, pid)) => (port, name.clone(), *pid),
+            None => (port, String::new(), 0),
+        })
+        .collect()
+}
+
 /// Sizes of one shard's services.
 #[derive(Clone, Copy, Debug)]
 pub struct ShardSizes {
@@ -91,11 +119,14 @@ pub struct ShardSizes {
 
 /// The observation stream may not lose a sample: buffers hold the worst
 /// backlog and a full buffer makes the publisher wait (no safe overflow).
+/// `readers` subscribers at most (the agent, and the learner when training),
+/// so no other process can read the samples or hold the daemon back.
 pub fn create_obs(
     node: &Node<Ipc>,
     run_id: &str,
     shard: u32,
     s: ShardSizes,
+    readers: usize,
 ) -> Result<WordsService, String> {
     let name = run::obs_service(run_id, shard);
     node.service_builder(&service_name(&name)?)
@@ -105,7 +136,7 @@ pub fn create_obs(
         .subscriber_max_borrowed_samples(s.max_outstanding)
         .history_size(0)
         .max_publishers(1)
-        .max_subscribers(4)
+        .max_subscribers(readers)
         .create()
         .map_err(ctx(format!("creating {name}")))
 }
@@ -136,32 +167,42 @@ pub const BATCHED_OBS_BUFFER: usize = 8;
 /// Batches a batched run's agent may hold at once (read, not yet released).
 pub const BATCHED_OBS_BORROWED: usize = 8;
 
-/// The batched stream's publisher: each sample sized for the shard's worst pass.
+/// The batched stream's publisher: each sample sized for the shard's worst
+/// pass. `on_full` decides what a send does while a reader's buffer is full.
 pub fn obs_batch_publisher(
     service: &WordsService,
     s: ShardSizes,
+    on_full: impl BackpressureFn + 'static,
 ) -> Result<WordsPublisher, String> {
     service
         .publisher_builder()
         .initial_max_slice_len(s.obs_words * s.max_outstanding)
         .max_loaned_samples(2)
         .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+        .set_backpressure_handler(on_full)
         .create()
         .map_err(ctx("creating the batched observation publisher"))
 }
 
-pub fn obs_publisher(service: &WordsService, s: ShardSizes) -> Result<WordsPublisher, String> {
+/// `on_full` decides what a send does while a reader's buffer is full.
+pub fn obs_publisher(
+    service: &WordsService,
+    s: ShardSizes,
+    on_full: impl BackpressureFn + 'static,
+) -> Result<WordsPublisher, String> {
     service
         .publisher_builder()
         .initial_max_slice_len(s.obs_words)
         .max_loaned_samples(4)
         .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+        .set_backpressure_handler(on_full)
         .create()
         .map_err(ctx("creating the observation publisher"))
 }
 
 /// Action batches: a misbehaving agent that floods only loses its own
 /// oldest batches (safe overflow), which the daemon then treats as missing.
+/// One publisher, the shard's agent: no other process can act for it.
 pub fn create_actions(
     node: &Node<Ipc>,
     run_id: &str,
@@ -175,7 +216,7 @@ pub fn create_actions(
         .subscriber_max_buffer_size(s.max_outstanding.max(16))
         .subscriber_max_borrowed_samples(4)
         .history_size(0)
-        .max_publishers(2)
+        .max_publishers(1)
         .max_subscribers(2)
         .create()
         .map_err(ctx(format!("creating {name}")))
@@ -183,7 +224,7 @@ pub fn create_actions(
 
 /// A training stream from the daemon to the learner (`boundary`,
 /// `outcomes`, `window`): nothing may be lost, so a full buffer makes the
-/// daemon wait.
+/// daemon wait. One reader (the learner, or a batched run's agent).
 pub fn create_stream(node: &Node<Ipc>, name: &str, buffer: usize) -> Result<WordsService, String> {
     node.service_builder(&service_name(name)?)
         .publish_subscribe::<[u64]>()
@@ -192,14 +233,16 @@ pub fn create_stream(node: &Node<Ipc>, name: &str, buffer: usize) -> Result<Word
         .subscriber_max_borrowed_samples(buffer.clamp(1, 64))
         .history_size(0)
         .max_publishers(1)
-        .max_subscribers(2)
+        .max_subscribers(1)
         .create()
         .map_err(ctx(format!("creating {name}")))
 }
 
+/// `on_full` decides what a send does while the reader's buffer is full.
 pub fn stream_publisher(
     service: &WordsService,
     max_words: usize,
+    on_full: impl BackpressureFn + 'static,
 ) -> Result<WordsPublisher, String> {
     service
         .publisher_builder()
@@ -207,6 +250,7 @@ pub fn stream_publisher(
         .allocation_strategy(AllocationStrategy::PowerOfTwo)
         .max_loaned_samples(4)
         .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+        .set_backpressure_handler(on_full)
         .create()
         .map_err(ctx("creating a training stream publisher"))
 }
@@ -301,7 +345,8 @@ pub fn create_meta(node: &Node<Ipc>, run_id: &str, agents: usize) -> Result<Byte
         .map_err(ctx(format!("creating {name}")))
 }
 
-/// Agents' hellos, one publisher each.
+/// Agents' hellos, one publisher each; one subscriber, the daemon, so no
+/// other process reads a hello (and the run token in it).
 pub fn create_hello(node: &Node<Ipc>, run_id: &str, agents: usize) -> Result<BytesService, String> {
     let name = run::hello_service(run_id);
     node.service_builder(&service_name(&name)?)
@@ -309,7 +354,7 @@ pub fn create_hello(node: &Node<Ipc>, run_id: &str, agents: usize) -> Result<Byt
         .history_size(0)
         .subscriber_max_buffer_size(agents + 4)
         .max_publishers(agents + 4)
-        .max_subscribers(2)
+        .max_subscribers(1)
         .create()
         .map_err(ctx(format!("creating {name}")))
 }
