@@ -39,6 +39,9 @@ enum Command {
     Schema(WorldArgs),
     /// Write a network's seeded random initialisation as a weights file.
     InitWeights(InitWeightsArgs),
+    /// Add the checksum trailer to a weights file an older skyfleet wrote
+    /// (after checking that it loads into the network named).
+    SealWeights(SealWeightsArgs),
     /// Train a network with PPO over shared memory: env-daemon, W agent
     /// processes and the learner.
     Train(TrainArgs),
@@ -109,6 +112,15 @@ struct InitWeightsArgs {
     init_seed: u64,
     #[arg(long)]
     out: PathBuf,
+}
+
+#[derive(Args)]
+struct SealWeightsArgs {
+    /// The network the file holds.
+    #[arg(long, value_enum)]
+    policy: policy::Architecture,
+    /// The file, sealed in place.
+    file: PathBuf,
 }
 
 #[derive(Args)]
@@ -695,6 +707,14 @@ fn init_weights(args: &InitWeightsArgs) -> Result<(), String> {
     Ok(())
 }
 
+fn seal_weights(args: &SealWeightsArgs) -> Result<(), String> {
+    let device = policy::device("cpu")?;
+    let net = policy::PolicyNet::new(args.policy, &device);
+    policy::seal_legacy_weights(net, &args.file).map_err(|e| e.to_string())?;
+    println!("sealed {} ({})", args.file.display(), args.policy);
+    Ok(())
+}
+
 /// burn's CPU backend allocates a buffer for nearly every tensor operation:
 /// mimalloc serves those faster than glibc (see docs/PERFORMANCE.md).
 #[global_allocator]
@@ -710,6 +730,7 @@ fn main() -> ExitCode {
         Command::Rollout(args) => rollout(args),
         Command::Schema(args) => schema(args),
         Command::InitWeights(args) => init_weights(args),
+        Command::SealWeights(args) => seal_weights(args),
         Command::Train(args) => train(args),
         Command::Curves(args) => curves(args),
     };

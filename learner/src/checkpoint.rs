@@ -22,6 +22,9 @@ pub struct LearnerState {
     pub value_norm: Option<ValueNorm>,
     /// The binary's counters and timings, as it wrote them.
     pub progress: serde_json::Value,
+    /// CRC-32 of `optim.bpk` (burn's optimizer record has no check of its
+    /// own; the weights file carries its trailer).
+    pub optim_crc32: u32,
 }
 
 pub use shm_schemas::training::checkpoint_folder as folder;
@@ -40,6 +43,7 @@ pub fn save(dir: &Path, ppo: &Ppo, progress: serde_json::Value) -> Result<PathBu
         decisions: ppo.decisions,
         value_norm: ppo.value_norm.clone(),
         progress,
+        optim_crc32: file_crc(&f.join(OPTIM))?,
     };
     let tmp = f.join("learner.json.tmp");
     std::fs::write(
@@ -49,6 +53,12 @@ pub fn save(dir: &Path, ppo: &Ppo, progress: serde_json::Value) -> Result<PathBu
     .map_err(|e| format!("writing {}: {e}", tmp.display()))?;
     std::fs::rename(&tmp, f.join(STATE)).map_err(|e| format!("writing {STATE}: {e}"))?;
     Ok(f)
+}
+
+fn file_crc(path: &Path) -> Result<u32, String> {
+    std::fs::read(path)
+        .map(|b| crc32fast::hash(&b))
+        .map_err(|e| format!("{}: {e}", path.display()))
 }
 
 /// The versions in `dir` whose learner state is whole, oldest first.
@@ -95,12 +105,20 @@ pub fn restore(dir: &Path, version: u64, ppo: &mut Ppo) -> Result<serde_json::Va
             "resuming: value_norm differs from the checkpoint's training config".to_string(),
         );
     }
+    // Every file is checked before any is loaded.
+    if file_crc(&f.join(OPTIM))? != state.optim_crc32 {
+        return Err(format!(
+            "resuming: {} is damaged: its checksum is not the one learner.json recorded",
+            f.join(OPTIM).display()
+        ));
+    }
     // The record restores each parameter's id, which Adam's state is keyed by.
-    ppo.net = policy::load_weights(ppo.net.clone(), &f.join(WEIGHTS)).map_err(|e| e.to_string())?;
+    let net = policy::load_weights(ppo.net.clone(), &f.join(WEIGHTS)).map_err(|e| e.to_string())?;
     let optim = std::mem::replace(&mut ppo.optim, policy::optim::adam(Default::default()));
     ppo.optim = optim
         .load(f.join(OPTIM))
         .map_err(|e| format!("resuming: {}: {e}", f.join(OPTIM).display()))?;
+    ppo.net = net;
     ppo.version = state.version;
     ppo.decisions = state.decisions;
     ppo.value_norm = state.value_norm;

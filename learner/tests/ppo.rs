@@ -449,5 +449,29 @@ fn a_checkpoint_restores_the_trainer_bit_for_bit() {
     };
     let err = learner::checkpoint::restore(&dir, 2, &mut c).unwrap_err();
     assert!(err.contains("hetgat-encdec-dself"), "{err}");
+
+    // A damaged weights or optimizer file is refused before any of it loads.
+    let folder = learner::checkpoint::folder(&dir, 2);
+    for file in ["weights.bpk", "optim.bpk"] {
+        let path = folder.join(file);
+        let good = std::fs::read(&path).unwrap();
+        let mut bad = good.clone();
+        let middle = bad.len() / 2;
+        bad[middle] ^= 0x04;
+        std::fs::write(&path, &bad).unwrap();
+        let mut d = new(7);
+        let before = policy::weights::flatten(&d.net);
+        let err = learner::checkpoint::restore(&dir, 2, &mut d).unwrap_err();
+        assert!(
+            err.contains("damaged") && err.contains(file),
+            "{file}: {err}"
+        );
+        assert_eq!(
+            policy::weights::flatten(&d.net),
+            before,
+            "{file}: nothing loaded"
+        );
+        std::fs::write(&path, &good).unwrap();
+    }
     std::fs::remove_dir_all(&dir).ok();
 }

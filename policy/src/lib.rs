@@ -9,6 +9,7 @@ mod fused;
 pub mod layer;
 pub mod nets;
 pub mod optim;
+pub mod record_file;
 pub mod registry;
 pub mod train;
 pub mod weights;
@@ -92,33 +93,61 @@ impl NetPolicy {
     }
 }
 
-/// Loads `path` into `net`, refusing a file of another network.
+/// Loads `path` into `net`, refusing a damaged file or one of another network.
 pub fn load_weights(net: PolicyNet, path: &Path) -> Result<PolicyNet, WeightsError> {
     let refuse = |message: String| WeightsError::Refused {
         path: path.display().to_string(),
         message,
     };
-    let record = burn::store::ModuleRecord::load(path).map_err(|e| refuse(e.to_string()))?;
-    let expected = net.clone().into_record().len();
-    if record.len() != expected {
-        return Err(refuse(format!(
-            "holds {} tensors, but a {} network has {expected}: it is not this network's",
-            record.len(),
-            net.architecture().name()
-        )));
-    }
-    let name = net.architecture().name();
-    net.try_load_record(record.validate(true))
-        .map_err(|e| refuse(format!("does not fit a {name} network: {e}")))
+    let bytes = std::fs::read(path).map_err(|e| refuse(e.to_string()))?;
+    let record = record_file::open(&bytes).map_err(refuse)?;
+    load_record(net, record).map_err(refuse)
 }
 
+/// `net` with the parameters of burn's record bytes `record`.
+fn load_record(net: PolicyNet, record: &[u8]) -> Result<PolicyNet, String> {
+    let bytes = burn::tensor::Bytes::from_bytes_vec(record.to_vec());
+    let record = burn::store::ModuleRecord::from_bytes(bytes).map_err(|e| e.to_string())?;
+    let expected = net.clone().into_record().len();
+    let name = net.architecture().name();
+    if record.len() != expected {
+        return Err(format!(
+            "holds {} tensors, but a {name} network has {expected}: it is not this network's",
+            record.len(),
+        ));
+    }
+    net.try_load_record(record.validate(true))
+        .map_err(|e| format!("does not fit a {name} network: {e}"))
+}
+
+/// Writes `net`'s weights, sealed (see [`record_file`]), whole or not at all.
 pub fn save_weights(net: &PolicyNet, path: &Path) -> Result<(), WeightsError> {
-    net.clone()
-        .save_file(path)
-        .map_err(|e| WeightsError::Refused {
-            path: path.display().to_string(),
-            message: e.to_string(),
-        })
+    let refuse = |message: String| WeightsError::Refused {
+        path: path.display().to_string(),
+        message,
+    };
+    let record = net
+        .clone()
+        .into_record()
+        .into_bytes()
+        .map_err(|e| refuse(e.to_string()))?;
+    record_file::write(path, &record_file::seal(&record)).map_err(refuse)
+}
+
+/// Seals a weights file an older skyfleet wrote (burn's record without
+/// the trailer), after checking it loads into `net`'s network.
+pub fn seal_legacy_weights(net: PolicyNet, path: &Path) -> Result<PolicyNet, WeightsError> {
+    let refuse = |message: String| WeightsError::Refused {
+        path: path.display().to_string(),
+        message,
+    };
+    let bytes = std::fs::read(path).map_err(|e| refuse(e.to_string()))?;
+    if record_file::open(&bytes).is_ok() {
+        return Err(refuse("is sealed already".into()));
+    }
+    let net = load_record(net, &bytes).map_err(refuse)?;
+    save_weights(&net, path)?;
+    Ok(net)
 }
 
 /// Inverse-CDF sampling from `probs` with the uniform `u` in [0, 1); zero

@@ -373,6 +373,89 @@ fn weights_round_trip_and_a_foreign_file_is_refused() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+mod damaged_weights {
+    use super::*;
+    use proptest::prelude::*;
+
+    /// A file name no other test thread uses.
+    fn scratch(tag: &str) -> std::path::PathBuf {
+        static N: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+        let n = N.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        std::env::temp_dir().join(format!("skyfleet-{tag}-{}-{n}.bpk", std::process::id()))
+    }
+
+    /// A HetGCN's sealed weights file, its bytes and its parameters.
+    fn sealed() -> (Vec<u8>, Vec<f32>) {
+        let dev = Device::flex();
+        let net = NetPolicy::new(Architecture::HetGcn, None, dev, 4)
+            .unwrap()
+            .net;
+        let file = scratch("seal");
+        policy::save_weights(&net, &file).unwrap();
+        let bytes = std::fs::read(&file).unwrap();
+        std::fs::remove_file(&file).ok();
+        (bytes, policy::weights::flatten(&net))
+    }
+
+    fn load(bytes: &[u8]) -> Result<Vec<f32>, String> {
+        let file = scratch("damaged");
+        std::fs::write(&file, bytes).unwrap();
+        let net = PolicyNet::new(Architecture::HetGcn, &Device::flex());
+        let got = policy::load_weights(net, &file).map(|n| policy::weights::flatten(&n));
+        std::fs::remove_file(&file).ok();
+        got.map_err(|e| e.to_string())
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(64))]
+        // A weights file cut short, with a flipped bit or bytes appended is
+        // refused with the reason; an intact one loads exactly.
+        #[test]
+        fn a_damaged_weights_file_is_refused_never_loaded_half_way(
+            cut in any::<prop::sample::Index>(),
+            flip in any::<prop::sample::Index>(),
+            bit in 0u8..8,
+            junk in proptest::collection::vec(any::<u8>(), 1..64),
+        ) {
+            let (bytes, params) = sealed();
+            prop_assert_eq!(load(&bytes).unwrap(), params);
+            let e = load(&bytes[..cut.index(bytes.len())]).unwrap_err();
+            prop_assert!(e.contains("trailer") || e.contains("damaged"), "{}", e);
+            let mut flipped = bytes.clone();
+            flipped[flip.index(bytes.len())] ^= 1 << bit;
+            let e = load(&flipped).unwrap_err();
+            prop_assert!(e.contains("trailer") || e.contains("damaged") || e.contains("format"), "{}", e);
+            let mut longer = bytes.clone();
+            longer.extend(&junk);
+            prop_assert!(load(&longer).is_err());
+        }
+
+        // A file that carries a valid seal over garbage (written on purpose)
+        // reaches burn's decoder: it is refused, never a panic.
+        #[test]
+        fn garbage_under_a_valid_seal_is_refused(
+            garbage in proptest::collection::vec(any::<u8>(), 0..4096),
+            from_real in any::<bool>(),
+            at in any::<prop::sample::Index>(),
+        ) {
+            let mut record = garbage.clone();
+            if from_real {
+                // A real record with a stretch overwritten.
+                let (bytes, _) = sealed();
+                let mut real = bytes[..bytes.len() - policy::record_file::TRAILER].to_vec();
+                let start = at.index(real.len());
+                for (i, b) in garbage.iter().enumerate() {
+                    if let Some(x) = real.get_mut(start + i) {
+                        *x = *b;
+                    }
+                }
+                record = real;
+            }
+            let _ = load(&policy::record_file::seal(&record));
+        }
+    }
+}
+
 #[cfg(feature = "gpu")]
 #[test]
 fn cpu_and_wgpu_agree() {

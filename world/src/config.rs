@@ -377,4 +377,81 @@ mod tests {
         cfg.validate().unwrap();
         assert_eq!(Config::from_toml(&cfg.to_toml()).unwrap(), cfg);
     }
+
+    mod hostile {
+        use super::*;
+        use crate::world::{Decision, World};
+        use proptest::prelude::*;
+
+        /// Values a hand-edited or foreign config might hold.
+        fn value() -> impl Strategy<Value = String> {
+            prop_oneof![
+                (-5i64..70_000).prop_map(|v| v.to_string()),
+                any::<i64>().prop_map(|v| v.to_string()),
+                any::<f64>().prop_map(|v| format!("{v:?}")),
+                Just("nan".to_string()),
+                Just("-inf".to_string()),
+                Just("18446744073709551616".to_string()),
+                Just("\"text\"".to_string()),
+                Just("[1, 2]".to_string()),
+                Just("true".to_string()),
+                Just("{ a = 1 }".to_string()),
+            ]
+        }
+
+        /// A preset with some of its values replaced.
+        fn edited() -> impl Strategy<Value = String> {
+            (
+                0..PRESETS.len(),
+                proptest::collection::vec((any::<prop::sample::Index>(), value()), 1..4),
+            )
+                .prop_map(|(preset, edits)| {
+                    let mut lines: Vec<String> =
+                        PRESETS[preset].1.lines().map(str::to_string).collect();
+                    let settable: Vec<usize> = (0..lines.len())
+                        .filter(|&i| lines[i].contains(" = "))
+                        .collect();
+                    for (at, v) in edits {
+                        if settable.is_empty() {
+                            break;
+                        }
+                        let i = settable[at.index(settable.len())];
+                        let key = lines[i].split(" = ").next().unwrap_or("").to_string();
+                        lines[i] = format!("{key} = {v}");
+                    }
+                    lines.join("\n")
+                })
+        }
+
+        proptest! {
+            #![proptest_config(ProptestConfig::with_cases(200))]
+            // A config file is refused with a message naming what is wrong,
+            // or it is valid and a world built from it plays.
+            #[test]
+            fn any_config_is_refused_with_a_reason_or_plays(
+                text in prop_oneof![edited(), ".{0,200}"],
+            ) {
+                match Config::from_toml(&text) {
+                    Err(e) => prop_assert!(!e.to_string().is_empty()),
+                    Ok(cfg) => {
+                        prop_assert!(cfg.validate().is_ok());
+                        let mut w = World::new(cfg);
+                        w.reset(1, 0, 0);
+                        for _ in 0..3 {
+                            let Some(deciders) = w.next_deciders() else { break };
+                            let deciders = deciders.to_vec();
+                            let decisions: Vec<_> = deciders
+                                .iter()
+                                .map(|&v| {
+                                    let node = w.vehicles()[v as usize].node;
+                                    (v, Decision::Depot(w.depots_by_distance(node)[0]))
+                                })
+                                .collect();
+                            w.apply(&decisions).unwrap();
+                        }
+                    }
+                }
+            }
+        }
+    }
 }
