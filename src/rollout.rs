@@ -213,7 +213,7 @@ pub fn run(r: &Rollout, bar: &ProgressBar) -> Result<DaemonResult, String> {
             }
         }
     }
-    let outcome = supervise(&mut children, &rx, reader, bar);
+    let outcome = supervise(&mut children, &rx, reader, bar, &run_id);
     end_run(&mut children, &run_id);
     outcome
 }
@@ -238,7 +238,9 @@ fn supervise(
     rx: &mpsc::Receiver<String>,
     reader: std::thread::JoinHandle<()>,
     bar: &ProgressBar,
+    run_id: &str,
 ) -> Result<DaemonResult, String> {
+    let mut watch = DaemonWatch::new(run_id)?;
     let mut result = None;
     let take = |line: String, result: &mut Option<DaemonResult>| -> Result<(), String> {
         if let Some(n) = line.strip_prefix("progress ") {
@@ -264,6 +266,9 @@ fn supervise(
             return Err(format!(
                 "{name} (pid {pid}) stopped with {status}; the run was stopped"
             ));
+        }
+        if daemon_status.is_none() {
+            watch.check(children[0].1.id())?;
         }
         if let Some(status) = daemon_status {
             // Its stdout is closed: the reader ends after its last line.
@@ -291,6 +296,57 @@ fn supervise(
             };
         }
         std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// The launcher's look at a running daemon's heartbeat: a daemon that is
+/// alive but silent (hung, or stopped with SIGSTOP) stops the run.
+pub(crate) struct DaemonWatch {
+    run_id: String,
+    node: transport::IpcNode,
+    heartbeat: Option<transport::Heartbeat>,
+    since: Instant,
+    last_look: Instant,
+}
+
+impl DaemonWatch {
+    pub(crate) fn new(run_id: &str) -> Result<DaemonWatch, String> {
+        Ok(DaemonWatch {
+            run_id: run_id.to_string(),
+            node: transport::node(&format!("skyfleet/{run_id}/launcher"))?,
+            heartbeat: None,
+            since: Instant::now(),
+            last_look: Instant::now(),
+        })
+    }
+
+    /// Looks (every 250 ms) at the heartbeat of the daemon `pid`.
+    pub(crate) fn check(&mut self, pid: u32) -> Result<(), String> {
+        if self.last_look.elapsed() < Duration::from_millis(250) {
+            return Ok(());
+        }
+        self.last_look = Instant::now();
+        if self.heartbeat.is_none() {
+            // It exists once the daemon has made its services; until then
+            // the daemon's own exit (or the hello timeout) speaks.
+            self.heartbeat = transport::Heartbeat::open(&self.node, &self.run_id).ok();
+            if self.heartbeat.is_none()
+                && self.since.elapsed()
+                    > Duration::from_millis(shm_schemas::run::HELLO_TIMEOUT_MS * 2)
+            {
+                return Err(format!(
+                    "env-daemon (pid {pid}) made no heartbeat in {} s: hung; the run was stopped",
+                    shm_schemas::run::HELLO_TIMEOUT_MS * 2 / 1000
+                ));
+            }
+        }
+        if let Some(quiet) = self.heartbeat.as_mut().and_then(|h| h.silent()) {
+            return Err(format!(
+                "env-daemon (pid {pid}) is alive but has not beaten for {:.1} s (hung or stopped); the run was stopped",
+                quiet.as_secs_f64()
+            ));
+        }
+        Ok(())
     }
 }
 

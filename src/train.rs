@@ -2,7 +2,9 @@
 //! per shard and the learner as separate processes, shows the learner's
 //! progress, and leaves no process and no shared memory behind.
 
-use crate::rollout::{INTERRUPTED, binary, describe, end_run, first_failed, fresh_run_id};
+use crate::rollout::{
+    DaemonWatch, INTERRUPTED, binary, describe, end_run, first_failed, fresh_run_id,
+};
 use indicatif::ProgressBar;
 use serde::{Deserialize, Serialize};
 use std::io::BufRead;
@@ -218,7 +220,7 @@ pub fn run(
         Ok(rx)
     })();
     let outcome = match started {
-        Ok(rx) => supervise(&mut children, &rx, &mut on_progress),
+        Ok(rx) => supervise(&mut children, &rx, &mut on_progress, &run_id),
         Err(e) => Err(e),
     };
     end_run(&mut children, &run_id);
@@ -229,8 +231,10 @@ fn supervise(
     children: &mut [(String, Child)],
     rx: &mpsc::Receiver<LearnerLine>,
     on_progress: &mut impl FnMut(&serde_json::Value),
+    run_id: &str,
 ) -> Result<serde_json::Value, String> {
     let learner = children.len() - 1;
+    let mut watch = DaemonWatch::new(run_id)?;
     let mut result = None;
     loop {
         while let Ok(line) = rx.try_recv() {
@@ -285,6 +289,9 @@ fn supervise(
             return Err(format!(
                 "{name} (pid {pid}) stopped with {status} during training; the run was stopped"
             ));
+        }
+        if matches!(children[0].1.try_wait(), Ok(None)) {
+            watch.check(children[0].1.id())?;
         }
         std::thread::sleep(Duration::from_millis(10));
     }

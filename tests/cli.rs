@@ -338,6 +338,12 @@ fn the_protocol_doc_and_the_python_agent_name_the_layout_hash() {
             shm_schemas::SCHEMA_VERSION
         );
     }
+    let wire = std::fs::read_to_string(root.join("python/skyfleet/_wire.py")).unwrap();
+    let silence = shm_schemas::run::DAEMON_SILENCE_MS as f64 / 1000.0;
+    assert!(
+        wire.contains(&format!("DAEMON_SILENCE_S = {silence:.1}")),
+        "_wire.py should say the daemon's silence bound, {silence} s"
+    );
 }
 
 /// The doc's decision-key test vectors are what the Rust agents draw, so an

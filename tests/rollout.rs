@@ -533,6 +533,27 @@ fn await_meta(run: &str) -> iceoryx2::node::Node<shm_schemas::transport::Ipc> {
     node
 }
 
+/// Waits until the agent of `shard` has made its ports (its hello follows
+/// at once); returns the shard's actions service.
+fn await_agent_ports(
+    node: &iceoryx2::node::Node<shm_schemas::transport::Ipc>,
+    run: &str,
+    shard: u32,
+) -> shm_schemas::transport::WordsService {
+    use iceoryx2::service::port_factory::PortFactory as _;
+    let name = shm_schemas::run::actions_service(run, shard);
+    let actions = shm_schemas::transport::open_words(node, &name).unwrap();
+    let t0 = Instant::now();
+    while actions.dynamic_config().number_of_publishers() == 0 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "the agent of shard {shard} never opened its ports"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    actions
+}
+
 #[test]
 fn an_agent_that_reads_nothing_is_named_and_the_run_stops() {
     for (tag, timeout) in [("deaf", "50"), ("deafslow", "1000")] {
@@ -585,19 +606,12 @@ fn a_stopped_agent_is_named_and_the_run_stops() {
             "--daemon-arg=1000",
         ],
     );
-    let needle = format!("--run-id {run} --shard 1");
-    let t0 = Instant::now();
-    let pid = loop {
-        if let Some(&p) = pids_with(&needle).first() {
-            break p;
-        }
-        assert!(
-            t0.elapsed() < Duration::from_secs(20),
-            "shard 1's agent never started"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    };
+    let node = await_meta(&run);
+    let ports = await_agent_ports(&node, &run, 1);
     std::thread::sleep(Duration::from_millis(500));
+    let pid = *pids_with(&format!("--run-id {run} --shard 1"))
+        .first()
+        .expect("shard 1's agent");
     let stopped_at = Instant::now();
     unsafe { libc::kill(pid, libc::SIGSTOP) };
     let out = child.wait_with_output().unwrap();
@@ -615,6 +629,7 @@ fn a_stopped_agent_is_named_and_the_run_stops() {
         took < Duration::from_secs(15),
         "noticed and stopped after {took:?}"
     );
+    drop((ports, node));
     assert_clean(&run);
 }
 
@@ -670,24 +685,12 @@ fn foreign_hellos_are_refused_counted_and_the_run_plays_on() {
 
 #[test]
 fn no_other_process_can_read_or_act_for_a_shard() {
-    use shm_schemas::run::{actions_service, obs_service};
+    use shm_schemas::run::obs_service;
     let run = run_id("imp");
     let child = spawn_rollout(&run, "table1-row2", 1, 30, &[]);
     let node = await_meta(&run);
-    let actions = shm_schemas::transport::open_words(&node, &actions_service(&run, 0)).unwrap();
     // Once the agent holds its shard's one publisher, no other can be made.
-    let t0 = Instant::now();
-    loop {
-        use iceoryx2::service::port_factory::PortFactory as _;
-        if actions.dynamic_config().number_of_publishers() == 1 {
-            break;
-        }
-        assert!(
-            t0.elapsed() < Duration::from_secs(20),
-            "the agent never opened its publisher"
-        );
-        std::thread::sleep(Duration::from_millis(5));
-    }
+    let actions = await_agent_ports(&node, &run, 0);
     assert!(
         actions.publisher_builder().create().is_err(),
         "a second actions publisher"
@@ -704,4 +707,87 @@ fn no_other_process_can_read_or_act_for_a_shard() {
     );
     drop((actions, obs, node));
     assert_clean(&run);
+}
+
+#[test]
+fn a_stopped_daemon_is_noticed_by_its_agents_and_the_launcher() {
+    let run = run_id("daemonstop");
+    let child = spawn_rollout(&run, "table1-row6", 2, 100_000, &[]);
+    let node = await_meta(&run);
+    drop(await_agent_ports(&node, &run, 1));
+    drop(node);
+    std::thread::sleep(Duration::from_millis(500));
+    let daemon = *pids_with(&format!("env-daemon --run-id {run} "))
+        .first()
+        .expect("the daemon runs");
+    let stopped_at = Instant::now();
+    unsafe { libc::kill(daemon, libc::SIGSTOP) };
+    let out = child.wait_with_output().unwrap();
+    let took = stopped_at.elapsed();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    // The launcher or an agent notices first: both read the heartbeat.
+    assert!(
+        err.contains(&format!(
+            "env-daemon (pid {daemon}) is alive but has not beaten"
+        )) || err.contains("the daemon is alive but has not beaten"),
+        "the silent daemon is named: {err}"
+    );
+    // 5 s of silence, the launcher's 3 s grace, then SIGKILL.
+    assert!(
+        took < Duration::from_secs(15),
+        "noticed and stopped after {took:?}"
+    );
+    assert_clean(&run);
+}
+
+#[test]
+fn an_agent_leaves_a_daemon_that_stopped_beating() {
+    // The agent alone (no launcher): it must not wait for ever.
+    let run = run_id("agentleaves");
+    let dir = std::path::Path::new(env!("CARGO_BIN_EXE_skyfleet"))
+        .parent()
+        .unwrap()
+        .to_path_buf();
+    let mut daemon = Command::new(dir.join("env-daemon"))
+        .args([
+            "--run-id",
+            &run,
+            "--preset",
+            "table1-row6",
+            "--workers",
+            "1",
+            "--envs",
+            "1",
+        ])
+        .args(["--episodes", "100000"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let agent = Command::new(dir.join("agent-worker"))
+        .args(["--run-id", &run, "--shard", "0", "--policy", "greedy"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(1500));
+    unsafe { libc::kill(daemon.id() as i32, libc::SIGSTOP) };
+    let stopped_at = Instant::now();
+    let out = agent.wait_with_output().unwrap();
+    let took = stopped_at.elapsed();
+    unsafe { libc::kill(daemon.id() as i32, libc::SIGKILL) };
+    daemon.wait().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(err.contains("has not beaten"), "{err}");
+    assert!(
+        took < Duration::from_secs(10),
+        "the agent left after {took:?}"
+    );
+    // What the killed daemon left goes with the next run's start.
+    let next = run_id("afterstop");
+    json_of(&rollout(&next, "table1-row1", "random", 1, 1, 1, 0, &[]));
+    assert_clean(&run);
+    assert_clean(&next);
 }

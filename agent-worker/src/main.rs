@@ -265,6 +265,7 @@ fn serve(args: &Args) -> Result<u64, String> {
     }
 
     let daemon = [run::daemon_node(&args.run_id)];
+    let mut heartbeat = transport::Heartbeat::open(&node, &args.run_id)?;
     let mut last_check = Instant::now();
     let mut decisions = 0u64;
     let mut samples = Vec::with_capacity(max_batch);
@@ -304,6 +305,12 @@ fn serve(args: &Args) -> Result<u64, String> {
                     if !stop && transport::liveness(&daemon)[0] != Liveness::Alive {
                         return Err("the daemon is gone; exiting".into());
                     }
+                }
+                if let Some(quiet) = heartbeat.silent() {
+                    return Err(format!(
+                        "the daemon is alive but has not beaten for {:.1} s (hung or stopped); exiting",
+                        quiet.as_secs_f64()
+                    ));
                 }
             }
             continue;

@@ -350,6 +350,23 @@ fn conduct(
 ) -> Result<(), String> {
     let agents = plan.shards as usize;
     let meta_service = transport::create_meta(node, &plan.run_id, agents)?;
+    // Agents, the launcher and the learner watch it.
+    let heartbeat_service = transport::create_heartbeat(node, &plan.run_id, agents + 4)?;
+    let heartbeat = transport::stream_publisher(
+        &heartbeat_service,
+        1,
+        |_: &iceoryx2::port::BackpressureInfo| iceoryx2::port::BackpressureAction::DiscardData,
+    )?;
+    let mut beats = 0u64;
+    let mut last_beat = Instant::now() - Duration::from_secs(1);
+    let mut beat = || -> Result<(), String> {
+        if last_beat.elapsed() >= Duration::from_millis(run::HEARTBEAT_MS) {
+            last_beat = Instant::now();
+            beats += 1;
+            transport::send_words(&heartbeat, &[beats])?;
+        }
+        Ok(())
+    };
     let hello_service = transport::create_hello(node, &plan.run_id, agents)?;
     let meta_pub = meta_service
         .publisher_builder()
@@ -416,6 +433,7 @@ fn conduct(
         let _ =
             iceoryx2::port::update_connections::UpdateConnections::update_connections(&meta_pub);
         greeter.read(&hellos)?;
+        beat()?;
         wait("during the handshake")?;
     }
     *shared
@@ -456,6 +474,7 @@ fn conduct(
         }
         // A hello now is for a shard that has its agent: refused, counted.
         greeter.read(&hellos)?;
+        beat()?;
         if let (Some(t), Some(w)) = (&mut trainer, &window_pub) {
             let was_connecting = matches!(t, Trainer::Connecting { .. });
             if let Err(e) = t.advance(plan, node, shared, threads, w) {

@@ -253,7 +253,11 @@ class Run:
         if not m.get("batched"):
             raise DaemonError("env-daemon did not start a batched run (too old a daemon?)")
         self.dtype = wire.block_dtype(m["cap_vehicles"], m["cap_depots"], m["cap_payloads"], m["obs_words"])
-        self._services = [meta_service]
+        # The daemon beats every 0.2 s; silence means hung or stopped.
+        heartbeat = self._pubsub(f"skyfleet/{self.run_id}/heartbeat", ctypes.c_uint64)
+        self._heartbeat_sub = heartbeat.subscriber_builder().create()
+        self._last_beat = time.monotonic()
+        self._services = [meta_service, heartbeat]
         self._meta_sub = meta_sub
         self._shards = [_Shard(self, s, self.node if s == 0 else None) for s in range(self.shards)]
         self._expect = list(self._shards)
@@ -316,10 +320,24 @@ class Run:
                 return samples
             if self.proc.poll() is not None:
                 raise self._daemon_failed("stopped")
+            self._check_heartbeat()
             if time.monotonic() - waited_since > self.daemon_timeout_s:
                 raise DaemonError(
                     f"env-daemon (pid {self.proc.pid}) sent nothing for {self.daemon_timeout_s:.0f} s: hung or stopped"
                 )
+
+    def _check_heartbeat(self):
+        while True:
+            beat = self._heartbeat_sub.receive()
+            if beat is None:
+                break
+            beat.delete()
+            self._last_beat = time.monotonic()
+        quiet = time.monotonic() - self._last_beat
+        if quiet > wire.DAEMON_SILENCE_S:
+            raise DaemonError(
+                f"env-daemon (pid {self.proc.pid}) is alive but has not beaten for {quiet:.1f} s: hung or stopped"
+            )
 
     def _ends(self):
         chunks = []
@@ -365,9 +383,10 @@ class Run:
         for shard in self.__dict__.pop("_shards", []):
             shard.close()
         self._expect = []
-        port = self.__dict__.pop("_meta_sub", None)
-        if port is not None:
-            port.delete()
+        for name in ("_meta_sub", "_heartbeat_sub"):
+            port = self.__dict__.pop(name, None)
+            if port is not None:
+                port.delete()
         self.__dict__.pop("_services", None)
         node = self.__dict__.pop("node", None)
         if node is not None:

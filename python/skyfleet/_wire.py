@@ -8,6 +8,8 @@ on shared memory, no copy.
 import numpy as np
 
 SCHEMA_VERSION = 3
+# shm_schemas::run::DAEMON_SILENCE_MS: a daemon silent this long is hung or stopped.
+DAEMON_SILENCE_S = 5.0
 LAYOUT_HASH = 0x6DC423C5B8A4F124
 EVENT_OBS_READY = 1
 EVENT_STOP = 2

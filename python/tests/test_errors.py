@@ -76,3 +76,18 @@ def test_a_killed_daemon_is_an_error_not_a_hang():
             obs, *_ = env.step({a: skyfleet.greedy(o) for a, o in obs.items()})
     assert time.monotonic() - t0 < 5
     env.close()
+
+
+def test_a_stopped_daemon_is_an_error_not_a_hang():
+    venv = skyfleet.vector_env(num_worlds=2, preset="train-oneshot", seed=0)
+    b = venv.reset()
+    os.kill(venv._run.proc.pid, signal.SIGSTOP)
+    t0 = time.monotonic()
+    try:
+        with pytest.raises(skyfleet.DaemonError, match="has not beaten"):
+            for _ in range(1000):
+                b = venv.step(skyfleet.greedy_batch(b.obs))
+        assert time.monotonic() - t0 < 10
+    finally:
+        os.kill(venv._run.proc.pid, signal.SIGCONT)
+        venv.close()

@@ -16,6 +16,12 @@ pub const STALL_TIMEOUT_MS: u64 = 10_000;
 /// How long the learner may keep the daemon's send to it waiting (it reads
 /// between updates; an update itself never holds a send).
 pub const LEARNER_STALL_TIMEOUT_MS: u64 = 60_000;
+/// The daemon beats on `heartbeat` this often while it runs.
+pub const HEARTBEAT_MS: u64 = 200;
+/// A daemon alive in the node list that has not beaten for this long is
+/// hung or stopped (SIGSTOP): its agents and launcher stop.
+pub const DAEMON_SILENCE_MS: u64 = 5_000;
+
 /// The environment variable through which a launcher hands the daemon and
 /// each agent it starts the run's secret; an agent's hello carries it, and
 /// the daemon refuses (and counts) a hello without it.
@@ -56,6 +62,10 @@ pub fn valid_run_id(run: &str) -> bool {
 
 pub fn meta_service(run: &str) -> String {
     format!("skyfleet/{run}/meta")
+}
+/// The daemon's heartbeat: a counter, history 1.
+pub fn heartbeat_service(run: &str) -> String {
+    format!("skyfleet/{run}/heartbeat")
 }
 pub fn hello_service(run: &str) -> String {
     format!("skyfleet/{run}/hello")

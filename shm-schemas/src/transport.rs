@@ -12,6 +12,7 @@ use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe};
 
 pub type Ipc = ipc::Service;
+pub type IpcNode = Node<Ipc>;
 pub type BytesService = publish_subscribe::PortFactory<Ipc, [u8], ()>;
 pub type WordsService = publish_subscribe::PortFactory<Ipc, [u64], ()>;
 pub type EventService = event::PortFactory<Ipc>;
@@ -343,6 +344,64 @@ pub fn create_meta(node: &Node<Ipc>, run_id: &str, agents: usize) -> Result<Byte
         .max_subscribers(agents + 4)
         .create()
         .map_err(ctx(format!("creating {name}")))
+}
+
+/// The daemon's heartbeat: only the newest beat matters (history 1, safe
+/// overflow), so a reader that looks now and then sees whether any came.
+pub fn create_heartbeat(
+    node: &Node<Ipc>,
+    run_id: &str,
+    readers: usize,
+) -> Result<WordsService, String> {
+    let name = run::heartbeat_service(run_id);
+    node.service_builder(&service_name(&name)?)
+        .publish_subscribe::<[u64]>()
+        .enable_safe_overflow(true)
+        .history_size(1)
+        .subscriber_max_buffer_size(1)
+        .subscriber_max_borrowed_samples(1)
+        .max_publishers(1)
+        .max_subscribers(readers)
+        .create()
+        .map_err(ctx(format!("creating {name}")))
+}
+
+/// A reader of the daemon's heartbeat.
+pub struct Heartbeat {
+    subscriber: WordsSubscriber,
+    _service: WordsService,
+    last: std::time::Instant,
+}
+
+impl Heartbeat {
+    /// Opens run `run_id`'s heartbeat (it exists once the metadata is out).
+    pub fn open(node: &Node<Ipc>, run_id: &str) -> Result<Heartbeat, String> {
+        let service = open_words(node, &run::heartbeat_service(run_id))?;
+        let subscriber = service
+            .subscriber_builder()
+            .create()
+            .map_err(ctx("heartbeat subscriber"))?;
+        Ok(Heartbeat {
+            subscriber,
+            _service: service,
+            last: std::time::Instant::now(),
+        })
+    }
+
+    /// How long since the daemon's last beat (or since this reader opened).
+    pub fn silence(&mut self) -> std::time::Duration {
+        while let Ok(Some(_)) = self.subscriber.receive() {
+            self.last = std::time::Instant::now();
+        }
+        self.last.elapsed()
+    }
+
+    /// Whether the daemon has been silent for longer than
+    /// [`run::DAEMON_SILENCE_MS`]: hung or stopped.
+    pub fn silent(&mut self) -> Option<std::time::Duration> {
+        let quiet = self.silence();
+        (quiet > std::time::Duration::from_millis(run::DAEMON_SILENCE_MS)).then_some(quiet)
+    }
 }
 
 /// Agents' hellos, one publisher each; one subscriber, the daemon, so no
