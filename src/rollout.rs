@@ -64,6 +64,29 @@ pub(crate) fn fresh_run_id() -> String {
     format!("r{}x{nanos:x}", std::process::id())
 }
 
+/// A child that dies with the launcher: the kernel sends it SIGTERM when
+/// the launcher dies (SIGKILL included), and the daemon and agents end their
+/// run cleanly on SIGTERM. Spawn from the thread that lives as long as the
+/// run (the kernel watches the forking thread).
+pub(crate) fn dies_with_launcher(cmd: &mut Command) -> &mut Command {
+    use std::os::unix::process::CommandExt;
+    let launcher = std::process::id() as i32;
+    // SAFETY: prctl, getppid and raise are async-signal-safe; nothing else
+    // runs between fork and exec.
+    unsafe {
+        cmd.pre_exec(move || {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            // The launcher may have died before the prctl took hold.
+            if libc::getppid() != launcher {
+                libc::raise(libc::SIGTERM);
+            }
+            Ok(())
+        })
+    }
+}
+
 fn signal(child: &Child, sig: i32) {
     // SAFETY: kill(2) on a pid we spawned and have not yet reaped.
     unsafe {
@@ -158,7 +181,7 @@ pub fn run(r: &Rollout, bar: &ProgressBar) -> Result<DaemonResult, String> {
     if r.busy_poll {
         daemon_cmd.arg("--busy-poll");
     }
-    let mut daemon = daemon_cmd
+    let mut daemon = dies_with_launcher(&mut daemon_cmd)
         .spawn()
         .map_err(|e| format!("starting env-daemon: {e}"))?;
     let stdout = daemon.stdout.take().expect("piped");
@@ -205,7 +228,7 @@ pub fn run(r: &Rollout, bar: &ProgressBar) -> Result<DaemonResult, String> {
             .env("SKYFLEET_SHARD", shard.to_string())
             .env("SKYFLEET_POLICY", &r.policy);
         cmd.stdin(Stdio::null());
-        match cmd.spawn() {
+        match dies_with_launcher(&mut cmd).spawn() {
             Ok(c) => children.push((format!("agent of shard {shard}"), c)),
             Err(e) => {
                 stop_all(&mut children);

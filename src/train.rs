@@ -109,7 +109,8 @@ pub enum LearnerLine {
 }
 
 fn spawn(cmd: &mut Command, name: &str) -> Result<Child, String> {
-    cmd.stdin(Stdio::null())
+    crate::rollout::dies_with_launcher(cmd)
+        .stdin(Stdio::null())
         .spawn()
         .map_err(|e| format!("starting {name}: {e}"))
 }

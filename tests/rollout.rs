@@ -791,3 +791,108 @@ fn an_agent_leaves_a_daemon_that_stopped_beating() {
     assert_clean(&run);
     assert_clean(&next);
 }
+
+/// A seeded loop of faults (`SKYFLEET_CHAOS_RUNS` runs, 10 by default): each
+/// run loses a worker or the daemon (SIGKILL or SIGSTOP) or the launcher
+/// (SIGKILL) at a random moment of play. The survivors notice, the error
+/// names what failed, no process is left, and the next run's start removes
+/// whatever the dead left in shared memory.
+#[test]
+fn chaos_every_fault_is_noticed_named_and_leaves_nothing() {
+    let runs: u64 = std::env::var("SKYFLEET_CHAOS_RUNS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(10);
+    let mut state = 0x9E37_79B9_7F4A_7C15u64;
+    let mut draw = move |n: u64| {
+        // xorshift64*: the faults and moments are the same on every run.
+        state ^= state >> 12;
+        state ^= state << 25;
+        state ^= state >> 27;
+        state.wrapping_mul(0x2545_F491_4F6C_DD1D) % n
+    };
+    let faults = [
+        ("worker", libc::SIGKILL),
+        ("worker", libc::SIGSTOP),
+        ("daemon", libc::SIGKILL),
+        ("daemon", libc::SIGSTOP),
+        ("launcher", libc::SIGKILL),
+    ];
+    let mut survived = 0;
+    let mut played = Vec::new();
+    for i in 0..runs {
+        let (role, sig) = faults[i as usize % faults.len()];
+        let run = run_id(&format!("chaos{i}"));
+        let mut child = spawn_rollout(
+            &run,
+            "table1-row6",
+            2,
+            100_000,
+            &[
+                "--action-timeout-ms",
+                "200",
+                "--daemon-arg=--stall-timeout-ms",
+                "--daemon-arg=1000",
+            ],
+        );
+        let node = await_meta(&run);
+        drop((
+            await_agent_ports(&node, &run, 0),
+            await_agent_ports(&node, &run, 1),
+        ));
+        drop(node);
+        std::thread::sleep(Duration::from_millis(200 + draw(1000)));
+        let shard = draw(2);
+        let pid = match role {
+            "worker" => pids_with(&format!("--run-id {run} --shard {shard}"))[0],
+            "daemon" => pids_with(&format!("env-daemon --run-id {run} "))[0],
+            _ => child.id() as i32,
+        };
+        let at = Instant::now();
+        unsafe { libc::kill(pid, sig) };
+        let what = format!("run {i}: {role} (pid {pid}) got signal {sig}");
+        if role == "launcher" {
+            child.wait().unwrap();
+            // The daemon and agents die with their launcher (SIGTERM from the kernel).
+            while !pids_with(&format!("--run-id {run} ")).is_empty() {
+                assert!(
+                    at.elapsed() < Duration::from_secs(5),
+                    "{what}: orphans live on"
+                );
+                std::thread::sleep(Duration::from_millis(20));
+            }
+        } else {
+            let _ = child.stdout.take();
+            let out = child.wait_with_output().unwrap();
+            let err = String::from_utf8_lossy(&out.stderr);
+            assert!(!out.status.success(), "{what}: the run failed");
+            let named = match (role, sig) {
+                ("worker", libc::SIGKILL) => err.contains(&format!("shard {shard}")),
+                ("worker", _) => err.contains(&format!("the agent of shard {shard} (pid {pid})")),
+                ("daemon", libc::SIGKILL) => err.contains("env-daemon stopped with signal 9"),
+                _ => err.contains("has not beaten"),
+            };
+            assert!(named, "{what}: the error names it: {err}");
+            // Noticed within the bound (1 s stall or 5 s heartbeat), plus
+            // the launcher's 3 s grace for a stopped process.
+            assert!(
+                at.elapsed() < Duration::from_secs(12),
+                "{what}: took {:?}",
+                at.elapsed()
+            );
+            assert!(
+                pids_with(&format!("--run-id {run} ")).is_empty(),
+                "{what}: a process is left"
+            );
+        }
+        survived += 1;
+        played.push(run);
+    }
+    // The next run's start removes what the dead left.
+    let after = run_id("chaosafter");
+    json_of(&rollout(&after, "table1-row1", "random", 1, 1, 1, 0, &[]));
+    for run in played.iter().chain([&after]) {
+        assert_clean(run);
+    }
+    eprintln!("chaos: {runs} faults injected, {survived} noticed and cleaned up");
+}
