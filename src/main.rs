@@ -518,6 +518,11 @@ fn rollout(args: &RolloutArgs) -> Result<(), String> {
         obj.insert("workers".into(), args.workers.into());
         obj.insert("envs".into(), args.envs.into());
         obj.insert("rejected".into(), rejected);
+        obj.insert("published".into(), result.published.into());
+        obj.insert(
+            "unbalanced_episodes".into(),
+            result.unbalanced_episodes.into(),
+        );
         println!("{report}");
     } else {
         if let Some(p) = &args.world.preset {
@@ -526,6 +531,10 @@ fn rollout(args: &RolloutArgs) -> Result<(), String> {
         println!("workers           {} ({} worlds)", args.workers, args.envs);
         println!("{}", result.report);
         println!("rejected actions  {rejected}");
+        println!(
+            "books             {} observations published, {} episodes unbalanced",
+            result.published, result.unbalanced_episodes
+        );
     }
     Ok(())
 }

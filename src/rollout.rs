@@ -386,6 +386,8 @@ mod tests {
             worlds: 2,
             threads: 1,
             round_trips: 7,
+            published: 0,
+            unbalanced_episodes: 0,
             seconds: 0.5,
         };
         serde_json::to_value(&r).unwrap()

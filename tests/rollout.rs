@@ -896,3 +896,155 @@ fn chaos_every_fault_is_noticed_named_and_leaves_nothing() {
     }
     eprintln!("chaos: {runs} faults injected, {survived} noticed and cleaned up");
 }
+
+/// Resident memory (KiB), open descriptors and shared-memory mappings.
+type Footprint = (u64, usize, usize);
+/// A look at a run: its time, each process's footprint, its services.
+type Look = (f64, Vec<(i32, Footprint)>, usize);
+
+/// The footprint of process `pid`.
+fn footprint(pid: i32) -> Option<Footprint> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let rss = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))?
+        .trim()
+        .trim_end_matches("kB")
+        .trim()
+        .parse()
+        .ok()?;
+    let fds = std::fs::read_dir(format!("/proc/{pid}/fd")).ok()?.count();
+    let maps = std::fs::read_to_string(format!("/proc/{pid}/maps")).ok()?;
+    let shm = maps.lines().filter(|l| l.contains("/dev/shm/")).count();
+    Some((rss, fds, shm))
+}
+
+/// A bounded soak at full rate (`SKYFLEET_SOAK_S` seconds, 20 by default):
+/// many worlds and workers; after a quarter of the time for warm-up, each
+/// process's resident memory stays flat and its descriptors and
+/// shared-memory mappings constant, and at the end the books balance.
+#[test]
+fn a_soak_at_full_rate_keeps_memory_descriptors_and_books_flat() {
+    let secs: f64 = std::env::var("SKYFLEET_SOAK_S")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(20.0);
+    let (workers, envs) = (4u32, 32u32);
+    // Calibrate: episodes a second on this machine, now.
+    let t0 = Instant::now();
+    let probe = json_of(&rollout(
+        &run_id("soakprobe"),
+        "table1-row2",
+        "random",
+        workers,
+        envs,
+        256,
+        1,
+        &[],
+    ));
+    let rate = 256.0 / t0.elapsed().as_secs_f64();
+    eprintln!("soak probe: {rate:.1} episodes/s");
+    let episodes = ((rate * secs) as u64).max(64);
+    assert_eq!(probe["unbalanced_episodes"], 0);
+
+    let run = run_id("soak");
+    let child = skyfleet()
+        .args([
+            "rollout",
+            "--preset",
+            "table1-row2",
+            "--policy",
+            "random",
+            "--json",
+        ])
+        .args([
+            "--run-id",
+            &run,
+            "--workers",
+            &workers.to_string(),
+            "--envs",
+            &envs.to_string(),
+        ])
+        .args(["--episodes", &episodes.to_string(), "--seed", "3"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let node = await_meta(&run);
+    drop(await_agent_ports(&node, &run, workers - 1));
+    drop(node);
+    let started = Instant::now();
+    let mut samples: Vec<Look> = Vec::new();
+    loop {
+        let pids = pids_with(&format!("--run-id {run} "));
+        let seen: Vec<_> = pids
+            .iter()
+            .filter_map(|&p| footprint(p).map(|f| (p, f)))
+            .collect();
+        if seen.len() < workers as usize + 1 {
+            break; // the run is ending
+        }
+        let services = shm_schemas::transport::services_of_run(&run).len();
+        samples.push((started.elapsed().as_secs_f64(), seen, services));
+        std::thread::sleep(Duration::from_millis(500));
+    }
+    let got = json_of(&child.wait_with_output().unwrap());
+    let played = started.elapsed().as_secs_f64();
+    assert!(
+        samples.len() >= 8,
+        "too short a soak to judge: {} samples",
+        samples.len()
+    );
+    let warm = samples.iter().position(|s| s.0 >= played / 4.0).unwrap();
+    let (_, first, services) = &samples[warm];
+    let after = &samples[warm..];
+    let half = after.len() / 2;
+    let mut growth_kib = 0i64;
+    for (pid, (rss0, _, _)) in first {
+        let of = |part: &[Look]| -> Vec<Footprint> {
+            part.iter()
+                .filter_map(|(_, seen, _)| seen.iter().find(|(p, _)| p == pid).map(|(_, f)| *f))
+                .collect()
+        };
+        let (early, late) = (of(&after[..half]), of(&after[half..]));
+        // A leak stays: the fewest descriptors and mappings held in the
+        // soak's second half are those of its first (a look at the node
+        // list opens a few for a moment).
+        let least =
+            |v: &[(u64, usize, usize)]| (v.iter().map(|f| f.1).min(), v.iter().map(|f| f.2).min());
+        assert_eq!(
+            least(&late),
+            least(&early),
+            "pid {pid}: descriptors or mappings grew"
+        );
+        for (rss, _, _) in early.iter().chain(&late) {
+            growth_kib = growth_kib.max(*rss as i64 - *rss0 as i64);
+            assert!(
+                *rss <= rss0 + (rss0 / 20).max(2048),
+                "pid {pid}: resident memory grew from {rss0} to {rss} KiB after warm-up"
+            );
+        }
+    }
+    for (_, _, now_services) in after {
+        assert_eq!(now_services, services, "the run's services changed");
+    }
+    // The books: every observation became one decision; nothing refused; every episode balanced.
+    assert_eq!(got["published"], got["decisions"], "{got}");
+    assert_eq!(got["unbalanced_episodes"], 0);
+    let refused: u64 = got["rejected"]
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|v| v.as_u64().unwrap())
+        .sum();
+    assert_eq!(refused, 0, "{}", got["rejected"]);
+    assert_eq!(got["episodes"], episodes);
+    eprintln!(
+        "soak: {played:.1} s, {episodes} episodes, {} decisions ({:.0}/s), {} processes, \
+         largest resident growth after warm-up {growth_kib} KiB, descriptors and mappings constant",
+        got["decisions"],
+        got["decisions"].as_f64().unwrap() / played,
+        workers + 1
+    );
+    assert_clean(&run);
+}

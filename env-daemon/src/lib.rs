@@ -287,9 +287,8 @@ pub fn run(plan: &RunPlan, mut progress: impl FnMut(u64)) -> Result<RunResult, S
             shared.abort(e.clone());
         }
         let mut results = vec![shard::ThreadResult {
-            episodes: Vec::new(),
             rejections: hellos,
-            round_trips: 0,
+            ..Default::default()
         }];
         for h in handles {
             match h.join() {
@@ -320,6 +319,8 @@ pub fn run(plan: &RunPlan, mut progress: impl FnMut(u64)) -> Result<RunResult, S
     let mut episodes: Vec<(u64, EpisodeStats)> = Vec::new();
     let mut rejected = Rejections::default();
     let round_trips = outcome.iter().map(|r| r.round_trips).sum();
+    let published = outcome.iter().map(|r| r.published).sum();
+    let unbalanced_episodes = outcome.iter().map(|r| r.unbalanced).sum();
     for r in outcome {
         episodes.extend(r.episodes);
         rejected.add(&r.rejections);
@@ -334,6 +335,8 @@ pub fn run(plan: &RunPlan, mut progress: impl FnMut(u64)) -> Result<RunResult, S
         worlds: plan.worlds,
         threads,
         round_trips,
+        published,
+        unbalanced_episodes,
         seconds,
     })
 }

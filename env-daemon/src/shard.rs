@@ -102,11 +102,16 @@ fn explain(readers: &Readers, streams: &[WordsService], shard: u32, e: String) -
 }
 
 /// What a thread hands back: finished episodes, and what it refused.
+#[derive(Default)]
 pub struct ThreadResult {
     pub episodes: Vec<(u64, EpisodeStats)>,
     pub rejections: Rejections,
     /// Observation batches answered (one per world per active timestep).
     pub round_trips: u64,
+    /// Observations sent to the agent.
+    pub published: u64,
+    /// Episodes whose books did not balance at their end.
+    pub unbalanced: u64,
 }
 
 /// Opens this thread's shards (services first, so agents can open them once
@@ -220,11 +225,7 @@ pub fn run_thread(
     shared.services_ready.fetch_add(1, Ordering::SeqCst);
     while !shared.go.load(Ordering::SeqCst) {
         if shared.aborted() {
-            return Ok(ThreadResult {
-                episodes: Vec::new(),
-                rejections: Rejections::default(),
-                round_trips: 0,
-            });
+            return Ok(ThreadResult::default());
         }
         std::thread::sleep(Duration::from_millis(2));
     }
@@ -247,11 +248,7 @@ pub fn run_thread(
                 .map_err(transport::ctx("attaching a listener"))?,
         );
     }
-    let mut result = ThreadResult {
-        episodes: Vec::new(),
-        rejections: Rejections::default(),
-        round_trips: 0,
-    };
+    let mut result = ThreadResult::default();
     let mut scratch = ObsScratch::default();
     let mut decisions: Vec<(VehicleId, Decision)> = Vec::new();
     let tick = Duration::from_millis(20);
@@ -310,6 +307,7 @@ pub fn run_thread(
                     format!("shard {}: the agent's buffer is full", p.shard),
                 );
             }
+            result.published += sent as u64;
             if sent > 0 && !was_waiting && !p.owes {
                 p.quiet_since = Instant::now();
             }
@@ -542,11 +540,23 @@ fn advance(
                     send_episode_end(&slot.world, episode, slot.id, o)?;
                     shared.window_episodes.fetch_add(1, Ordering::SeqCst);
                 }
+                if !balanced(&slot.world) {
+                    result.unbalanced += 1;
+                }
                 result.episodes.push((episode, slot.world.stats().clone()));
                 shared.episodes_done.fetch_add(1, Ordering::SeqCst);
             }
         }
     }
+}
+
+/// Whether an ended episode's books balance: every request delivered,
+/// queued or on board, and the fleet's reward its vehicles' sum.
+fn balanced(world: &World) -> bool {
+    let s = world.stats();
+    let paid: f64 = world.vehicles().iter().map(|v| v.reward).sum();
+    s.requests == s.delivered + world.queued() + world.in_flight()
+        && (paid - s.fleet_reward).abs() <= 1e-6 * s.fleet_reward.abs().max(1.0)
 }
 
 /// Every vehicle's close of an episode, one sample.
@@ -850,11 +860,7 @@ mod tests {
         let mut plan = RunPlan::new(config, "fuzz", 1, 3).unwrap();
         plan.episodes = 3;
         let shared = SharedRun::new();
-        let mut result = ThreadResult {
-            episodes: Vec::new(),
-            rejections: Rejections::default(),
-            round_trips: 0,
-        };
+        let mut result = ThreadResult::default();
         let mut slots: Vec<Slot> = (0..3).map(|id| new_slot(&plan, id).unwrap()).collect();
         for (i, slot) in slots.iter_mut().enumerate() {
             slot.ready = false;

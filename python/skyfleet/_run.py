@@ -256,7 +256,7 @@ class Run:
         # The daemon beats every 0.2 s; silence means hung or stopped.
         heartbeat = self._pubsub(f"skyfleet/{self.run_id}/heartbeat", ctypes.c_uint64)
         self._heartbeat_sub = heartbeat.subscriber_builder().create()
-        self._last_beat = time.monotonic()
+        self._quiet_since = None
         self._services = [meta_service, heartbeat]
         self._meta_sub = meta_sub
         self._shards = [_Shard(self, s, self.node if s == 0 else None) for s in range(self.shards)]
@@ -327,13 +327,20 @@ class Run:
                 )
 
     def _check_heartbeat(self):
+        """Silence counts from the first look that found no beat, so a pause
+        of this process (a long step) is not taken for the daemon's."""
+        beat = False
         while True:
-            beat = self._heartbeat_sub.receive()
-            if beat is None:
+            sample = self._heartbeat_sub.receive()
+            if sample is None:
                 break
-            beat.delete()
-            self._last_beat = time.monotonic()
-        quiet = time.monotonic() - self._last_beat
+            sample.delete()
+            beat = True
+        now = time.monotonic()
+        if beat or self._quiet_since is None:
+            self._quiet_since = None if beat else now
+            return
+        quiet = now - self._quiet_since
         if quiet > wire.DAEMON_SILENCE_S:
             raise DaemonError(
                 f"env-daemon (pid {self.proc.pid}) is alive but has not beaten for {quiet:.1f} s: hung or stopped"

@@ -103,6 +103,13 @@ pub struct RunResult<R> {
     pub threads: u32,
     /// World-timesteps whose observations went out and whose actions came back.
     pub round_trips: u64,
+    /// Observations sent to agents; each becomes one applied decision (the
+    /// agent's, or the fallback), so this equals the report's decisions.
+    pub published: u64,
+    /// Episodes whose books did not balance at their end (requests =
+    /// delivered + queued + in flight; fleet reward = the vehicles' sum):
+    /// must be 0.
+    pub unbalanced_episodes: u64,
     /// Seconds of play (the handshake left out).
     pub seconds: f64,
 }

@@ -370,7 +370,8 @@ pub fn create_heartbeat(
 pub struct Heartbeat {
     subscriber: WordsSubscriber,
     _service: WordsService,
-    last: std::time::Instant,
+    /// The first look that found no new beat (since the last beat seen).
+    quiet_since: Option<std::time::Instant>,
 }
 
 impl Heartbeat {
@@ -384,16 +385,26 @@ impl Heartbeat {
         Ok(Heartbeat {
             subscriber,
             _service: service,
-            last: std::time::Instant::now(),
+            quiet_since: None,
         })
     }
 
-    /// How long since the daemon's last beat (or since this reader opened).
+    /// How long this reader has looked and found no beat. The clock starts
+    /// at the first empty look, not at the last beat: a reader that was
+    /// itself held up (a busy stretch, the machine paused) first looks
+    /// again before it judges.
     pub fn silence(&mut self) -> std::time::Duration {
+        let mut beat = false;
         while let Ok(Some(_)) = self.subscriber.receive() {
-            self.last = std::time::Instant::now();
+            beat = true;
         }
-        self.last.elapsed()
+        if beat {
+            self.quiet_since = None;
+            return std::time::Duration::ZERO;
+        }
+        self.quiet_since
+            .get_or_insert_with(std::time::Instant::now)
+            .elapsed()
     }
 
     /// Whether the daemon has been silent for longer than
