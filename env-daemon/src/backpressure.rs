@@ -1,10 +1,13 @@
 //! What a send does while a reader's buffer is full. The daemon's streams
 //! do not overflow (the learner may lose nothing), so a reader that stops
 //! reading would hold a send, and the run, for ever. Here each full reader
-//! gets a bound by its role: an agent's undelivered observation falls back
-//! (counted, then missing) when the run has an action timeout; a reader
-//! that keeps a send waiting past its bound, or a run that is stopping,
-//! fails the send, and [`Readers::stalled`] names who held it.
+//! is treated by its role: an agent's undelivered observation falls back
+//! (counted, then missing) when the run has an action timeout, and an agent
+//! that keeps a send waiting past the stall bound fails it; the learner
+//! (which evaluates and checkpoints for as long as it needs between
+//! windows) is waited for while it lives. A run that is stopping (a dead
+//! learner is noticed by the conductor) fails any waiting send, and
+//! [`Readers::stalled`] names who held it.
 
 use iceoryx2::port::{BackpressureAction, BackpressureInfo};
 use shm_schemas::transport::{self, WordsService};
@@ -17,7 +20,7 @@ use std::time::Duration;
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Role {
     Agent,
-    /// The learner, or a reader not yet identified: the lenient bound.
+    /// The learner, or a reader not identified: waited for while the run lives.
     Learner,
 }
 
@@ -28,7 +31,6 @@ pub struct Bounds {
     /// (true when an action timeout will fall back for it).
     pub agent_drops: bool,
     pub agent: Duration,
-    pub learner: Duration,
 }
 
 /// A send that failed because a reader held it.
@@ -76,7 +78,8 @@ impl Readers {
         let found = transport::subscribers_of(service);
         let mut s = self.lock();
         for (port, node, _) in found {
-            let role = if node == learner {
+            // A node not listed (its details unreadable) gets the lenient role.
+            let role = if node == learner || node.is_empty() {
                 Role::Learner
             } else {
                 Role::Agent
@@ -107,11 +110,7 @@ impl Readers {
                 s.undelivered += 1;
                 return BackpressureAction::DiscardData;
             }
-            let bound = match role {
-                Role::Agent => readers.bounds.agent,
-                Role::Learner => readers.bounds.learner,
-            };
-            if info.elapsed_time < bound {
+            if role == Role::Learner || info.elapsed_time < readers.bounds.agent {
                 return BackpressureAction::Retry;
             }
             s.stalled = Some(Stall {

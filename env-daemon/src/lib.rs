@@ -38,8 +38,6 @@ pub struct RunPlan {
     /// An agent sent observations that answers nothing for this long is
     /// hung: it is named and the run stops.
     pub stall_timeout: Duration,
-    /// How long the learner may keep a send to it waiting.
-    pub learner_stall_timeout: Duration,
     /// The run's secret ([`run::RUN_TOKEN_ENV`]); a hello without it is
     /// refused and counted. Empty: any hello of the run is taken.
     pub token: String,
@@ -85,7 +83,6 @@ impl RunPlan {
         backpressure::Bounds {
             agent_drops: self.falls_back(),
             agent: self.stall_timeout,
-            learner: self.learner_stall_timeout,
         }
     }
 
@@ -233,7 +230,6 @@ impl RunPlan {
             stall_timeout: RunPlan::default_stall_timeout(Duration::from_millis(
                 run::ACTION_TIMEOUT_MS,
             )),
-            learner_stall_timeout: Duration::from_millis(run::LEARNER_STALL_TIMEOUT_MS),
             token: String::new(),
             busy_poll: false,
             pretend_layout_hash: None,
@@ -371,16 +367,18 @@ fn conduct(
         Ok(())
     };
     let hello_service = transport::create_hello(node, &plan.run_id, agents)?;
+    // The one reader's slot is taken at once, before anyone can open the service.
+    let hellos = hello_service
+        .subscriber_builder()
+        .create()
+        .map_err(transport::ctx("creating the hello subscriber"))?;
     let meta_pub = meta_service
         .publisher_builder()
         .initial_max_slice_len(64 * 1024)
         .allocation_strategy(iceoryx2::prelude::AllocationStrategy::PowerOfTwo)
         .create()
         .map_err(transport::ctx("creating the metadata publisher"))?;
-    let hellos = hello_service
-        .subscriber_builder()
-        .create()
-        .map_err(transport::ctx("creating the hello subscriber"))?;
+
     let wait = |what: &str| -> Result<(), String> {
         match node.wait(Duration::from_millis(5)) {
             Ok(()) => Ok(()),
@@ -404,6 +402,7 @@ fn conduct(
         if shared.aborted() {
             return Ok(());
         }
+        beat()?;
         wait("while creating services")?;
     }
     let meta = plan.meta();

@@ -109,11 +109,12 @@ fn main() -> ExitCode {
     plan.action_timeout = Duration::from_millis(a.action_timeout_ms);
     plan.hello_timeout = Duration::from_millis(a.hello_timeout_ms);
     plan.stall_timeout = match a.stall_timeout_ms {
-        Some(ms) if ms < 100.max(a.action_timeout_ms) => {
+        Some(ms) if ms < 1000.max(a.action_timeout_ms) => {
+            // Below a second a dead agent (noticed in 0.4 s) could read as hung.
             eprintln!(
                 "env-daemon: --stall-timeout-ms = {ms} is out of range: allowed {}.. \
-                 (at least 100 and the action timeout)",
-                100.max(a.action_timeout_ms)
+                 (at least 1000 and the action timeout)",
+                1000.max(a.action_timeout_ms)
             );
             return ExitCode::from(2);
         }

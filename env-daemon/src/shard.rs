@@ -71,6 +71,9 @@ struct ShardPorts {
     /// An observation fell back for want of an answer, and no batch has
     /// come since: the agent's silence goes on counting across the resend.
     owes: bool,
+    /// Observations its full buffer could not take since `quiet_since`: the
+    /// agent is not reading (a slow one reads, so its buffer never fills).
+    unread: u64,
     /// The streams the daemon publishes (obs, then boundary and outcomes
     /// when present); declared last, so they outlive the ports above.
     streams: Vec<WordsService>,
@@ -90,6 +93,18 @@ impl ShardPorts {
             self.readers.learn(s);
         }
     }
+}
+
+/// Whether process `pid` is stopped (SIGSTOP, or a debugger's trace stop).
+fn process_stopped(pid: u32) -> bool {
+    let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
+        return false;
+    };
+    // The state follows the parenthesised command name, which may hold spaces.
+    let state = stat
+        .rsplit_once(')')
+        .and_then(|(_, rest)| rest.trim_start().chars().next());
+    matches!(state, Some('T' | 't'))
 }
 
 /// A failed send of `shard`'s, in words: the reader that held it, if one did.
@@ -211,6 +226,7 @@ pub fn run_thread(
             readers,
             quiet_since: Instant::now(),
             owes: false,
+            unread: 0,
             streams,
         };
         listeners.push(
@@ -263,7 +279,13 @@ pub fn run_thread(
             .map(|_| shared.window.load(Ordering::SeqCst));
         if window.is_some() && window != learnt_for && window != Some(crate::NO_WINDOW) {
             learnt_for = window;
-            ports.iter().for_each(ShardPorts::learn_readers);
+            // A new window: the learner's update was no agent's silence.
+            for p in &mut ports {
+                p.learn_readers();
+                p.quiet_since = Instant::now();
+                p.owes = false;
+                p.unread = 0;
+            }
         }
         // Step every world whose decisions were applied; send observations.
         let mut busy = false;
@@ -301,7 +323,9 @@ pub fn run_thread(
                 sent += offer_batch(plan, &mut p.slots, &p.obs, pending, &mut scratch)
                     .map_err(|e| explain(&p.readers, &p.streams, p.shard, e))?;
             }
-            for _ in 0..p.readers.take_undelivered() {
+            let undelivered = p.readers.take_undelivered();
+            p.unread += undelivered;
+            for _ in 0..undelivered {
                 result.rejections.refuse(
                     Refusal::Undelivered,
                     format!("shard {}: the agent's buffer is full", p.shard),
@@ -310,6 +334,7 @@ pub fn run_thread(
             result.published += sent as u64;
             if sent > 0 && !was_waiting && !p.owes {
                 p.quiet_since = Instant::now();
+                p.unread = 0;
             }
             if sent > 0 {
                 p.obs_ready
@@ -380,7 +405,12 @@ pub fn run_thread(
             if receive_actions(plan, shared, p, &mut result.rejections)? {
                 p.quiet_since = now;
                 p.owes = false;
-            } else if p.awaits_answers() && now.duration_since(p.quiet_since) >= plan.stall_timeout
+                p.unread = 0;
+            } else if p.awaits_answers()
+                && now.duration_since(p.quiet_since) >= plan.stall_timeout
+                // Silent and not reading (or stopped): hung. A slow agent
+                // (one long forward pass, say) reads what it is sent.
+                && (p.unread > 0 || process_stopped(shared.agent_pid(p.shard)))
             {
                 return Err(format!(
                     "the agent of shard {} (pid {}) is alive but has answered nothing for {:.1} s \

@@ -23,8 +23,10 @@ pub struct LearnerState {
     /// The binary's counters and timings, as it wrote them.
     pub progress: serde_json::Value,
     /// CRC-32 of `optim.bpk` (burn's optimizer record has no check of its
-    /// own; the weights file carries its trailer).
-    pub optim_crc32: u32,
+    /// own; the weights file carries its trailer). None: a checkpoint older
+    /// than the check, refused.
+    #[serde(default)]
+    pub optim_crc32: Option<u32>,
 }
 
 pub use shm_schemas::training::checkpoint_folder as folder;
@@ -43,7 +45,7 @@ pub fn save(dir: &Path, ppo: &Ppo, progress: serde_json::Value) -> Result<PathBu
         decisions: ppo.decisions,
         value_norm: ppo.value_norm.clone(),
         progress,
-        optim_crc32: file_crc(&f.join(OPTIM))?,
+        optim_crc32: Some(file_crc(&f.join(OPTIM))?),
     };
     let tmp = f.join("learner.json.tmp");
     std::fs::write(
@@ -106,7 +108,13 @@ pub fn restore(dir: &Path, version: u64, ppo: &mut Ppo) -> Result<serde_json::Va
         );
     }
     // Every file is checked before any is loaded.
-    if file_crc(&f.join(OPTIM))? != state.optim_crc32 {
+    let Some(recorded) = state.optim_crc32 else {
+        return Err(format!(
+            "resuming: {} predates checksummed checkpoints (no optim_crc32): refused",
+            f.join(STATE).display()
+        ));
+    };
+    if file_crc(&f.join(OPTIM))? != recorded {
         return Err(format!(
             "resuming: {} is damaged: its checksum is not the one learner.json recorded",
             f.join(OPTIM).display()

@@ -142,8 +142,14 @@ pub fn seal_legacy_weights(net: PolicyNet, path: &Path) -> Result<PolicyNet, Wei
         message,
     };
     let bytes = std::fs::read(path).map_err(|e| refuse(e.to_string()))?;
-    if record_file::open(&bytes).is_ok() {
-        return Err(refuse("is sealed already".into()));
+    if let Some(trailer) = bytes.len().checked_sub(record_file::TRAILER)
+        && bytes[trailer..].starts_with(b"skyfleet")
+    {
+        // Sealed already, or sealed and since damaged: never re-sealed.
+        let why = record_file::open(&bytes)
+            .err()
+            .unwrap_or_else(|| "is sealed already".into());
+        return Err(refuse(why));
     }
     let net = load_record(net, &bytes).map_err(refuse)?;
     save_weights(&net, path)?;

@@ -406,6 +406,26 @@ mod damaged_weights {
         got.map_err(|e| e.to_string())
     }
 
+    #[test]
+    fn a_damaged_sealed_file_is_never_resealed() {
+        let (bytes, _) = sealed();
+        let mut bad = bytes.clone();
+        bad[100] ^= 1;
+        let file = scratch("reseal");
+        std::fs::write(&file, &bad).unwrap();
+        let net = PolicyNet::new(Architecture::HetGcn, &Device::flex());
+        let err = policy::seal_legacy_weights(net, &file)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("damaged"), "{err}");
+        assert_eq!(
+            std::fs::read(&file).unwrap(),
+            bad,
+            "the file is left as it was"
+        );
+        std::fs::remove_file(&file).ok();
+    }
+
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(64))]
         // A weights file cut short, with a flipped bit or bytes appended is

@@ -13,9 +13,6 @@ pub const HELLO_TIMEOUT_MS: u64 = 30_000;
 /// An agent that is sent observations and answers nothing for this long
 /// (and at least four action timeouts) is hung: the run names it and stops.
 pub const STALL_TIMEOUT_MS: u64 = 10_000;
-/// How long the learner may keep the daemon's send to it waiting (it reads
-/// between updates; an update itself never holds a send).
-pub const LEARNER_STALL_TIMEOUT_MS: u64 = 60_000;
 /// The daemon beats on `heartbeat` this often while it runs.
 pub const HEARTBEAT_MS: u64 = 200;
 /// A daemon alive in the node list that has not beaten for this long is
