@@ -1012,10 +1012,11 @@ fn a_soak_at_full_rate_keeps_memory_descriptors_and_books_flat() {
         // list opens a few for a moment).
         let least =
             |v: &[(u64, usize, usize)]| (v.iter().map(|f| f.1).min(), v.iter().map(|f| f.2).min());
-        assert_eq!(
-            least(&late),
-            least(&early),
-            "pid {pid}: descriptors or mappings grew"
+        // Fewer is no leak: a process caught as it exits at the end holds less.
+        let (late_least, early_least) = (least(&late), least(&early));
+        assert!(
+            late_least.0 <= early_least.0 && late_least.1 <= early_least.1,
+            "pid {pid}: descriptors or mappings grew from {early_least:?} to {late_least:?}"
         );
         for (rss, _, _) in early.iter().chain(&late) {
             growth_kib = growth_kib.max(*rss as i64 - *rss0 as i64);
@@ -1041,7 +1042,7 @@ fn a_soak_at_full_rate_keeps_memory_descriptors_and_books_flat() {
     assert_eq!(got["episodes"], episodes);
     eprintln!(
         "soak: {played:.1} s, {episodes} episodes, {} decisions ({:.0}/s), {} processes, \
-         largest resident growth after warm-up {growth_kib} KiB, descriptors and mappings constant",
+         largest resident growth after warm-up {growth_kib} KiB, no growth of descriptors or mappings",
         got["decisions"],
         got["decisions"].as_f64().unwrap() / played,
         workers + 1
