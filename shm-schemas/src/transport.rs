@@ -118,6 +118,28 @@ pub struct ShardSizes {
     pub max_outstanding: usize,
 }
 
+/// What the run's `[u64]` services differ in; each has one publisher.
+struct WordsLimits {
+    safe_overflow: bool,
+    buffer: usize,
+    borrowed: usize,
+    history: usize,
+    subscribers: usize,
+}
+
+fn create_words(node: &Node<Ipc>, name: &str, l: WordsLimits) -> Result<WordsService, String> {
+    node.service_builder(&service_name(name)?)
+        .publish_subscribe::<[u64]>()
+        .enable_safe_overflow(l.safe_overflow)
+        .subscriber_max_buffer_size(l.buffer)
+        .subscriber_max_borrowed_samples(l.borrowed)
+        .history_size(l.history)
+        .max_publishers(1)
+        .max_subscribers(l.subscribers)
+        .create()
+        .map_err(ctx(format!("creating {name}")))
+}
+
 /// The observation stream may not lose a sample: buffers hold the worst
 /// backlog and a full buffer makes the publisher wait (no safe overflow).
 /// `readers` subscribers at most (the agent, and the learner when training),
@@ -130,16 +152,14 @@ pub fn create_obs(
     readers: usize,
 ) -> Result<WordsService, String> {
     let name = run::obs_service(run_id, shard);
-    node.service_builder(&service_name(&name)?)
-        .publish_subscribe::<[u64]>()
-        .enable_safe_overflow(false)
-        .subscriber_max_buffer_size(s.max_outstanding)
-        .subscriber_max_borrowed_samples(s.max_outstanding)
-        .history_size(0)
-        .max_publishers(1)
-        .max_subscribers(readers)
-        .create()
-        .map_err(ctx(format!("creating {name}")))
+    let limits = WordsLimits {
+        safe_overflow: false,
+        buffer: s.max_outstanding,
+        borrowed: s.max_outstanding,
+        history: 0,
+        subscribers: readers,
+    };
+    create_words(node, &name, limits)
 }
 
 /// A batched run's observation stream: a sample holds a whole pass's
@@ -151,16 +171,14 @@ pub fn create_obs_batched(
     shard: u32,
 ) -> Result<WordsService, String> {
     let name = run::obs_service(run_id, shard);
-    node.service_builder(&service_name(&name)?)
-        .publish_subscribe::<[u64]>()
-        .enable_safe_overflow(false)
-        .subscriber_max_buffer_size(BATCHED_OBS_BUFFER)
-        .subscriber_max_borrowed_samples(BATCHED_OBS_BORROWED)
-        .history_size(0)
-        .max_publishers(1)
-        .max_subscribers(1)
-        .create()
-        .map_err(ctx(format!("creating {name}")))
+    let limits = WordsLimits {
+        safe_overflow: false,
+        buffer: BATCHED_OBS_BUFFER,
+        borrowed: BATCHED_OBS_BORROWED,
+        history: 0,
+        subscribers: 1,
+    };
+    create_words(node, &name, limits)
 }
 
 /// Batches a batched run's agent may hold unread.
@@ -211,32 +229,28 @@ pub fn create_actions(
     s: ShardSizes,
 ) -> Result<WordsService, String> {
     let name = run::actions_service(run_id, shard);
-    node.service_builder(&service_name(&name)?)
-        .publish_subscribe::<[u64]>()
-        .enable_safe_overflow(true)
-        .subscriber_max_buffer_size(s.max_outstanding.max(16))
-        .subscriber_max_borrowed_samples(4)
-        .history_size(0)
-        .max_publishers(1)
-        .max_subscribers(2)
-        .create()
-        .map_err(ctx(format!("creating {name}")))
+    let limits = WordsLimits {
+        safe_overflow: true,
+        buffer: s.max_outstanding.max(16),
+        borrowed: 4,
+        history: 0,
+        subscribers: 2,
+    };
+    create_words(node, &name, limits)
 }
 
 /// A training stream from the daemon to the learner (`boundary`,
 /// `outcomes`, `window`): nothing may be lost, so a full buffer makes the
 /// daemon wait. One reader (the learner, or a batched run's agent).
 pub fn create_stream(node: &Node<Ipc>, name: &str, buffer: usize) -> Result<WordsService, String> {
-    node.service_builder(&service_name(name)?)
-        .publish_subscribe::<[u64]>()
-        .enable_safe_overflow(false)
-        .subscriber_max_buffer_size(buffer.max(1))
-        .subscriber_max_borrowed_samples(buffer.clamp(1, 64))
-        .history_size(0)
-        .max_publishers(1)
-        .max_subscribers(1)
-        .create()
-        .map_err(ctx(format!("creating {name}")))
+    let limits = WordsLimits {
+        safe_overflow: false,
+        buffer: buffer.max(1),
+        borrowed: buffer.clamp(1, 64),
+        history: 0,
+        subscribers: 1,
+    };
+    create_words(node, name, limits)
 }
 
 /// `on_full` decides what a send does while the reader's buffer is full.
@@ -354,16 +368,14 @@ pub fn create_heartbeat(
     readers: usize,
 ) -> Result<WordsService, String> {
     let name = run::heartbeat_service(run_id);
-    node.service_builder(&service_name(&name)?)
-        .publish_subscribe::<[u64]>()
-        .enable_safe_overflow(true)
-        .history_size(1)
-        .subscriber_max_buffer_size(1)
-        .subscriber_max_borrowed_samples(1)
-        .max_publishers(1)
-        .max_subscribers(readers)
-        .create()
-        .map_err(ctx(format!("creating {name}")))
+    let limits = WordsLimits {
+        safe_overflow: true,
+        buffer: 1,
+        borrowed: 1,
+        history: 1,
+        subscribers: readers,
+    };
+    create_words(node, &name, limits)
 }
 
 /// A reader of the daemon's heartbeat.
