@@ -247,14 +247,10 @@ fn serve(args: &Args) -> Result<u64, String> {
         .create()
         .map_err(transport::ctx("actions-ready notifier"))?;
 
+    let agent = format!("agent-worker {}", args.policy);
     let hello = Hello {
-        run_id: args.run_id.clone(),
-        shard: args.shard,
-        schema_version: SCHEMA_VERSION,
         layout_hash: our_hash,
-        pid: std::process::id(),
-        agent: format!("agent-worker {}", args.policy),
-        token: run::run_token_from_env(),
+        ..Hello::new(&args.run_id, args.shard, &agent)
     };
     let _hello = transport::send_hello(&node, &hello)?;
     if args.misbehave == Some(Misbehave::Deaf) {

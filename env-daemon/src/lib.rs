@@ -555,12 +555,13 @@ impl Greeter<'_> {
                 .refuse(BadHello, format!("{who}: without the run's token"));
             return Ok(());
         }
-        if hello.run_id != self.meta.run_id || hello.shard >= self.meta.shards {
-            let why = hello.mismatch(self.meta).unwrap_or_default();
-            self.refused.refuse(BadHello, format!("{who}: {why}"));
-            return Ok(());
-        }
         if let Some(why) = hello.mismatch(self.meta) {
+            // Another run or no such shard: a stray. Our own agent of
+            // another schema: the run cannot be played.
+            if hello.run_id != self.meta.run_id || hello.shard >= self.meta.shards {
+                self.refused.refuse(BadHello, format!("{who}: {why}"));
+                return Ok(());
+            }
             return Err(format!("refused: {why}"));
         }
         let pid = &mut self.pids[hello.shard as usize];

@@ -93,12 +93,17 @@ impl NetPolicy {
     }
 }
 
-/// Loads `path` into `net`, refusing a damaged file or one of another network.
-pub fn load_weights(net: PolicyNet, path: &Path) -> Result<PolicyNet, WeightsError> {
-    let refuse = |message: String| WeightsError::Refused {
+/// The error for weights file `path`, with the reason given.
+fn refused(path: &Path) -> impl Fn(String) -> WeightsError + Copy + '_ {
+    move |message| WeightsError::Refused {
         path: path.display().to_string(),
         message,
-    };
+    }
+}
+
+/// Loads `path` into `net`, refusing a damaged file or one of another network.
+pub fn load_weights(net: PolicyNet, path: &Path) -> Result<PolicyNet, WeightsError> {
+    let refuse = refused(path);
     let bytes = std::fs::read(path).map_err(|e| refuse(e.to_string()))?;
     let record = record_file::open(&bytes).map_err(refuse)?;
     load_record(net, record).map_err(refuse)
@@ -122,10 +127,7 @@ fn load_record(net: PolicyNet, record: &[u8]) -> Result<PolicyNet, String> {
 
 /// Writes `net`'s weights, sealed (see [`record_file`]), whole or not at all.
 pub fn save_weights(net: &PolicyNet, path: &Path) -> Result<(), WeightsError> {
-    let refuse = |message: String| WeightsError::Refused {
-        path: path.display().to_string(),
-        message,
-    };
+    let refuse = refused(path);
     let record = net
         .clone()
         .into_record()
@@ -137,14 +139,9 @@ pub fn save_weights(net: &PolicyNet, path: &Path) -> Result<(), WeightsError> {
 /// Seals a weights file an older skyfleet wrote (burn's record without
 /// the trailer), after checking it loads into `net`'s network.
 pub fn seal_legacy_weights(net: PolicyNet, path: &Path) -> Result<PolicyNet, WeightsError> {
-    let refuse = |message: String| WeightsError::Refused {
-        path: path.display().to_string(),
-        message,
-    };
+    let refuse = refused(path);
     let bytes = std::fs::read(path).map_err(|e| refuse(e.to_string()))?;
-    if let Some(trailer) = bytes.len().checked_sub(record_file::TRAILER)
-        && bytes[trailer..].starts_with(b"skyfleet")
-    {
+    if record_file::has_trailer(&bytes) {
         // Sealed already, or sealed and since damaged: never re-sealed.
         let why = record_file::open(&bytes)
             .err()

@@ -21,6 +21,14 @@ pub fn seal(record: &[u8]) -> Vec<u8> {
     out
 }
 
+/// Whether `bytes` end in a skyfleet trailer (intact or not).
+pub fn has_trailer(bytes: &[u8]) -> bool {
+    bytes
+        .len()
+        .checked_sub(TRAILER)
+        .is_some_and(|at| bytes[at..].starts_with(&MAGIC))
+}
+
 /// The record inside a sealed file's bytes, or why there is none.
 pub fn open(bytes: &[u8]) -> Result<&[u8], String> {
     let Some(split) = bytes.len().checked_sub(TRAILER) else {
