@@ -278,21 +278,8 @@ fn a_killed_worker_stops_the_run_with_a_clear_error() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    let needle = format!("--run-id {run} --shard 1");
-    let t0 = Instant::now();
-    let pid = loop {
-        if let Some(&p) = pids_with(&needle).first() {
-            break p;
-        }
-        assert!(
-            t0.elapsed() < Duration::from_secs(20),
-            "the worker of shard 1 never started"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    };
-    std::thread::sleep(Duration::from_millis(500));
-    let killed_at = Instant::now();
-    unsafe { libc::kill(pid, libc::SIGKILL) };
+    let after = Duration::from_millis(500);
+    let (_, killed_at) = signal_in_play(&child, &run, 2, after, Target::Worker(1), libc::SIGKILL);
     let out = child.wait_with_output().unwrap();
     let took = killed_at.elapsed();
     let err = String::from_utf8_lossy(&out.stderr);
@@ -416,13 +403,8 @@ fn ctrl_c_stops_every_process_and_leaves_nothing() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    let t0 = Instant::now();
-    while pids_with(&format!("--run-id {run} --shard 1")).is_empty() {
-        assert!(t0.elapsed() < Duration::from_secs(20));
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    std::thread::sleep(Duration::from_millis(300));
-    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let after = Duration::from_millis(300);
+    signal_in_play(&child, &run, 2, after, Target::Launcher, libc::SIGINT);
     let out = child.wait_with_output().unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("interrupted"));
@@ -463,10 +445,7 @@ fn what_a_crashed_run_left_is_cleaned_when_the_next_run_starts() {
         !shm_schemas::transport::services_of_run(&crashed).is_empty(),
         "a crash leaves services behind"
     );
-    let run = run_id("after");
-    json_of(&rollout(&run, "table1-row1", "random", 1, 1, 1, 0, &[]));
-    assert_clean(&crashed);
-    assert_clean(&run);
+    assert_next_run_cleans("after", &[&crashed]);
 }
 
 #[test]
@@ -554,6 +533,51 @@ fn await_agent_ports(
     actions
 }
 
+/// Who a fault is sent to.
+#[derive(Clone, Copy, Debug)]
+enum Target {
+    Worker(u32),
+    Daemon,
+    Launcher,
+}
+
+/// Once every agent of the rollout `child` (run `run`) has made its ports
+/// and `after` has passed, sends `sig` to `target`; returns its pid and when.
+fn signal_in_play(
+    child: &std::process::Child,
+    run: &str,
+    workers: u32,
+    after: Duration,
+    target: Target,
+    sig: i32,
+) -> (i32, Instant) {
+    let node = await_meta(run);
+    for shard in 0..workers {
+        drop(await_agent_ports(&node, run, shard));
+    }
+    drop(node);
+    std::thread::sleep(after);
+    let first = |needle: String| *pids_with(&needle).first().expect("the process runs");
+    let pid = match target {
+        Target::Worker(shard) => first(format!("--run-id {run} --shard {shard}")),
+        Target::Daemon => first(format!("env-daemon --run-id {run} ")),
+        Target::Launcher => child.id() as i32,
+    };
+    let at = Instant::now();
+    unsafe { libc::kill(pid, sig) };
+    (pid, at)
+}
+
+/// The next run's start removes what the dead runs `runs` left: a short
+/// run (`tag`), then nothing of any of them.
+fn assert_next_run_cleans(tag: &str, runs: &[&str]) {
+    let next = run_id(tag);
+    json_of(&rollout(&next, "table1-row1", "random", 1, 1, 1, 0, &[]));
+    for run in runs.iter().copied().chain([next.as_str()]) {
+        assert_clean(run);
+    }
+}
+
 #[test]
 fn an_agent_that_reads_nothing_is_named_and_the_run_stops() {
     for (tag, timeout) in [("deaf", "50"), ("deafslow", "1000")] {
@@ -606,14 +630,9 @@ fn a_stopped_agent_is_named_and_the_run_stops() {
             "--daemon-arg=1000",
         ],
     );
-    let node = await_meta(&run);
-    let ports = await_agent_ports(&node, &run, 1);
-    std::thread::sleep(Duration::from_millis(500));
-    let pid = *pids_with(&format!("--run-id {run} --shard 1"))
-        .first()
-        .expect("shard 1's agent");
-    let stopped_at = Instant::now();
-    unsafe { libc::kill(pid, libc::SIGSTOP) };
+    let after = Duration::from_millis(500);
+    let (pid, stopped_at) =
+        signal_in_play(&child, &run, 2, after, Target::Worker(1), libc::SIGSTOP);
     let out = child.wait_with_output().unwrap();
     let took = stopped_at.elapsed();
     let err = String::from_utf8_lossy(&out.stderr);
@@ -629,7 +648,6 @@ fn a_stopped_agent_is_named_and_the_run_stops() {
         took < Duration::from_secs(15),
         "noticed and stopped after {took:?}"
     );
-    drop((ports, node));
     assert_clean(&run);
 }
 
@@ -713,15 +731,9 @@ fn no_other_process_can_read_or_act_for_a_shard() {
 fn a_stopped_daemon_is_noticed_by_its_agents_and_the_launcher() {
     let run = run_id("daemonstop");
     let child = spawn_rollout(&run, "table1-row6", 2, 100_000, &[]);
-    let node = await_meta(&run);
-    drop(await_agent_ports(&node, &run, 1));
-    drop(node);
-    std::thread::sleep(Duration::from_millis(500));
-    let daemon = *pids_with(&format!("env-daemon --run-id {run} "))
-        .first()
-        .expect("the daemon runs");
-    let stopped_at = Instant::now();
-    unsafe { libc::kill(daemon, libc::SIGSTOP) };
+    let after = Duration::from_millis(500);
+    let (daemon, stopped_at) =
+        signal_in_play(&child, &run, 2, after, Target::Daemon, libc::SIGSTOP);
     let out = child.wait_with_output().unwrap();
     let took = stopped_at.elapsed();
     let err = String::from_utf8_lossy(&out.stderr);
@@ -786,10 +798,7 @@ fn an_agent_leaves_a_daemon_that_stopped_beating() {
         "the agent left after {took:?}"
     );
     // What the killed daemon left goes with the next run's start.
-    let next = run_id("afterstop");
-    json_of(&rollout(&next, "table1-row1", "random", 1, 1, 1, 0, &[]));
-    assert_clean(&run);
-    assert_clean(&next);
+    assert_next_run_cleans("afterstop", &[&run]);
 }
 
 /// A seeded loop of faults (`SKYFLEET_CHAOS_RUNS` runs, 10 by default): each
@@ -835,21 +844,14 @@ fn chaos_every_fault_is_noticed_named_and_leaves_nothing() {
                 "--daemon-arg=1000",
             ],
         );
-        let node = await_meta(&run);
-        drop((
-            await_agent_ports(&node, &run, 0),
-            await_agent_ports(&node, &run, 1),
-        ));
-        drop(node);
-        std::thread::sleep(Duration::from_millis(200 + draw(1000)));
-        let shard = draw(2);
-        let pid = match role {
-            "worker" => pids_with(&format!("--run-id {run} --shard {shard}"))[0],
-            "daemon" => pids_with(&format!("env-daemon --run-id {run} "))[0],
-            _ => child.id() as i32,
+        let after = Duration::from_millis(200 + draw(1000));
+        let shard = draw(2) as u32;
+        let target = match role {
+            "worker" => Target::Worker(shard),
+            "daemon" => Target::Daemon,
+            _ => Target::Launcher,
         };
-        let at = Instant::now();
-        unsafe { libc::kill(pid, sig) };
+        let (pid, at) = signal_in_play(&child, &run, 2, after, target, sig);
         let what = format!("run {i}: {role} (pid {pid}) got signal {sig}");
         if role == "launcher" {
             child.wait().unwrap();
@@ -889,11 +891,8 @@ fn chaos_every_fault_is_noticed_named_and_leaves_nothing() {
         played.push(run);
     }
     // The next run's start removes what the dead left.
-    let after = run_id("chaosafter");
-    json_of(&rollout(&after, "table1-row1", "random", 1, 1, 1, 0, &[]));
-    for run in played.iter().chain([&after]) {
-        assert_clean(run);
-    }
+    let played: Vec<&str> = played.iter().map(String::as_str).collect();
+    assert_next_run_cleans("chaosafter", &played);
     eprintln!("chaos: {runs} faults injected, {survived} noticed and cleaned up");
 }
 
@@ -995,6 +994,9 @@ fn a_soak_at_full_rate_keeps_memory_descriptors_and_books_flat() {
         "too short a soak to judge: {} samples",
         samples.len()
     );
+    // Steady state only: a quarter for warm-up, and the last second left
+    // out, where the run tears its services and processes down.
+    samples.retain(|s| s.0 <= played - 1.0);
     let warm = samples.iter().position(|s| s.0 >= played / 4.0).unwrap();
     let (_, first, services) = &samples[warm];
     let after = &samples[warm..];
@@ -1012,11 +1014,10 @@ fn a_soak_at_full_rate_keeps_memory_descriptors_and_books_flat() {
         // list opens a few for a moment).
         let least =
             |v: &[(u64, usize, usize)]| (v.iter().map(|f| f.1).min(), v.iter().map(|f| f.2).min());
-        // Fewer is no leak: a process caught as it exits at the end holds less.
-        let (late_least, early_least) = (least(&late), least(&early));
-        assert!(
-            late_least.0 <= early_least.0 && late_least.1 <= early_least.1,
-            "pid {pid}: descriptors or mappings grew from {early_least:?} to {late_least:?}"
+        assert_eq!(
+            least(&late),
+            least(&early),
+            "pid {pid}: descriptors or mappings changed"
         );
         for (rss, _, _) in early.iter().chain(&late) {
             growth_kib = growth_kib.max(*rss as i64 - *rss0 as i64);
@@ -1042,7 +1043,7 @@ fn a_soak_at_full_rate_keeps_memory_descriptors_and_books_flat() {
     assert_eq!(got["episodes"], episodes);
     eprintln!(
         "soak: {played:.1} s, {episodes} episodes, {} decisions ({:.0}/s), {} processes, \
-         largest resident growth after warm-up {growth_kib} KiB, no growth of descriptors or mappings",
+         largest resident growth after warm-up {growth_kib} KiB, descriptors and mappings constant",
         got["decisions"],
         got["decisions"].as_f64().unwrap() / played,
         workers + 1
