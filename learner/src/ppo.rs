@@ -5,6 +5,7 @@ use crate::buffer::{Sample, reader};
 use crate::config::TrainConfig;
 use crate::gae::ValueNorm;
 use crate::loss::{Coefficients, Part, Terms, one_hot, ppo_loss, vector};
+use burn::module::Module;
 use burn::optim::ModuleOptimizer;
 use burn::tensor::Device;
 use policy::{Architecture, GraphBatch, PolicyNet};
@@ -96,10 +97,20 @@ impl Ppo {
         }
     }
 
+    /// The network without gradient tracking, for forward passes that no
+    /// backward follows. On the autodiff device such a pass leaves its graph
+    /// registered, and burn walks every registered graph after each backward:
+    /// one pass a window made each update slower than the last (HetGCN's
+    /// update went from 1.4 s to 19 s in 80 updates).
+    pub fn inference(&self) -> (PolicyNet, Device) {
+        (self.net.valid(), self.device.clone().without_autodiff())
+    }
+
     /// The critic's output for blocks (in the space actions record values in).
     pub fn values(&self, blocks: &[&Vec<u64>]) -> Vec<f32> {
         let readers: Vec<_> = blocks.iter().map(|b| reader(b)).collect();
-        policy::forward_observations(&self.net, &readers, &self.device)
+        let (net, device) = self.inference();
+        policy::forward_observations(&net, &readers, &device)
             .iter()
             .flat_map(|o| o.values.clone())
             .collect()

@@ -327,7 +327,8 @@ fn a_window_joins_rewards_successors_boundaries_and_episode_ends() {
 /// a reward of 1 for depot 0 and 0 otherwise.
 fn probe_samples(ppo: &Ppo, bs: &[Block], round: u64) -> Vec<learner::buffer::Sample> {
     let readers: Vec<_> = bs.iter().map(reader).collect();
-    let outs = policy::forward_observations(&ppo.net, &readers, &ppo.device);
+    let (net, device) = ppo.inference();
+    let outs = policy::forward_observations(&net, &readers, &device);
     let mut samples = Vec::new();
     for (i, (row, value)) in outs.iter().flat_map(|o| o.rows()).enumerate() {
         let probs: Vec<f32> = row.iter().map(|l| l.exp()).collect();
@@ -357,6 +358,7 @@ fn ppo_learns_to_choose_the_paying_depot() {
         minibatch: 32,
         lr_start: 5e-3,
         lr_end: 5e-3,
+        clip: 0.2,
         value_norm: false,
         entropy_coef: Some(0.0),
         ..TrainConfig::default()
@@ -369,7 +371,8 @@ fn ppo_learns_to_choose_the_paying_depot() {
     let bs = blocks(64);
     let prob0 = |ppo: &Ppo| {
         let readers: Vec<_> = bs.iter().map(reader).collect();
-        let outs = policy::forward_observations(&ppo.net, &readers, &ppo.device);
+        let (net, device) = ppo.inference();
+        let outs = policy::forward_observations(&net, &readers, &device);
         let p: Vec<f32> = outs
             .iter()
             .flat_map(|o| o.rows().map(|(r, _)| r[0].exp()).collect::<Vec<_>>())
@@ -382,6 +385,7 @@ fn ppo_learns_to_choose_the_paying_depot() {
         policy::in_small_pool(|| ppo.update(&samples));
     }
     let after = prob0(&ppo);
+    eprintln!("probe: depot 0 probability {before} -> {after}");
     assert!(before < 0.3, "depot 0 starts as one of ten: {before}");
     assert!(
         after > 0.85,

@@ -140,6 +140,15 @@ fn masked_mean(x: Tensor<3>, present: Tensor<2>) -> Tensor<2> {
     (x * w).sum_dim(1).squeeze_dim::<2>(1) / n
 }
 
+/// Forces each lazily initialised parameter to draw its values.
+struct DrawInitialValues;
+
+impl burn::module::ModuleVisitor for DrawInitialValues {
+    fn visit_float<const N: usize>(&mut self, param: &Param<Tensor<N>>) {
+        let _ = param.val();
+    }
+}
+
 impl PolicyNet {
     pub fn new(arch: Architecture, device: &Device) -> PolicyNet {
         let attention = arch != Architecture::HetGcn;
@@ -188,13 +197,20 @@ impl PolicyNet {
         let score_scale = arch
             .self_relations()
             .then(|| Param::from_tensor(Tensor::<1>::from_floats([10.0], device)));
-        PolicyNet {
+        let net = PolicyNet {
             score_scale,
             encoder,
             decoder,
             value,
             kind,
-        }
+        };
+        // burn draws a parameter's initial values at its first use. The first
+        // forward runs parts on several threads, so that order (and whatever
+        // else drew from the device's generator meanwhile) would decide the
+        // weights; drawing them all here, in declaration order, makes the
+        // seed alone decide.
+        net.visit(&mut DrawInitialValues);
+        net
     }
 
     pub fn architecture(&self) -> Architecture {

@@ -841,3 +841,25 @@ fn the_host_adam_steps_as_burns_adam() {
         }
     }
 }
+
+/// Counts parameters whose values burn has not drawn yet.
+struct Undrawn(usize);
+
+impl ModuleVisitor for Undrawn {
+    fn visit_float<const N: usize>(&mut self, param: &Param<Tensor<N>>) {
+        self.0 += !param.is_initialized() as usize;
+    }
+}
+
+/// A new network has drawn every initial value: left to its first forward
+/// (parts on several threads, other draws in between), the order of the
+/// draws, and so the weights, would not follow from the seed alone.
+#[test]
+fn a_new_network_has_drawn_all_its_weights() {
+    let dev = Device::flex();
+    for arch in all_archs() {
+        let mut undrawn = Undrawn(0);
+        PolicyNet::new(arch, &dev).visit(&mut undrawn);
+        assert_eq!(undrawn.0, 0, "{}: parameters left to draw", arch.name());
+    }
+}
