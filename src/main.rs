@@ -31,8 +31,11 @@ enum Command {
     ShowConfig(WorldArgs),
     /// Measure the in-process world's decisions per second on one core.
     Bench(BenchArgs),
-    /// Render the world at an active timestep of an episode as SVG.
+    /// Render the world at an active timestep of an episode as SVG or PNG.
     Snapshot(SnapshotArgs),
+    /// Draw a recorded episode (or one played now): a frame (SVG, PNG), an
+    /// animated GIF, or a sequence of frames.
+    Render(RenderArgs),
     /// Play episodes over shared memory: env-daemon and W agent processes.
     Rollout(RolloutArgs),
     /// Print the wire schema: version, layout hash and, for a world, every section's offset.
@@ -161,6 +164,9 @@ struct RolloutArgs {
     /// Print exactly one JSON object on stdout.
     #[arg(long)]
     json: bool,
+    /// Record every episode's decisions to this replay file (`skyfleet render --replay`).
+    #[arg(long)]
+    record: Option<PathBuf>,
     /// Test hook: extra arguments for each agent-worker.
     #[arg(long, hide = true, allow_hyphen_values = true)]
     agent_arg: Vec<String>,
@@ -270,6 +276,51 @@ struct EvalArgs {
     /// Print exactly one JSON object on stdout.
     #[arg(long)]
     json: bool,
+    /// Record every episode's decisions to this replay file (`skyfleet render --replay`).
+    #[arg(long)]
+    record: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct RenderArgs {
+    /// A replay file (`eval --record`, `rollout --record`); the world, seed
+    /// and policy are the recorded ones.
+    #[arg(long, conflicts_with_all = ["preset", "config", "policy", "seed"])]
+    replay: Option<PathBuf>,
+    /// Otherwise an episode is played now: a preset ...
+    #[arg(long, conflicts_with = "config")]
+    preset: Option<String>,
+    /// ... or a TOML world config.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    #[command(flatten)]
+    net: NetArgs,
+    #[arg(long, value_enum)]
+    policy: Option<PolicyName>,
+    #[arg(long)]
+    seed: Option<u64>,
+    /// The episode (of the replay, or to play).
+    #[arg(long, default_value_t = 0)]
+    episode: u64,
+    /// Draw one frame: the first active timestep at or after this dt
+    /// (`--out` .svg or .png). Without it, the whole episode.
+    #[arg(long)]
+    time: Option<u32>,
+    /// A frame every this many active timesteps (the last is always drawn).
+    #[arg(long, default_value_t = 1)]
+    every: usize,
+    /// The file: .svg or .png (with --time), .gif (the episode, animated).
+    #[arg(long, required_unless_present = "frames")]
+    out: Option<PathBuf>,
+    /// The episode as numbered frames in this directory, instead of --out.
+    #[arg(long, conflicts_with_all = ["out", "time"])]
+    frames: Option<PathBuf>,
+    /// The frames' format with --frames: svg | png.
+    #[arg(long, default_value = "png")]
+    format: String,
+    /// Print what was drawn as one JSON object.
+    #[arg(long)]
+    json: bool,
 }
 
 impl WorldChoice {
@@ -311,15 +362,23 @@ fn eval(args: &EvalArgs) -> Result<(), String> {
     let cfg = load(&args.world)?;
     let bar = progress_bar(args.episodes, "episodes", args.json);
     let mut controller = args.net.controller(args.policy)?;
-    let report = world::evaluate_with(
+    let mut replay = args
+        .record
+        .as_ref()
+        .map(|_| world::replay::Replay::new(&cfg, args.seed, args.policy.name()));
+    let report = world::evaluate_recording(
         &cfg,
         &mut controller,
         args.policy.name(),
         args.episodes,
         args.seed,
+        replay.as_mut(),
         |n| bar.set_position(n),
     );
     bar.finish_and_clear();
+    if let (Some(path), Some(replay)) = (&args.record, &replay) {
+        replay.write(path)?;
+    }
     if args.json {
         println!(
             "{}",
@@ -431,6 +490,84 @@ fn bench_rollouts(args: &BenchArgs, base: f64) -> Result<serde_json::Value, Stri
     Ok(serde_json::Value::Array(rows))
 }
 
+/// The replay to draw: the file, or one episode played now and kept in memory.
+fn replay_for(args: &RenderArgs) -> Result<world::replay::Replay, String> {
+    if let Some(path) = &args.replay {
+        return world::replay::Replay::read(path);
+    }
+    let choice = WorldChoice {
+        preset: args.preset.clone(),
+        config: args.config.clone(),
+    };
+    if choice.preset.is_none() && choice.config.is_none() {
+        return Err("render needs --replay FILE, or --preset / --config to play an episode".into());
+    }
+    let cfg = load(&choice)?;
+    let policy = args.policy.unwrap_or(PolicyName::Greedy);
+    let seed = args.seed.unwrap_or(0);
+    let mut controller = args.net.controller(policy)?;
+    let mut replay = world::replay::Replay::new(&cfg, seed, policy.name());
+    let mut runner = world::Runner::new(&cfg, seed);
+    runner.recorder = Some(Default::default());
+    runner.play(&mut controller, args.episode);
+    replay.episodes = runner.recorder.take().expect("recording").done;
+    Ok(replay)
+}
+
+fn render_cmd(args: &RenderArgs) -> Result<(), String> {
+    let replay = replay_for(args)?;
+    let who = replay.policy.clone();
+    let steps = replay
+        .episode(args.episode)
+        .map_err(|e| e.to_string())?
+        .steps
+        .len();
+    let (written, drawn, frames) = if let Some(t) = args.time {
+        let out = args.out.as_ref().expect("clap requires --out with --time");
+        let mut drawn = None;
+        replay.play(args.episode, |w| {
+            if drawn.is_none() && (w.time() >= t || w.is_done()) {
+                drawn = Some(render::frame(w, &render::caption(w, &who), out)?);
+            }
+            Ok(())
+        })?;
+        (out.clone(), drawn, 1)
+    } else {
+        let out = args
+            .frames
+            .as_ref()
+            .or(args.out.as_ref())
+            .expect("clap requires one");
+        if args.frames.is_none() && out.extension().and_then(|e| e.to_str()) != Some("gif") {
+            return Err(format!(
+                "{}: a whole episode is drawn as .gif or with --frames DIR; one frame needs --time",
+                out.display()
+            ));
+        }
+        let total = (steps + 1).div_ceil(args.every.max(1)) as u64 + 1;
+        let bar = progress_bar(total, "frames", args.json);
+        let n = render::animate(&replay, args.episode, args.every, out, &args.format, || {
+            bar.inc(1)
+        })?;
+        bar.finish_and_clear();
+        (out.clone(), None, n)
+    };
+    if args.json {
+        let v = serde_json::json!({
+            "out": written, "episode": args.episode, "frames": frames,
+            "steps": steps, "drawn": drawn,
+        });
+        println!("{v}");
+    } else {
+        println!(
+            "wrote {} ({frames} frame{})",
+            written.display(),
+            if frames == 1 { "" } else { "s" }
+        );
+    }
+    Ok(())
+}
+
 fn snapshot(args: &SnapshotArgs) -> Result<(), String> {
     let cfg = load(&args.world)?;
     if let Some(path) = &args.state {
@@ -448,7 +585,7 @@ fn snapshot(args: &SnapshotArgs) -> Result<(), String> {
             s.delivered,
             s.fleet_reward
         );
-        render::snapshot_svg(&w, &title, &args.out)?;
+        render::frame(&w, &title, &args.out)?;
         println!("wrote {}", args.out.display());
         return Ok(());
     }
@@ -473,7 +610,7 @@ fn snapshot(args: &SnapshotArgs) -> Result<(), String> {
         s.fleet_reward,
         args.policy
     );
-    render::snapshot_svg(w, &title, &args.out)?;
+    render::frame(w, &title, &args.out)?;
     println!("wrote {}", args.out.display());
     Ok(())
 }
@@ -505,7 +642,12 @@ fn rollout(args: &RolloutArgs) -> Result<(), String> {
         action_timeout_ms: args.action_timeout_ms,
         busy_poll: args.busy_poll,
         agent_args,
-        daemon_args: args.daemon_arg.clone(),
+        daemon_args: args
+            .record
+            .iter()
+            .flat_map(|f| ["--record".to_string(), f.display().to_string()])
+            .chain(args.daemon_arg.iter().cloned())
+            .collect(),
     };
     let bar = progress_bar(args.episodes, "episodes", args.json);
     let result = rollout::run(&plan, &bar);
@@ -736,6 +878,7 @@ fn main() -> ExitCode {
         Command::ShowConfig(args) => load(&args.world).map(|cfg| print!("{}", cfg.to_toml())),
         Command::Bench(args) => bench(args),
         Command::Snapshot(args) => snapshot(args),
+        Command::Render(args) => render_cmd(args),
         Command::Rollout(args) => rollout(args),
         Command::Schema(args) => schema(args),
         Command::InitWeights(args) => init_weights(args),

@@ -1,47 +1,91 @@
-//! A rendered snapshot of one world at one active timestep, as SVG.
+//! Drawings of a world as the paper's Figs. 5 and 9 show it: depots with
+//! their queued payloads by class, clients, vehicles by capacity class with
+//! their current legs, and the time, deliveries and fleet reward. One frame
+//! as SVG or PNG, an episode as an animated GIF or a frame sequence.
 
+use plotters::coord::Shift;
 use plotters::prelude::*;
+use std::path::Path;
 use world::World;
+use world::replay::Replay;
 
-const CLASS_COLOURS: [RGBColor; 3] = [
+/// Capacity class 1, 2, 3 (vehicles), and payload size 1, 2, 3 (queues).
+pub const CLASS_COLOURS: [RGBColor; 3] = [
     RGBColor(31, 119, 180),
     RGBColor(255, 127, 14),
     RGBColor(44, 160, 44),
 ];
+/// Clients: the one shape drawn in this grey.
+pub const CLIENT_GREY: RGBColor = RGBColor(150, 150, 150);
+const SIZE: (u32, u32) = (760, 800);
+const GIF_SIZE: (u32, u32) = (608, 640);
 
-/// Draws depots (squares, with their queue as request sizes), clients
-/// (grey dots), and vehicles (by capacity class) with their current legs.
-pub fn snapshot_svg(world: &World, title: &str, path: &std::path::Path) -> Result<(), String> {
+/// What one frame drew, for the caller and the tests.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct Drawn {
+    pub depots: usize,
+    pub clients: usize,
+    pub vehicles: usize,
+    /// Vehicles drawn with the leg they fly now.
+    pub legs: usize,
+    /// Payloads drawn in depot queues.
+    pub queued: usize,
+}
+
+/// The caption line: time, deliveries, reward.
+pub fn caption(world: &World, who: &str) -> String {
+    let s = world.stats();
+    format!(
+        "episode {}  t = {}  requests {}  delivered {}  fleet reward {:.1}{}",
+        world.episode(),
+        world.time(),
+        s.requests,
+        s.delivered,
+        s.fleet_reward,
+        if who.is_empty() {
+            String::new()
+        } else {
+            format!("  ({who})")
+        }
+    )
+}
+
+fn draw<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    world: &World,
+    title: &str,
+) -> Result<Drawn, String> {
+    let err = |e: DrawingAreaErrorKind<DB::ErrorType>| format!("drawing: {e}");
     let g = world.config().world.grid_size as f64;
-    crate::curve::register_font()?;
-    let root = SVGBackend::new(path, (760, 800)).into_drawing_area();
-    let err = |e: &dyn std::fmt::Display| format!("rendering {}: {e}", path.display());
-    root.fill(&WHITE).map_err(|e| err(&e))?;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 18))
+    let (w, _) = root.dim_in_pixel();
+    let font = |px: u32| ("sans-serif", (px * w / SIZE.0).max(8) as f64);
+    root.fill(&WHITE).map_err(err)?;
+    let (plot, legend) = root.split_vertically(root.dim_in_pixel().1 - 30 * w / SIZE.0);
+    let mut chart = ChartBuilder::on(&plot)
+        .caption(title, font(16))
         .margin(12)
         .x_label_area_size(28)
         .y_label_area_size(28)
         .build_cartesian_2d(0.0..g, 0.0..g)
-        .map_err(|e| err(&e))?;
+        .map_err(err)?;
     chart
         .configure_mesh()
         .x_labels(7)
         .y_labels(7)
         .light_line_style(RGBColor(235, 235, 235))
         .draw()
-        .map_err(|e| err(&e))?;
+        .map_err(err)?;
+    let mut drawn = Drawn::default();
     let n_depots = world.depots().len();
     let nodes = world.nodes();
-    // Clients.
     chart
         .draw_series(
             nodes[n_depots..]
                 .iter()
-                .map(|p| Circle::new((p.x, p.y), 4, RGBColor(150, 150, 150).filled())),
+                .map(|p| Circle::new((p.x, p.y), 4, CLIENT_GREY.filled())),
         )
-        .map_err(|e| err(&e))?;
-    // Vehicle legs in flight.
+        .map_err(err)?;
+    drawn.clients = nodes.len() - n_depots;
     let t = world.time();
     for v in world.vehicles() {
         if let Some(leg) = v.leg_at(t) {
@@ -51,53 +95,170 @@ pub fn snapshot_svg(world: &World, title: &str, path: &std::path::Path) -> Resul
                     [(leg.from.x, leg.from.y), (leg.to.x, leg.to.y)],
                     colour.stroke_width(2),
                 ))
-                .map_err(|e| err(&e))?;
+                .map_err(err)?;
+            drawn.legs += 1;
         }
     }
-    // Depots with their queues.
+    // A depot: a black square; its queue: one small square a payload,
+    // coloured by its size class, in a row above it.
+    let h = 0.35;
+    let q = 0.32;
     for (d, depot) in world.depots().iter().enumerate() {
         let p = nodes[d];
-        let h = 0.35;
         chart
             .draw_series([Rectangle::new(
                 [(p.x - h, p.y - h), (p.x + h, p.y + h)],
                 BLACK.filled(),
             )])
-            .map_err(|e| err(&e))?;
+            .map_err(err)?;
+        chart
+            .draw_series(depot.queue.iter().enumerate().map(|(i, r)| {
+                let x = p.x - h + i as f64 * (q + 0.06);
+                let colour = CLASS_COLOURS[(r.size.clamp(1, 3) - 1) as usize];
+                Rectangle::new(
+                    [(x, p.y + h + 0.1), (x + q, p.y + h + 0.1 + q)],
+                    colour.filled(),
+                )
+            }))
+            .map_err(err)?;
+        drawn.queued += depot.queue.len();
         let queue: String = depot
             .queue
             .iter()
             .map(|r| char::from(b'0' + r.size))
             .collect();
         let label = format!("D{d} [{queue}] λ{:.3}", depot.lambda);
-        // Labels near the right edge go to the left of their depot.
-        let x = if p.x > 0.7 * g {
+        let x = if p.x > 0.75 * g {
             p.x - 0.6 - 0.33 * label.chars().count() as f64
         } else {
             p.x + 0.6
         };
         chart
-            .draw_series([Text::new(
-                label,
-                (x, p.y + 0.3),
-                ("sans-serif", 11).into_font(),
-            )])
-            .map_err(|e| err(&e))?;
+            .draw_series([Text::new(label, (x, p.y - 0.2), font(11).into_font())])
+            .map_err(err)?;
     }
-    // Vehicles where they are now.
+    drawn.depots = n_depots;
     for (i, (v, pos)) in world.vehicles().iter().zip(world.positions()).enumerate() {
         let colour = CLASS_COLOURS[v.capacity as usize - 1];
         chart
             .draw_series([TriangleMarker::new((pos.x, pos.y), 7, colour.filled())])
-            .map_err(|e| err(&e))?;
+            .map_err(err)?;
         chart
             .draw_series([Text::new(
                 format!("v{i}"),
                 (pos.x - 0.3, pos.y - 0.9),
-                ("sans-serif", 10).into_font(),
+                font(10).into_font(),
             )])
-            .map_err(|e| err(&e))?;
+            .map_err(err)?;
     }
-    root.present().map_err(|e| err(&e))?;
-    Ok(())
+    drawn.vehicles = world.vehicles().len();
+    let mut x = 20 * w as i32 / SIZE.0 as i32;
+    for (k, c) in CLASS_COLOURS.iter().enumerate() {
+        legend
+            .draw(&TriangleMarker::new((x, 12), 6, c.filled()))
+            .map_err(err)?;
+        let text = format!("class {}: vehicle / payload of size {}", k + 1, k + 1);
+        legend
+            .draw(&Text::new(text, (x + 10, 5), font(11).into_font()))
+            .map_err(err)?;
+        x += 240 * w as i32 / SIZE.0 as i32;
+    }
+    root.present().map_err(err)?;
+    Ok(drawn)
+}
+
+fn extension(path: &Path) -> String {
+    path.extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("")
+        .to_ascii_lowercase()
+}
+
+/// One frame, as the file's extension says (svg or png).
+pub fn frame(world: &World, title: &str, path: &Path) -> Result<Drawn, String> {
+    crate::curve::register_font()?;
+    let at = |e: String| format!("rendering {}: {e}", path.display());
+    match extension(path).as_str() {
+        "svg" => draw(
+            &SVGBackend::new(path, SIZE).into_drawing_area(),
+            world,
+            title,
+        )
+        .map_err(at),
+        "png" => draw(
+            &BitMapBackend::new(path, SIZE).into_drawing_area(),
+            world,
+            title,
+        )
+        .map_err(at),
+        other => Err(format!(
+            "{}: a frame is drawn as .svg or .png, not `.{other}`",
+            path.display()
+        )),
+    }
+}
+
+/// Frames of one recorded episode: every `every`-th active timestep, and the end.
+pub fn episode_frames(
+    replay: &Replay,
+    episode: u64,
+    every: usize,
+    mut each: impl FnMut(&World, usize) -> Result<(), String>,
+) -> Result<usize, String> {
+    let total = replay
+        .episode(episode)
+        .map_err(|e| e.to_string())?
+        .steps
+        .len()
+        + 1;
+    let mut k = 0;
+    let mut drawn = 0;
+    replay.play(episode, |w| {
+        let last = k + 1 == total;
+        if k % every.max(1) == 0 || last {
+            each(w, drawn)?;
+            drawn += 1;
+        }
+        k += 1;
+        Ok(())
+    })?;
+    Ok(drawn)
+}
+
+/// A whole episode: an animated GIF (`path` ends in .gif) or, for a
+/// directory, numbered SVG or PNG frames (`ext`). Returns the frame count.
+pub fn animate(
+    replay: &Replay,
+    episode: u64,
+    every: usize,
+    path: &Path,
+    ext: &str,
+    mut tick: impl FnMut(),
+) -> Result<usize, String> {
+    crate::curve::register_font()?;
+    let who = replay.policy.clone();
+    if extension(path) == "gif" {
+        let at = |e: &dyn std::fmt::Display| format!("rendering {}: {e}", path.display());
+        let root = BitMapBackend::gif(path, GIF_SIZE, 120)
+            .map_err(|e| at(&e))?
+            .into_drawing_area();
+        return episode_frames(replay, episode, every, |w, _| {
+            draw(&root, w, &caption(w, &who)).map_err(|e| at(&e))?;
+            tick();
+            Ok(())
+        });
+    }
+    if !matches!(ext, "svg" | "png") {
+        return Err(format!("frames are drawn as svg or png, not `{ext}`"));
+    }
+    std::fs::create_dir_all(path).map_err(|e| format!("creating {}: {e}", path.display()))?;
+    episode_frames(replay, episode, every, |w, i| {
+        frame(
+            w,
+            &caption(w, &who),
+            &path.join(format!("frame-{i:05}.{ext}")),
+        )?;
+        tick();
+        Ok(())
+    })
 }

@@ -150,6 +150,216 @@ fn one_and_three_workers_match_in_process_eval() {
     }
 }
 
+/// A rollout over shared memory records the very episodes eval records
+/// (decisions and outcomes; only the world slot that played each differs),
+/// and a recorded episode is drawn as a frame with every element of the world.
+#[test]
+fn a_recorded_rollout_is_the_recorded_eval_and_renders() {
+    let dir = std::env::temp_dir().join(format!("skyfleet-rec-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (ro, ev) = (dir.join("rollout.replay"), dir.join("eval.replay"));
+    let run = run_id("rec");
+    let got = json_of(&rollout(
+        &run,
+        "table1-row2",
+        "greedy",
+        2,
+        3,
+        5,
+        8,
+        &["--record", ro.to_str().unwrap()],
+    ));
+    assert_clean(&run);
+    let out = skyfleet()
+        .args([
+            "eval",
+            "--preset",
+            "table1-row2",
+            "--policy",
+            "greedy",
+            "--json",
+        ])
+        .args([
+            "--episodes",
+            "5",
+            "--seed",
+            "8",
+            "--record",
+            ev.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(metrics(&json_of(&out)), metrics(&got));
+    let (ro, ev) = (
+        world::replay::Replay::read(&ro).unwrap(),
+        world::replay::Replay::read(&ev).unwrap(),
+    );
+    assert_eq!(
+        (ro.seed, &ro.policy, &ro.config_toml),
+        (ev.seed, &ev.policy, &ev.config_toml)
+    );
+    assert_eq!(ro.episodes.len(), 5);
+    assert!(
+        ro.episodes.iter().any(|e| e.world_slot != 0),
+        "several worlds played"
+    );
+    for (a, b) in ro.episodes.iter().zip(&ev.episodes) {
+        assert_eq!(
+            (a.episode, &a.steps, &a.stats),
+            (b.episode, &b.steps, &b.stats)
+        );
+    }
+
+    let svg = dir.join("frame.svg");
+    let out = skyfleet()
+        .args([
+            "render",
+            "--replay",
+            dir.join("rollout.replay").to_str().unwrap(),
+        ])
+        .args([
+            "--episode",
+            "3",
+            "--time",
+            "300",
+            "--json",
+            "--out",
+            svg.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    let drawn = &json_of(&out)["drawn"];
+    let text = std::fs::read_to_string(&svg).unwrap();
+    let count = |needle: &str| text.matches(needle).count();
+    let cfg = world::Config::preset("table1-row2").unwrap();
+    let vehicles: u32 = cfg.world.fleet.iter().sum();
+    assert_eq!(drawn["depots"], cfg.world.depots);
+    assert_eq!(drawn["clients"], cfg.world.clients);
+    assert_eq!(drawn["vehicles"], vehicles);
+    // In the drawing: clients are the grey dots, depots the black squares,
+    // vehicles the class-coloured triangles (one more a class: the legend),
+    // queued payloads the class-coloured squares, legs the thick lines.
+    assert_eq!(count(r##"r="4" opacity="1" fill="#969696""##), 12);
+    assert_eq!(count(r##"fill="#000000" stroke="none"/>"##), 10);
+    let classes = ["#1F77B4", "#FF7F0E", "#2CA02C"];
+    let triangles: usize = classes
+        .iter()
+        .map(|c| count(&format!(r#"<polygon opacity="1" fill="{c}""#)))
+        .sum();
+    assert_eq!(triangles as u32, vehicles + 3);
+    let queued: usize = classes
+        .iter()
+        .map(|c| count(&format!(r#"fill="{c}" stroke="none"/>"#)))
+        .sum();
+    assert_eq!(queued as u64, drawn["queued"].as_u64().unwrap());
+    assert!(
+        drawn["queued"].as_u64().unwrap() > 0,
+        "table1-row2 queues payloads"
+    );
+    let legs: usize = classes
+        .iter()
+        .map(|c| count(&format!(r#"stroke="{c}" stroke-width="2" points"#)))
+        .sum();
+    assert_eq!(legs as u64, drawn["legs"].as_u64().unwrap());
+    assert!(
+        text.contains("t = 3") && text.contains("fleet reward"),
+        "the caption"
+    );
+
+    // The whole episode, animated; and as frames.
+    let gif = dir.join("episode.gif");
+    let out = skyfleet()
+        .args([
+            "render",
+            "--replay",
+            dir.join("rollout.replay").to_str().unwrap(),
+        ])
+        .args([
+            "--episode",
+            "0",
+            "--every",
+            "40",
+            "--json",
+            "--out",
+            gif.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    let v = json_of(&out);
+    let frames = v["frames"].as_u64().unwrap();
+    assert!(frames >= 3, "{v}");
+    let bytes = std::fs::read(&gif).unwrap();
+    assert!(bytes.starts_with(b"GIF89a"));
+    // One image descriptor (0x2C after a graphic control block) a frame.
+    let images = bytes.windows(2).filter(|w| w == &[0x00, 0x2C]).count();
+    assert!(
+        images as u64 >= frames,
+        "{images} images for {frames} frames"
+    );
+    let seq = dir.join("frames");
+    let out = skyfleet()
+        .args([
+            "render",
+            "--replay",
+            dir.join("rollout.replay").to_str().unwrap(),
+        ])
+        .args([
+            "--episode",
+            "0",
+            "--every",
+            "40",
+            "--format",
+            "svg",
+            "--json",
+        ])
+        .args(["--frames", seq.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert_eq!(json_of(&out)["frames"], frames);
+    assert_eq!(std::fs::read_dir(&seq).unwrap().count() as u64, frames);
+
+    // Refusals: a damaged replay, an episode it does not hold, a whole
+    // episode asked of a single-frame format.
+    let damaged = dir.join("damaged.replay");
+    let mut bytes = std::fs::read(dir.join("rollout.replay")).unwrap();
+    bytes[30] ^= 1;
+    std::fs::write(&damaged, &bytes).unwrap();
+    for (args, says) in [
+        (
+            vec!["--replay", damaged.to_str().unwrap(), "--time", "0"],
+            "damaged",
+        ),
+        (
+            vec![
+                "--replay",
+                dir.join("rollout.replay").to_str().unwrap(),
+                "--episode",
+                "9",
+                "--time",
+                "0",
+            ],
+            "no episode 9",
+        ),
+        (
+            vec!["--replay", dir.join("rollout.replay").to_str().unwrap()],
+            "needs --time",
+        ),
+    ] {
+        let out = skyfleet()
+            .arg("render")
+            .args(&args)
+            .args(["--out", dir.join("x.png").to_str().unwrap()])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && err.contains(says),
+            "{args:?}: {err}"
+        );
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 #[test]
 fn the_python_agent_plays_whole_episodes_like_greedy() {
     let root = env!("CARGO_MANIFEST_DIR");

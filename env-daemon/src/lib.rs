@@ -60,6 +60,8 @@ pub struct RunPlan {
     /// Writes each world's state (`world-W.json`) here before its
     /// observations go out, for a renderer (the Python env's `render()`).
     pub snapshot_dir: Option<std::path::PathBuf>,
+    /// Records every episode's decisions into this replay file.
+    pub record: Option<std::path::PathBuf>,
 }
 
 /// An action timeout this long or longer never fires in practice: the run
@@ -239,6 +241,7 @@ impl RunPlan {
             batched: false,
             first_episode: 0,
             snapshot_dir: None,
+            record: None,
         })
     }
 }
@@ -317,9 +320,20 @@ pub fn run(plan: &RunPlan, mut progress: impl FnMut(u64)) -> Result<RunResult, S
     let round_trips = outcome.iter().map(|r| r.round_trips).sum();
     let published = outcome.iter().map(|r| r.published).sum();
     let unbalanced_episodes = outcome.iter().map(|r| r.unbalanced).sum();
+    let mut replay = plan
+        .record
+        .as_ref()
+        .map(|_| world::replay::Replay::new(&plan.config, plan.seed, &plan.policy_name));
     for r in outcome {
         episodes.extend(r.episodes);
         rejected.add(&r.rejections);
+        if let Some(replay) = &mut replay {
+            replay.episodes.extend(r.records);
+        }
+    }
+    if let (Some(path), Some(replay)) = (&plan.record, &mut replay) {
+        replay.episodes.sort_by_key(|e| e.episode);
+        replay.write(path)?;
     }
     // Metrics over episodes in index order: the same sums, whoever played them.
     episodes.sort_by_key(|(e, _)| *e);

@@ -76,6 +76,9 @@ struct Args {
     /// observations go out (batched runs), for rendering.
     #[arg(long, requires = "batched")]
     snapshot_dir: Option<PathBuf>,
+    /// Record every episode's decisions into this replay file.
+    #[arg(long, conflicts_with = "train_batch")]
+    record: Option<PathBuf>,
     /// Test hook: announce a different layout hash.
     #[arg(long, hide = true)]
     pretend_layout_hash: Option<u64>,
@@ -128,6 +131,7 @@ fn main() -> ExitCode {
     plan.batched = a.batched;
     plan.first_episode = a.first_episode;
     plan.snapshot_dir = a.snapshot_dir.clone();
+    plan.record = a.record.clone();
     if let Some(batch) = a.train_batch {
         if batch == 0 {
             eprintln!("env-daemon: --train-batch = 0 is out of range: allowed 1..");

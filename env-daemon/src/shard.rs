@@ -16,6 +16,7 @@ use shm_schemas::{ActionRecord, FLAG_BOUNDARY, ObsLayout, ObsWriter};
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 use world::observation::ObsScratch;
+use world::replay::{EpisodeRecord, Recorder};
 use world::world::{Decision, NodeId, VehicleId};
 use world::{EpisodeStats, World};
 
@@ -46,6 +47,8 @@ struct Slot {
     played: u64,
     /// Training: (window, decisions this world published in it).
     in_window: (u64, u64),
+    /// Set when the run records a replay.
+    recorder: Option<Recorder>,
 }
 
 /// Training only: a shard's boundary stream to the learner.
@@ -127,6 +130,8 @@ pub struct ThreadResult {
     pub published: u64,
     /// Episodes whose books did not balance at their end.
     pub unbalanced: u64,
+    /// Recorded episodes (a run with a replay file).
+    pub records: Vec<EpisodeRecord>,
 }
 
 /// Opens this thread's shards (services first, so agents can open them once
@@ -450,9 +455,13 @@ pub fn run_thread(
                             .iter()
                             .map(|o| (o.vehicle, Decision::Depot(o.answer.unwrap()))),
                     );
+                    let time = slot.world.time();
                     slot.world
                         .apply(&decisions)
                         .map_err(|e| format!("world {}: {e}", slot.id))?;
+                    if let Some(r) = &mut slot.recorder {
+                        r.step(time, &decisions);
+                    }
                     slot.outstanding.clear();
                     slot.answered = 0;
                     slot.ready = true;
@@ -495,6 +504,7 @@ fn new_slot(plan: &RunPlan, id: u32) -> Result<Slot, String> {
         held_in: None,
         played: 0,
         in_window: (crate::NO_WINDOW, 0),
+        recorder: plan.record.as_ref().map(|_| Recorder::default()),
     };
     let Some(state) = plan.resume.as_ref().and_then(|r| r.worlds.get(&id)) else {
         return Ok(slot);
@@ -551,6 +561,9 @@ fn advance(
             slot.played += 1;
             slot.world.reset(plan.seed, next, slot.id);
             slot.episode = Some(next);
+            if let Some(r) = &mut slot.recorder {
+                r.start(next, slot.id);
+            }
         }
         match slot.world.next_deciders() {
             Some(deciders) => {
@@ -574,6 +587,10 @@ fn advance(
                     result.unbalanced += 1;
                 }
                 result.episodes.push((episode, slot.world.stats().clone()));
+                if let Some(r) = &mut slot.recorder {
+                    r.finish(slot.world.stats());
+                    result.records.append(&mut r.done);
+                }
                 shared.episodes_done.fetch_add(1, Ordering::SeqCst);
             }
         }

@@ -5,6 +5,7 @@ use crate::baselines::{Greedy, Odla, RandomPolicy};
 use crate::config::Config;
 use crate::observation::{ObsScratch, layout_for};
 use crate::policy::{ActionChoice, Policy, decision_key};
+use crate::replay::{Recorder, Replay};
 use crate::world::{Decision, EpisodeStats, VehicleId, World};
 use serde::{Deserialize, Serialize};
 use shm_schemas::{ObsBuffer, ObsReader};
@@ -42,6 +43,8 @@ pub struct Runner {
     draws: Vec<u64>,
     decisions: Vec<(VehicleId, Decision)>,
     deciders: Vec<VehicleId>,
+    /// Set to record every episode [`Runner::play`] plays.
+    pub recorder: Option<Recorder>,
 }
 
 impl Runner {
@@ -55,6 +58,7 @@ impl Runner {
             draws: Vec::new(),
             decisions: Vec::new(),
             deciders: Vec::new(),
+            recorder: None,
         }
     }
 
@@ -62,8 +66,14 @@ impl Runner {
     /// index alone) to the end.
     pub fn play(&mut self, controller: &mut Controller, episode: u64) -> EpisodeStats {
         self.world.reset(self.seed, episode, 0);
+        if let Some(r) = &mut self.recorder {
+            r.start(episode, 0);
+        }
         while self.world.next_deciders().is_some() {
             self.decide(controller);
+        }
+        if let Some(r) = &mut self.recorder {
+            r.finish(self.world.stats());
         }
         self.world.stats().clone()
     }
@@ -104,9 +114,13 @@ impl Runner {
                 );
             }
         }
+        let time = self.world.time();
         self.world
             .apply(&self.decisions)
             .expect("baseline decisions are valid");
+        if let Some(r) = &mut self.recorder {
+            r.step(time, &self.decisions);
+        }
         self.deciders = deciders;
     }
 
@@ -281,14 +295,31 @@ pub fn evaluate_with(
     name: &str,
     episodes: u64,
     seed: u64,
+    progress: impl FnMut(u64),
+) -> EvalReport {
+    evaluate_recording(cfg, controller, name, episodes, seed, None, progress)
+}
+
+/// As [`evaluate_with`], appending each episode's record to `replay`.
+pub fn evaluate_recording(
+    cfg: &Config,
+    controller: &mut Controller,
+    name: &str,
+    episodes: u64,
+    seed: u64,
+    replay: Option<&mut Replay>,
     mut progress: impl FnMut(u64),
 ) -> EvalReport {
     let mut runner = Runner::new(cfg, seed);
+    runner.recorder = replay.is_some().then(Recorder::default);
     let start = std::time::Instant::now();
     let mut stats = Vec::with_capacity(episodes as usize);
     for e in 0..episodes {
         stats.push(runner.play(controller, e));
         progress(e + 1);
+    }
+    if let (Some(replay), Some(r)) = (replay, runner.recorder.take()) {
+        replay.episodes.extend(r.done);
     }
     EvalReport::from_episodes(name, seed, &stats, start.elapsed().as_secs_f64())
 }

@@ -12,9 +12,12 @@ pub mod eval;
 pub mod keyed;
 pub mod observation;
 pub mod policy;
+pub mod replay;
 pub mod world;
 
 pub use config::{Config, ConfigError, Mode, Yield};
-pub use eval::{Controller, EvalReport, MeanStd, Runner, evaluate, evaluate_with};
+pub use eval::{
+    Controller, EvalReport, MeanStd, Runner, evaluate, evaluate_recording, evaluate_with,
+};
 pub use policy::{ActionChoice, Policy, decision_key};
 pub use world::{Decision, EpisodeStats, World, WorldSnapshot};

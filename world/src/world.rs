@@ -113,7 +113,7 @@ impl Vehicle {
 }
 
 /// What a vehicle does at an active timestep.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub enum Decision {
     /// A POSG action: go to this depot; Psi assigns the first suitable request.
     Depot(NodeId),
