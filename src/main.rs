@@ -2,6 +2,7 @@
 
 mod curve;
 mod render;
+mod reproduce;
 mod rollout;
 mod train;
 
@@ -50,6 +51,26 @@ enum Command {
     Train(TrainArgs),
     /// Draw the training curves of one or more runs into one PNG (or SVG).
     Curves(CurvesArgs),
+    /// Run the paper's experiments with the shipped models: DIR/report.md
+    /// (Table I beside the paper's, Figs. 7, 8, 10, 11, 12), a PNG a figure
+    /// and DIR/figures.json.
+    Reproduce(ReproduceArgs),
+}
+
+#[derive(Args)]
+struct ReproduceArgs {
+    #[arg(long)]
+    out: PathBuf,
+    /// Small budgets (one episode a point, short episodes, fewer sweep
+    /// points): tests the pipeline in minutes; not the paper's figures.
+    #[arg(long)]
+    quick: bool,
+    /// Where the shipped models are.
+    #[arg(long, default_value = "models")]
+    models: PathBuf,
+    /// Evaluations run at once (default: one a core).
+    #[arg(long)]
+    threads: Option<usize>,
 }
 
 #[derive(Args)]
@@ -879,6 +900,23 @@ fn main() -> ExitCode {
         Command::Bench(args) => bench(args),
         Command::Snapshot(args) => snapshot(args),
         Command::Render(args) => render_cmd(args),
+        Command::Reproduce(args) => {
+            let bar = progress_bar(0, "evaluations", false);
+            let threads = args
+                .threads
+                .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            let report = reproduce::run(
+                &reproduce::Options {
+                    out: args.out.clone(),
+                    models: args.models.clone(),
+                    quick: args.quick,
+                    threads,
+                },
+                &bar,
+            );
+            bar.finish_and_clear();
+            report.map(|path| println!("wrote {}", path.display()))
+        }
         Command::Rollout(args) => rollout(args),
         Command::Schema(args) => schema(args),
         Command::InitWeights(args) => init_weights(args),

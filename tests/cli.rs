@@ -431,3 +431,120 @@ fn curves_draws_several_runs_into_one_png_and_svg() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `reproduce --quick` end to end: Table I's six rows beside the paper's,
+/// a plot a figure, the JSON of every point; a point's recorded command
+/// gives that point again; a missing model is named.
+#[test]
+fn reproduce_quick_writes_the_report_and_every_figure() {
+    let dir = std::env::temp_dir().join(format!("skyfleet-repro-{}", std::process::id()));
+    let models = concat!(env!("CARGO_MANIFEST_DIR"), "/models");
+    let out = skyfleet(&[
+        "reproduce",
+        "--quick",
+        "--out",
+        dir.to_str().unwrap(),
+        "--models",
+        models,
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report = std::fs::read_to_string(dir.join("report.md")).unwrap();
+    assert!(report.contains("## Table I"), "{report}");
+    for (row, paper_reward) in [
+        (1, "372.8"),
+        (2, "559.5"),
+        (3, "695.8"),
+        (4, "999.6"),
+        (5, "963.9"),
+        (6, "2099.6"),
+    ] {
+        let line = report
+            .lines()
+            .find(|l| l.starts_with(&format!("| {row} |")))
+            .unwrap_or_else(|| panic!("Table I row {row}"));
+        assert!(line.contains(&format!(" / {paper_reward} ±")), "{line}");
+        assert_eq!(line.matches('|').count(), 11, "every column: {line}");
+    }
+    let figures: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("figures.json")).unwrap()).unwrap();
+    let figures = figures.as_array().unwrap();
+    let ids: Vec<&str> = figures.iter().map(|f| f["id"].as_str().unwrap()).collect();
+    assert_eq!(
+        ids,
+        [
+            "table1",
+            "fig7-one-shot",
+            "fig8-high-yield",
+            "fig8-low-yield",
+            "fig10-d10-kd5",
+            "fig10-d15-kd8",
+            "fig11-low-kd5",
+            "fig11-low-kd8",
+            "fig12-observability"
+        ]
+    );
+    for f in &figures[1..] {
+        let png = std::fs::read(dir.join(format!("{}.png", f["id"].as_str().unwrap()))).unwrap();
+        assert!(png.starts_with(b"\x89PNG"), "{}", f["id"]);
+        assert!(report.contains(&format!("]({}.png)", f["id"].as_str().unwrap())));
+        let series: std::collections::BTreeSet<&str> = f["points"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|p| p["series"].as_str().unwrap())
+            .collect();
+        for s in [
+            "Enc-Dec masked",
+            "Enc-Dec",
+            "HetGAT",
+            "HetGCN",
+            "random",
+            "greedy",
+            "ODLA",
+        ] {
+            assert!(series.contains(s), "{}: {s} missing", f["id"]);
+        }
+    }
+    // A point's command gives it again: the one-shot HetGCN bar.
+    let point = figures[1]["points"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|p| p["series"] == "HetGCN")
+        .unwrap();
+    let command = point["command"].as_str().unwrap();
+    assert!(
+        command.contains("hetgcn.bpk") && command.contains("--seed 9000001"),
+        "{command}"
+    );
+    let args: Vec<&str> = command
+        .split_whitespace()
+        .skip(1)
+        .chain(["--json"])
+        .collect();
+    let again = eval_json(&args);
+    assert_eq!(
+        again["fleet_reward"], point["report"]["fleet_reward"],
+        "{command}"
+    );
+    assert_eq!(again["requests"], point["report"]["requests"], "{command}");
+
+    let out = skyfleet(&[
+        "reproduce",
+        "--quick",
+        "--out",
+        dir.to_str().unwrap(),
+        "--models",
+        "/nonexistent",
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("/nonexistent/hetgat-encdec-masked-dself.bpk"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
