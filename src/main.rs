@@ -306,7 +306,7 @@ struct EvalArgs {
 struct RenderArgs {
     /// A replay file (`eval --record`, `rollout --record`); the world, seed
     /// and policy are the recorded ones.
-    #[arg(long, conflicts_with_all = ["preset", "config", "policy", "seed"])]
+    #[arg(long, conflicts_with_all = ["preset", "config", "policy", "seed", "weights", "init_seed", "device"])]
     replay: Option<PathBuf>,
     /// Otherwise an episode is played now: a preset ...
     #[arg(long, conflicts_with = "config")]
@@ -328,7 +328,7 @@ struct RenderArgs {
     #[arg(long)]
     time: Option<u32>,
     /// A frame every this many active timesteps (the last is always drawn).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, conflicts_with = "time")]
     every: usize,
     /// The file: .svg or .png (with --time), .gif (the episode, animated).
     #[arg(long, required_unless_present = "frames")]
@@ -336,9 +336,9 @@ struct RenderArgs {
     /// The episode as numbered frames in this directory, instead of --out.
     #[arg(long, conflicts_with_all = ["out", "time"])]
     frames: Option<PathBuf>,
-    /// The frames' format with --frames: svg | png.
-    #[arg(long, default_value = "png")]
-    format: String,
+    /// The frames' format with --frames: svg | png (default png).
+    #[arg(long)]
+    format: Option<String>,
     /// Print what was drawn as one JSON object.
     #[arg(long)]
     json: bool,
@@ -363,6 +363,20 @@ fn load(choice: &WorldChoice) -> Result<Config, String> {
     }
 }
 
+/// Refuses an output file that cannot be created before the work that fills it.
+fn check_writable(path: &std::path::Path) -> Result<(), String> {
+    if path.exists() {
+        return std::fs::OpenOptions::new()
+            .append(true)
+            .open(path)
+            .map(|_| ())
+            .map_err(|e| format!("{}: {e}", path.display()));
+    }
+    std::fs::File::create(path)
+        .and_then(|_| std::fs::remove_file(path))
+        .map_err(|e| format!("{}: {e}", path.display()))
+}
+
 fn progress_bar(len: u64, what: &str, hidden: bool) -> ProgressBar {
     if hidden {
         return ProgressBar::hidden();
@@ -383,6 +397,9 @@ fn eval(args: &EvalArgs) -> Result<(), String> {
     let cfg = load(&args.world)?;
     let bar = progress_bar(args.episodes, "episodes", args.json);
     let mut controller = args.net.controller(args.policy)?;
+    if let Some(path) = &args.record {
+        check_writable(path)?;
+    }
     let mut replay = args
         .record
         .as_ref()
@@ -536,7 +553,14 @@ fn replay_for(args: &RenderArgs) -> Result<world::replay::Replay, String> {
 }
 
 fn render_cmd(args: &RenderArgs) -> Result<(), String> {
+    if args.format.is_some() && args.frames.is_none() {
+        return Err(
+            "--format names the format of --frames DIR; --out takes it from its extension".into(),
+        );
+    }
     let replay = replay_for(args)?;
+    // Played through once first: a replay that diverges draws nothing.
+    replay.play(args.episode, |_| Ok(()))?;
     let who = replay.policy.clone();
     let steps = replay
         .episode(args.episode)
@@ -554,22 +578,34 @@ fn render_cmd(args: &RenderArgs) -> Result<(), String> {
         })?;
         (out.clone(), drawn, 1)
     } else {
-        let out = args
-            .frames
-            .as_ref()
-            .or(args.out.as_ref())
-            .expect("clap requires one");
-        if args.frames.is_none() && out.extension().and_then(|e| e.to_str()) != Some("gif") {
-            return Err(format!(
-                "{}: a whole episode is drawn as .gif or with --frames DIR; one frame needs --time",
-                out.display()
-            ));
-        }
-        let total = (steps + 1).div_ceil(args.every.max(1)) as u64 + 1;
-        let bar = progress_bar(total, "frames", args.json);
-        let n = render::animate(&replay, args.episode, args.every, out, &args.format, || {
-            bar.inc(1)
-        })?;
+        let every = args.every.max(1);
+        let total = (steps + 1).div_ceil(every) + usize::from(steps % every != 0);
+        let bar = progress_bar(total as u64, "frames", args.json);
+        let tick = || bar.inc(1);
+        let (out, n) = match (&args.frames, &args.out) {
+            (Some(dir), _) => (
+                dir,
+                render::write_frames(
+                    &replay,
+                    args.episode,
+                    every,
+                    dir,
+                    args.format.as_deref().unwrap_or("png"),
+                    tick,
+                )?,
+            ),
+            (None, Some(out)) if render::extension(out) == "gif" => (
+                out,
+                render::animate_gif(&replay, args.episode, every, out, tick)?,
+            ),
+            (None, Some(out)) => {
+                return Err(format!(
+                    "{}: a whole episode is drawn as .gif or with --frames DIR; one frame needs --time",
+                    out.display()
+                ));
+            }
+            (None, None) => unreachable!("clap requires --out or --frames"),
+        };
         bar.finish_and_clear();
         (out.clone(), None, n)
     };
@@ -586,6 +622,25 @@ fn render_cmd(args: &RenderArgs) -> Result<(), String> {
             if frames == 1 { "" } else { "s" }
         );
     }
+    Ok(())
+}
+
+fn reproduce_cmd(args: &ReproduceArgs) -> Result<(), String> {
+    let bar = progress_bar(0, "evaluations", false);
+    let threads = args
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let report = reproduce::run(
+        &reproduce::Options {
+            out: args.out.clone(),
+            models: args.models.clone(),
+            quick: args.quick,
+            threads,
+        },
+        &bar,
+    );
+    bar.finish_and_clear();
+    println!("wrote {}", report?.display());
     Ok(())
 }
 
@@ -649,13 +704,20 @@ fn rollout(args: &RolloutArgs) -> Result<(), String> {
     }
     agent_args.extend(["--device".to_string(), args.net.device.clone()]);
     agent_args.extend(["--init-seed".to_string(), args.net.init_seed.to_string()]);
+    if let Some(path) = &args.record {
+        check_writable(path)?;
+    }
     let world_args = args.world.as_args();
     let plan = rollout::Rollout {
         world_args,
         workers: args.workers,
         envs: args.envs,
         threads: args.threads,
-        policy: args.policy.name().to_string(),
+        // A plugged-in agent is reported (and recorded) as what it is.
+        policy: match &args.agent_cmd {
+            Some(_) => "agent".to_string(),
+            None => args.policy.name().to_string(),
+        },
         episodes: args.episodes,
         seed: args.seed,
         agent_cmd: args.agent_cmd.clone(),
@@ -900,23 +962,7 @@ fn main() -> ExitCode {
         Command::Bench(args) => bench(args),
         Command::Snapshot(args) => snapshot(args),
         Command::Render(args) => render_cmd(args),
-        Command::Reproduce(args) => {
-            let bar = progress_bar(0, "evaluations", false);
-            let threads = args
-                .threads
-                .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-            let report = reproduce::run(
-                &reproduce::Options {
-                    out: args.out.clone(),
-                    models: args.models.clone(),
-                    quick: args.quick,
-                    threads,
-                },
-                &bar,
-            );
-            bar.finish_and_clear();
-            report.map(|path| println!("wrote {}", path.display()))
-        }
+        Command::Reproduce(args) => reproduce_cmd(args),
         Command::Rollout(args) => rollout(args),
         Command::Schema(args) => schema(args),
         Command::InitWeights(args) => init_weights(args),

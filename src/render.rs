@@ -167,7 +167,8 @@ fn draw<DB: DrawingBackend>(
     Ok(drawn)
 }
 
-fn extension(path: &Path) -> String {
+/// A file's extension, lower case.
+pub fn extension(path: &Path) -> String {
     path.extension()
         .and_then(|e| e.to_str())
         .unwrap_or("")
@@ -225,38 +226,46 @@ pub fn episode_frames(
     Ok(drawn)
 }
 
-/// A whole episode: an animated GIF (`path` ends in .gif) or, for a
-/// directory, numbered SVG or PNG frames (`ext`). Returns the frame count.
-pub fn animate(
+/// A whole episode as an animated GIF; returns the frame count.
+pub fn animate_gif(
     replay: &Replay,
     episode: u64,
     every: usize,
     path: &Path,
-    ext: &str,
     mut tick: impl FnMut(),
 ) -> Result<usize, String> {
     crate::curve::register_font()?;
     let who = replay.policy.clone();
-    if extension(path) == "gif" {
-        let at = |e: &dyn std::fmt::Display| format!("rendering {}: {e}", path.display());
-        let root = BitMapBackend::gif(path, GIF_SIZE, 120)
-            .map_err(|e| at(&e))?
-            .into_drawing_area();
-        return episode_frames(replay, episode, every, |w, _| {
-            draw(&root, w, &caption(w, &who)).map_err(|e| at(&e))?;
-            tick();
-            Ok(())
-        });
-    }
+    let at = |e: &dyn std::fmt::Display| format!("rendering {}: {e}", path.display());
+    let root = BitMapBackend::gif(path, GIF_SIZE, 120)
+        .map_err(|e| at(&e))?
+        .into_drawing_area();
+    episode_frames(replay, episode, every, |w, _| {
+        draw(&root, w, &caption(w, &who)).map_err(|e| at(&e))?;
+        tick();
+        Ok(())
+    })
+}
+
+/// A whole episode as numbered SVG or PNG frames in `dir`.
+pub fn write_frames(
+    replay: &Replay,
+    episode: u64,
+    every: usize,
+    dir: &Path,
+    ext: &str,
+    mut tick: impl FnMut(),
+) -> Result<usize, String> {
     if !matches!(ext, "svg" | "png") {
         return Err(format!("frames are drawn as svg or png, not `{ext}`"));
     }
-    std::fs::create_dir_all(path).map_err(|e| format!("creating {}: {e}", path.display()))?;
+    std::fs::create_dir_all(dir).map_err(|e| format!("creating {}: {e}", dir.display()))?;
+    let who = replay.policy.clone();
     episode_frames(replay, episode, every, |w, i| {
         frame(
             w,
             &caption(w, &who),
-            &path.join(format!("frame-{i:05}.{ext}")),
+            &dir.join(format!("frame-{i:05}.{ext}")),
         )?;
         tick();
         Ok(())

@@ -111,9 +111,10 @@ struct Point {
     series: String,
     /// The x value (fleet size, % of depots observed) or the bar's index.
     x: f64,
-    /// The world, as DIR/configs/<config>.toml (or a preset's name).
+    /// The world, as `DIR/configs/<world>.toml` (or a preset's name).
     world: String,
     command: String,
+    weights: Option<PathBuf>,
     report: EvalReport,
 }
 
@@ -170,7 +171,7 @@ fn baselines() -> Vec<Who> {
 
 fn quick_cut(cfg: &mut Config, quick: bool) {
     if quick {
-        // Small budgets: a quarter of the horizon (and of T).
+        // Small budgets: at most 100 dt and 12 decisions a vehicle.
         cfg.episode.horizon = cfg.episode.horizon.min(100);
         cfg.episode.max_decisions = cfg.episode.max_decisions.min(12);
     }
@@ -374,12 +375,13 @@ pub fn run(o: &Options, bar: &ProgressBar) -> Result<PathBuf, String> {
     let configs = o.out.join("configs");
     std::fs::create_dir_all(&configs)
         .map_err(|e| format!("creating {}: {e}", configs.display()))?;
-    for job in &jobs {
+    // Written afresh (an earlier run's, say a --quick one's, would make
+    // the commands name other worlds), each once.
+    let mut written = std::collections::HashSet::new();
+    for job in jobs.iter().filter(|j| written.insert(j.world.clone())) {
         let path = configs.join(format!("{}.toml", job.world));
-        if !path.exists() {
-            std::fs::write(&path, job.config.to_toml())
-                .map_err(|e| format!("writing {}: {e}", path.display()))?;
-        }
+        std::fs::write(&path, job.config.to_toml())
+            .map_err(|e| format!("writing {}: {e}", path.display()))?;
     }
     bar.set_length(jobs.len() as u64);
     // Jobs taken in turn by `threads` workers; results land by index.
@@ -413,6 +415,7 @@ pub fn run(o: &Options, bar: &ProgressBar) -> Result<PathBuf, String> {
             x: job.x,
             world: job.world.clone(),
             command: command(job, episodes, &o.out, o.quick),
+            weights: job.who.weights.clone(),
             report,
         });
     }
@@ -470,8 +473,7 @@ fn write_report(o: &Options, figures: &[Figure]) -> Result<PathBuf, String> {
         let mut models: Vec<String> = f
             .points
             .iter()
-            .filter_map(|p| p.command.split(" --weights ").nth(1))
-            .map(|w| w.split(' ').next().unwrap_or("").to_string())
+            .filter_map(|p| p.weights.as_ref().map(|w| w.display().to_string()))
             .collect();
         models.sort();
         models.dedup();

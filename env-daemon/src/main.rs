@@ -131,6 +131,13 @@ fn main() -> ExitCode {
     plan.batched = a.batched;
     plan.first_episode = a.first_episode;
     plan.snapshot_dir = a.snapshot_dir.clone();
+    if let Some(path) = &a.record {
+        // Refused now, not after the whole run.
+        if let Err(e) = std::fs::File::create(path).and_then(|_| std::fs::remove_file(path)) {
+            eprintln!("env-daemon: --record {}: {e}", path.display());
+            return ExitCode::from(2);
+        }
+    }
     plan.record = a.record.clone();
     if let Some(batch) = a.train_batch {
         if batch == 0 {

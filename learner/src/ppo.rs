@@ -74,8 +74,7 @@ impl Ppo {
         seed: u64,
     ) -> Ppo {
         let device = device.clone().autodiff();
-        device.seed(init_seed);
-        let net = PolicyNet::new(arch, &device);
+        let net = PolicyNet::seeded(arch, &device, init_seed);
         let parts = if policy::batch::on_cpu(&device) {
             std::thread::available_parallelism()
                 .map_or(1, |n| n.get())

@@ -45,14 +45,8 @@ fn blocks(n: usize) -> Vec<Block> {
     out
 }
 
-/// burn seeds one generator per device: tests that build seeded networks
-/// take turns, so each gets the same initialisation every run.
-static SEEDED: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
 fn seeded_net(arch: Architecture, device: &burn::tensor::Device, seed: u64) -> PolicyNet {
-    let _turn = SEEDED.lock().unwrap_or_else(|e| e.into_inner());
-    device.seed(seed);
-    PolicyNet::new(arch, device)
+    PolicyNet::seeded(arch, device, seed)
 }
 
 fn header_mut(b: &mut Block) -> &mut ObsHeader {
@@ -364,10 +358,7 @@ fn ppo_learns_to_choose_the_paying_depot() {
         ..TrainConfig::default()
     };
     let device = policy::device("cpu").unwrap();
-    let mut ppo = {
-        let _turn = SEEDED.lock().unwrap_or_else(|e| e.into_inner());
-        Ppo::new(Architecture::EncDecSelf, &device, config, 4, 4)
-    };
+    let mut ppo = Ppo::new(Architecture::EncDecSelf, &device, config, 4, 4);
     let bs = blocks(64);
     let prob0 = |ppo: &Ppo| {
         let readers: Vec<_> = bs.iter().map(reader).collect();
@@ -407,10 +398,7 @@ fn a_checkpoint_restores_the_trainer_bit_for_bit() {
         ..TrainConfig::default()
     };
     let device = policy::device("cpu").unwrap();
-    let new = |init: u64| {
-        let _turn = SEEDED.lock().unwrap_or_else(|e| e.into_inner());
-        Ppo::new(Architecture::EncDecSelf, &device, config.clone(), init, 4)
-    };
+    let new = |init: u64| Ppo::new(Architecture::EncDecSelf, &device, config.clone(), init, 4);
     let bs = blocks(32);
     let mut a = new(4);
     for round in 0..2 {
@@ -447,10 +435,7 @@ fn a_checkpoint_restores_the_trainer_bit_for_bit() {
     );
 
     // Another network's checkpoint is refused.
-    let mut c = {
-        let _turn = SEEDED.lock().unwrap_or_else(|e| e.into_inner());
-        Ppo::new(Architecture::HetGat, &device, config.clone(), 0, 0)
-    };
+    let mut c = Ppo::new(Architecture::HetGat, &device, config.clone(), 0, 0);
     let err = learner::checkpoint::restore(&dir, 2, &mut c).unwrap_err();
     assert!(err.contains("hetgat-encdec-dself"), "{err}");
 

@@ -64,8 +64,7 @@ impl NetPolicy {
         device: Device,
         seed: u64,
     ) -> Result<NetPolicy, WeightsError> {
-        device.seed(seed);
-        let mut net = PolicyNet::new(arch, &device);
+        let mut net = PolicyNet::seeded(arch, &device, seed);
         if let Some(path) = weights {
             net = load_weights(net, path)?;
         }

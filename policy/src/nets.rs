@@ -149,8 +149,26 @@ impl burn::module::ModuleVisitor for DrawInitialValues {
     }
 }
 
+/// burn's CPU backend keeps one generator for the whole process: a network's
+/// draws (and the seeding before them) hold this lock, so networks made on
+/// several threads at once do not interleave their draws.
+static DRAWS: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 impl PolicyNet {
+    /// A network with fresh initial weights from the device's generator.
     pub fn new(arch: Architecture, device: &Device) -> PolicyNet {
+        let _turn = DRAWS.lock().unwrap_or_else(|e| e.into_inner());
+        PolicyNet::build(arch, device)
+    }
+
+    /// A network whose initial weights follow from `seed` alone.
+    pub fn seeded(arch: Architecture, device: &Device, seed: u64) -> PolicyNet {
+        let _turn = DRAWS.lock().unwrap_or_else(|e| e.into_inner());
+        device.seed(seed);
+        PolicyNet::build(arch, device)
+    }
+
+    fn build(arch: Architecture, device: &Device) -> PolicyNet {
         let attention = arch != Architecture::HetGcn;
         let enc_dec = arch.enc_dec();
         let last = if enc_dec { [64, 64, 64] } else { [64, 1, 64] };
@@ -206,9 +224,9 @@ impl PolicyNet {
         };
         // burn draws a parameter's initial values at its first use. The first
         // forward runs parts on several threads, so that order (and whatever
-        // else drew from the device's generator meanwhile) would decide the
-        // weights; drawing them all here, in declaration order, makes the
-        // seed alone decide.
+        // else drew from the generator meanwhile) would decide the weights;
+        // drawing them all here, in declaration order, under the lock, makes
+        // the seed alone decide.
         net.visit(&mut DrawInitialValues);
         net
     }

@@ -12,7 +12,10 @@ use crate::world::{Decision, EpisodeStats, VehicleId, World};
 use serde::{Deserialize, Serialize};
 
 pub const MAGIC: &[u8; 16] = b"skyfleet-replay\0";
-/// The format this build writes and reads; any other is refused.
+/// The format this build writes and reads; any other is refused. bincode
+/// encodes fields by position: a change to [`Replay`], [`EpisodeRecord`],
+/// [`Step`], `Decision` or `EpisodeStats` needs a new number (the golden
+/// file in world/tests/golden/ fails until it gets one).
 pub const FORMAT: u32 = 1;
 const HEADER: usize = 20;
 const TRAILER: usize = 12;
@@ -134,10 +137,20 @@ impl Replay {
 
     /// Writes beside the target, then renames: a reader never sees half.
     pub fn write(&self, path: &std::path::Path) -> Result<(), String> {
-        let aside = path.with_extension("replay-partial");
-        std::fs::write(&aside, self.to_bytes())
-            .and_then(|_| std::fs::rename(&aside, path))
-            .map_err(|e| format!("writing replay {}: {e}", path.display()))
+        use std::io::Write as _;
+        let mut aside = path.as_os_str().to_owned();
+        aside.push(format!(".partial-{}", std::process::id()));
+        let aside = std::path::PathBuf::from(aside);
+        let written = std::fs::File::create(&aside)
+            .and_then(|mut f| {
+                f.write_all(&self.to_bytes())?;
+                f.sync_all()
+            })
+            .and_then(|_| std::fs::rename(&aside, path));
+        written.map_err(|e| {
+            let _ = std::fs::remove_file(&aside);
+            format!("writing replay {}: {e}", path.display())
+        })
     }
 
     pub fn read(path: &std::path::Path) -> Result<Replay, String> {
@@ -197,11 +210,9 @@ impl Replay {
         frame(&world)?;
         if world.stats() != &record.stats {
             return Err(diverged(format!(
-                "fleet reward {} and {} deliveries, recorded {} and {}",
-                world.stats().fleet_reward,
-                world.stats().delivered,
-                record.stats.fleet_reward,
-                record.stats.delivered
+                "it ends {:?}, recorded {:?}",
+                world.stats(),
+                record.stats
             )));
         }
         Ok(world.stats().clone())

@@ -104,7 +104,7 @@ fn a_replay_the_world_does_not_follow_is_refused_not_played() {
     lied.episodes[0].stats.fleet_reward += 1.0;
     let e = lied.play(episode, |_| Ok(())).unwrap_err();
     assert!(
-        e.contains("does not play again") && e.contains("fleet reward"),
+        e.contains("does not play again") && e.contains("fleet_reward"),
         "{e}"
     );
     // A decision changed: the episode takes another course.
@@ -122,6 +122,25 @@ fn a_replay_the_world_does_not_follow_is_refused_not_played() {
     assert!(e.contains("does not play again"), "{e}");
     let e = replay.play(99, |_| Ok(())).unwrap_err();
     assert!(e.contains("no episode 99"), "{e}");
+}
+
+/// A replay written by format 1 (regenerate with SKYFLEET_WRITE_GOLDEN=1
+/// only with a new FORMAT): this build must still read it and play it to
+/// the recorded outcome, so a change to the encoding is caught here.
+#[test]
+fn a_format_1_file_still_reads_and_plays() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/golden/format1.replay");
+    if std::env::var_os("SKYFLEET_WRITE_GOLDEN").is_some() {
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        recorded("table1-row1", "odla", 2).0.write(&path).unwrap();
+    }
+    let replay = Replay::read(&path).unwrap();
+    assert_eq!(replay.episodes.len(), 2);
+    assert_eq!(replay.policy, "odla");
+    for e in &replay.episodes {
+        replay.play(e.episode, |_| Ok(())).unwrap();
+    }
+    assert_eq!(replay, recorded("table1-row1", "odla", 2).0);
 }
 
 static ONE: std::sync::LazyLock<Vec<u8>> =
