@@ -198,7 +198,7 @@ fn a_recorded_rollout_is_the_recorded_eval_and_renders() {
         (ro.seed, &ro.policy, &ro.config_toml),
         (ev.seed, &ev.policy, &ev.config_toml)
     );
-    assert_eq!(ro.episodes.len(), 5);
+    assert_eq!((ro.episodes.len(), ev.episodes.len()), (5, 5));
     assert!(
         ro.episodes.iter().any(|e| e.world_slot != 0),
         "several worlds played"
@@ -239,8 +239,14 @@ fn a_recorded_rollout_is_the_recorded_eval_and_renders() {
     // In the drawing: clients are the grey dots, depots the black squares,
     // vehicles the class-coloured triangles (one more a class: the legend),
     // queued payloads the class-coloured squares, legs the thick lines.
-    assert_eq!(count(r##"r="4" opacity="1" fill="#969696""##), 12);
-    assert_eq!(count(r##"fill="#000000" stroke="none"/>"##), 10);
+    assert_eq!(
+        count(r##"r="4" opacity="1" fill="#969696""##) as u32,
+        cfg.world.clients
+    );
+    assert_eq!(
+        count(r##"fill="#000000" stroke="none"/>"##) as u32,
+        cfg.world.depots
+    );
     let classes = ["#1F77B4", "#FF7F0E", "#2CA02C"];
     let triangles: usize = classes
         .iter()
@@ -261,9 +267,18 @@ fn a_recorded_rollout_is_the_recorded_eval_and_renders() {
         .map(|c| count(&format!(r#"stroke="{c}" stroke-width="2" points"#)))
         .sum();
     assert_eq!(legs as u64, drawn["legs"].as_u64().unwrap());
+    // The frame drawn is the first active timestep at or after t = 300.
+    let at = ro
+        .episode(3)
+        .unwrap()
+        .steps
+        .iter()
+        .map(|s| s.time)
+        .find(|&t| t >= 300);
+    let caption = format!("t = {}  ", at.unwrap());
     assert!(
-        text.contains("t = 3") && text.contains("fleet reward"),
-        "the caption"
+        text.contains(&caption) && text.contains("fleet reward"),
+        "{caption}"
     );
 
     // The whole episode, animated; and as frames.
@@ -288,14 +303,14 @@ fn a_recorded_rollout_is_the_recorded_eval_and_renders() {
     let v = json_of(&out);
     let frames = v["frames"].as_u64().unwrap();
     assert!(frames >= 3, "{v}");
-    let bytes = std::fs::read(&gif).unwrap();
-    assert!(bytes.starts_with(b"GIF89a"));
-    // One image descriptor (0x2C after a graphic control block) a frame.
-    let images = bytes.windows(2).filter(|w| w == &[0x00, 0x2C]).count();
-    assert!(
-        images as u64 >= frames,
-        "{images} images for {frames} frames"
-    );
+    let mut decoder = gif::DecodeOptions::new()
+        .read_info(std::fs::File::open(&gif).unwrap())
+        .unwrap();
+    let mut images = 0;
+    while decoder.read_next_frame().unwrap().is_some() {
+        images += 1;
+    }
+    assert_eq!(images, frames, "the GIF's frames");
     let seq = dir.join("frames");
     let out = skyfleet()
         .args([
