@@ -60,8 +60,20 @@ pub enum Liveness {
 
 /// The liveness of every node named in `names`, in one pass over the nodes.
 pub fn liveness(names: &[String]) -> Vec<Liveness> {
+    // A listing stops early when a node's files vanish under it (another run
+    // removing its dead): it is taken again, so a live node is not missed.
+    for _ in 0..4 {
+        let (out, complete) = liveness_once(names);
+        if complete {
+            return out;
+        }
+    }
+    liveness_once(names).0
+}
+
+fn liveness_once(names: &[String]) -> (Vec<Liveness>, bool) {
     let mut out = vec![Liveness::Missing; names.len()];
-    let _ = Node::<Ipc>::list(Config::global_config(), |state| {
+    let listed = Node::<Ipc>::list(Config::global_config(), |state| {
         let (details, alive) = match &state {
             NodeState::Alive(view) => (view.details().clone(), true),
             NodeState::Dead(view) => (view.details().clone(), false),
@@ -79,7 +91,7 @@ pub fn liveness(names: &[String]) -> Vec<Liveness> {
         }
         CallbackProgression::Continue
     });
-    out
+    (out, listed.is_ok())
 }
 
 /// Every subscriber of `service`: its port id (what a backpressure handler
