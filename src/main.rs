@@ -363,20 +363,6 @@ fn load(choice: &WorldChoice) -> Result<Config, String> {
     }
 }
 
-/// Refuses an output file that cannot be created before the work that fills it.
-fn check_writable(path: &std::path::Path) -> Result<(), String> {
-    if path.exists() {
-        return std::fs::OpenOptions::new()
-            .append(true)
-            .open(path)
-            .map(|_| ())
-            .map_err(|e| format!("{}: {e}", path.display()));
-    }
-    std::fs::File::create(path)
-        .and_then(|_| std::fs::remove_file(path))
-        .map_err(|e| format!("{}: {e}", path.display()))
-}
-
 fn progress_bar(len: u64, what: &str, hidden: bool) -> ProgressBar {
     if hidden {
         return ProgressBar::hidden();
@@ -398,7 +384,7 @@ fn eval(args: &EvalArgs) -> Result<(), String> {
     let bar = progress_bar(args.episodes, "episodes", args.json);
     let mut controller = args.net.controller(args.policy)?;
     if let Some(path) = &args.record {
-        check_writable(path)?;
+        world::replay::Replay::check_target(path)?;
     }
     let mut replay = args
         .record
@@ -705,7 +691,7 @@ fn rollout(args: &RolloutArgs) -> Result<(), String> {
     agent_args.extend(["--device".to_string(), args.net.device.clone()]);
     agent_args.extend(["--init-seed".to_string(), args.net.init_seed.to_string()]);
     if let Some(path) = &args.record {
-        check_writable(path)?;
+        world::replay::Replay::check_target(path)?;
     }
     let world_args = args.world.as_args();
     let plan = rollout::Rollout {

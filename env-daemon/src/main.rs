@@ -133,8 +133,8 @@ fn main() -> ExitCode {
     plan.snapshot_dir = a.snapshot_dir.clone();
     if let Some(path) = &a.record {
         // Refused now, not after the whole run.
-        if let Err(e) = std::fs::File::create(path).and_then(|_| std::fs::remove_file(path)) {
-            eprintln!("env-daemon: --record {}: {e}", path.display());
+        if let Err(e) = world::replay::Replay::check_target(path) {
+            eprintln!("env-daemon: --record: {e}");
             return ExitCode::from(2);
         }
     }

@@ -153,6 +153,20 @@ impl Replay {
         })
     }
 
+    /// Refuses a target that cannot be written, before the run that fills
+    /// it; an existing file is left as it is.
+    pub fn check_target(path: &std::path::Path) -> Result<(), String> {
+        let opened = if path.exists() {
+            std::fs::OpenOptions::new()
+                .append(true)
+                .open(path)
+                .map(|_| ())
+        } else {
+            std::fs::File::create(path).and_then(|_| std::fs::remove_file(path))
+        };
+        opened.map_err(|e| format!("replay {}: {e}", path.display()))
+    }
+
     pub fn read(path: &std::path::Path) -> Result<Replay, String> {
         let bytes =
             std::fs::read(path).map_err(|e| format!("reading replay {}: {e}", path.display()))?;
