@@ -51,7 +51,7 @@ pub enum Edges {
     /// Only i -> i for present nodes (`present` [B, N, 1]): a softmax over
     /// one edge is 1, so there is no attention to compute.
     SelfLoop { present: Tensor<3> },
-    /// In host memory, for the CPU backend's fused layer (`fused.rs`).
+    /// In host memory, for the CPU backend's fused layer (`fused/`).
     Host(Arc<HostEdges>),
 }
 
@@ -112,7 +112,7 @@ pub struct GraphBatch {
 }
 
 /// Whether `device` is burn's CPU backend. There each layer runs fused over
-/// host edge lists (`fused.rs`); a GPU gets the dense form, a few
+/// host edge lists (`fused/`); a GPU gets the dense form, a few
 /// batched matrix products and masked softmaxes per relation.
 pub fn on_cpu(device: &Device) -> bool {
     matches!(

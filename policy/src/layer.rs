@@ -1,6 +1,6 @@
 //! One heterogeneous graph layer over a padded batch: composed of burn
 //! operations over dense relations (any device), or on the CPU as fused
-//! operations over host edge lists (`fused.rs`, the same function).
+//! operations over host edge lists (`fused/`, the same function).
 //!
 //! HetGAT (SPEC "Policies"): for relation phi from type s to type t, the
 //! source is projected by W_phi, the destination by its type's W; attention
