@@ -33,6 +33,50 @@ pub struct Rollout {
     pub daemon_args: Vec<String>,
 }
 
+/// What ends a rollout (or a training run's supervision) before its result.
+#[derive(Debug, thiserror::Error)]
+pub enum RolloutError {
+    #[error("{} not found (build the whole workspace: cargo build --workspace)", .0.display())]
+    NoBinary(PathBuf),
+    #[error("run id `{0}` must be 1 to 32 characters of [A-Za-z0-9_-]")]
+    RunId(String),
+    #[error("{0}")]
+    Token(String),
+    #[error("starting {who}: {source}")]
+    Spawn { who: String, source: std::io::Error },
+    #[error(transparent)]
+    Transport(#[from] transport::TransportError),
+    #[error("interrupted; the run was stopped")]
+    Interrupted,
+    /// An agent (or the learner) exited with a failure while the daemon lived.
+    #[error("{who} (pid {pid}) stopped with {status}; the run was stopped")]
+    ChildFailed {
+        who: String,
+        pid: u32,
+        status: String,
+    },
+    #[error("env-daemon ended without a result")]
+    NoResult,
+    #[error("env-daemon stopped with {0}")]
+    DaemonFailed(String),
+    #[error("env-daemon's result line does not parse: {0}")]
+    BadResult(#[from] serde_json::Error),
+    #[error("env-daemon (pid {pid}) made no heartbeat in {secs} s: hung; the run was stopped")]
+    NoHeartbeat { pid: u32, secs: u64 },
+    #[error(
+        "env-daemon (pid {pid}) is alive but has not beaten for {:.1} s (hung or stopped); the run was stopped",
+        silent.as_secs_f64()
+    )]
+    DaemonSilent { pid: u32, silent: Duration },
+}
+
+/// The binaries report errors as sentences.
+impl From<RolloutError> for String {
+    fn from(e: RolloutError) -> String {
+        e.to_string()
+    }
+}
+
 /// Where env-daemon and agent-worker are: `SKYFLEET_BIN_DIR`, else beside this executable.
 fn bin_dir() -> PathBuf {
     if let Some(d) = std::env::var_os("SKYFLEET_BIN_DIR") {
@@ -44,15 +88,12 @@ fn bin_dir() -> PathBuf {
         .unwrap_or_else(|| PathBuf::from("."))
 }
 
-pub(crate) fn binary(name: &str) -> Result<PathBuf, String> {
+pub(crate) fn binary(name: &str) -> Result<PathBuf, RolloutError> {
     let p = bin_dir().join(name);
     if p.is_file() {
         Ok(p)
     } else {
-        Err(format!(
-            "{} not found (build the whole workspace: cargo build --workspace)",
-            p.display()
-        ))
+        Err(RolloutError::NoBinary(p))
     }
 }
 
@@ -146,15 +187,13 @@ pub(crate) fn describe(status: ExitStatus) -> String {
 pub type DaemonResult = shm_schemas::result::RunResult<world::EvalReport>;
 
 /// Plays the rollout; returns the daemon's result.
-pub fn run(r: &Rollout, bar: &ProgressBar) -> Result<DaemonResult, String> {
+pub fn run(r: &Rollout, bar: &ProgressBar) -> Result<DaemonResult, RolloutError> {
     let run_id = r.run_id.clone().unwrap_or_else(fresh_run_id);
     if !shm_schemas::run::valid_run_id(&run_id) {
-        return Err(format!(
-            "run id `{run_id}` must be 1 to 32 characters of [A-Za-z0-9_-]"
-        ));
+        return Err(RolloutError::RunId(run_id));
     }
     // Only the agents started here may greet the daemon (docs/protocol.md).
-    let token = shm_schemas::run::fresh_run_token()?;
+    let token = shm_schemas::run::fresh_run_token().map_err(RolloutError::Token)?;
     let _ = ctrlc::set_handler(|| INTERRUPTED.store(true, Ordering::SeqCst));
     let mut daemon_cmd = Command::new(binary("env-daemon")?);
     daemon_cmd
@@ -183,7 +222,10 @@ pub fn run(r: &Rollout, bar: &ProgressBar) -> Result<DaemonResult, String> {
     }
     let mut daemon = dies_with_launcher(&mut daemon_cmd)
         .spawn()
-        .map_err(|e| format!("starting env-daemon: {e}"))?;
+        .map_err(|source| RolloutError::Spawn {
+            who: "env-daemon".into(),
+            source,
+        })?;
     let stdout = daemon.stdout.take().expect("piped");
     let (tx, rx) = mpsc::channel::<String>();
     let reader = std::thread::spawn(move || {
@@ -197,7 +239,6 @@ pub fn run(r: &Rollout, bar: &ProgressBar) -> Result<DaemonResult, String> {
         }
     });
     let mut children: Vec<(String, Child)> = vec![("env-daemon".into(), daemon)];
-    let worker = binary("agent-worker");
     for shard in 0..r.workers {
         let mut cmd = match &r.agent_cmd {
             Some(line) => {
@@ -207,7 +248,7 @@ pub fn run(r: &Rollout, bar: &ProgressBar) -> Result<DaemonResult, String> {
                 c
             }
             None => {
-                let mut c = Command::new(worker.clone()?);
+                let mut c = Command::new(binary("agent-worker")?);
                 c.args([
                     "--run-id",
                     &run_id,
@@ -230,9 +271,12 @@ pub fn run(r: &Rollout, bar: &ProgressBar) -> Result<DaemonResult, String> {
         cmd.stdin(Stdio::null());
         match dies_with_launcher(&mut cmd).spawn() {
             Ok(c) => children.push((format!("agent of shard {shard}"), c)),
-            Err(e) => {
+            Err(source) => {
                 stop_all(&mut children);
-                return Err(format!("starting the agent of shard {shard}: {e}"));
+                return Err(RolloutError::Spawn {
+                    who: format!("the agent of shard {shard}"),
+                    source,
+                });
             }
         }
     }
@@ -243,8 +287,8 @@ pub fn run(r: &Rollout, bar: &ProgressBar) -> Result<DaemonResult, String> {
 
 /// The daemon's `result {json}` line, typed: a field renamed or missing on
 /// either side is an error here, never a zero.
-fn parse_result(json: &str) -> Result<DaemonResult, String> {
-    serde_json::from_str(json).map_err(|e| format!("env-daemon's result line does not parse: {e}"))
+fn parse_result(json: &str) -> Result<DaemonResult, RolloutError> {
+    Ok(serde_json::from_str(json)?)
 }
 
 /// Stops whatever of a run still lives and removes what a killed process
@@ -262,10 +306,10 @@ fn supervise(
     reader: std::thread::JoinHandle<()>,
     bar: &ProgressBar,
     run_id: &str,
-) -> Result<DaemonResult, String> {
+) -> Result<DaemonResult, RolloutError> {
     let mut watch = DaemonWatch::new(run_id)?;
     let mut result = None;
-    let take = |line: String, result: &mut Option<DaemonResult>| -> Result<(), String> {
+    let take = |line: String, result: &mut Option<DaemonResult>| -> Result<(), RolloutError> {
         if let Some(n) = line.strip_prefix("progress ") {
             bar.set_position(n.trim().parse().unwrap_or(0));
         } else if let Some(json) = line.strip_prefix("result ") {
@@ -279,16 +323,14 @@ fn supervise(
             take(line, &mut result)?;
         }
         if INTERRUPTED.load(Ordering::SeqCst) {
-            return Err("interrupted; the run was stopped".into());
+            return Err(RolloutError::Interrupted);
         }
         // The daemon first: once it has ended well, an agent's exit is no failure.
         let daemon_status = children[0].1.try_wait().ok().flatten();
         if daemon_status.is_none()
-            && let Some((name, pid, status)) = first_failed(&mut children[1..])
+            && let Some((who, pid, status)) = first_failed(&mut children[1..])
         {
-            return Err(format!(
-                "{name} (pid {pid}) stopped with {status}; the run was stopped"
-            ));
+            return Err(RolloutError::ChildFailed { who, pid, status });
         }
         if daemon_status.is_none() {
             watch.check(children[0].1.id())?;
@@ -314,8 +356,8 @@ fn supervise(
                     }
                     Ok(r)
                 }
-                (true, None) => Err("env-daemon ended without a result".into()),
-                (false, _) => Err(format!("env-daemon stopped with {}", describe(status))),
+                (true, None) => Err(RolloutError::NoResult),
+                (false, _) => Err(RolloutError::DaemonFailed(describe(status))),
             };
         }
         std::thread::sleep(Duration::from_millis(10));
@@ -333,7 +375,7 @@ pub(crate) struct DaemonWatch {
 }
 
 impl DaemonWatch {
-    pub(crate) fn new(run_id: &str) -> Result<DaemonWatch, String> {
+    pub(crate) fn new(run_id: &str) -> Result<DaemonWatch, RolloutError> {
         Ok(DaemonWatch {
             run_id: run_id.to_string(),
             node: transport::node(&format!("skyfleet/{run_id}/launcher"))?,
@@ -344,7 +386,7 @@ impl DaemonWatch {
     }
 
     /// Looks (every 250 ms) at the heartbeat of the daemon `pid`.
-    pub(crate) fn check(&mut self, pid: u32) -> Result<(), String> {
+    pub(crate) fn check(&mut self, pid: u32) -> Result<(), RolloutError> {
         if self.last_look.elapsed() < Duration::from_millis(250) {
             return Ok(());
         }
@@ -357,17 +399,14 @@ impl DaemonWatch {
                 && self.since.elapsed()
                     > Duration::from_millis(shm_schemas::run::HELLO_TIMEOUT_MS * 2)
             {
-                return Err(format!(
-                    "env-daemon (pid {pid}) made no heartbeat in {} s: hung; the run was stopped",
-                    shm_schemas::run::HELLO_TIMEOUT_MS * 2 / 1000
-                ));
+                return Err(RolloutError::NoHeartbeat {
+                    pid,
+                    secs: shm_schemas::run::HELLO_TIMEOUT_MS * 2 / 1000,
+                });
             }
         }
         if let Some(quiet) = self.heartbeat.as_mut().and_then(|h| h.silent()) {
-            return Err(format!(
-                "env-daemon (pid {pid}) is alive but has not beaten for {:.1} s (hung or stopped); the run was stopped",
-                quiet.as_secs_f64()
-            ));
+            return Err(RolloutError::DaemonSilent { pid, silent: quiet });
         }
         Ok(())
     }
@@ -406,7 +445,7 @@ mod tests {
             .remove("round_trips")
             .unwrap();
         renamed["round_trip"] = trips;
-        let err = parse_result(&renamed.to_string()).unwrap_err();
+        let err = parse_result(&renamed.to_string()).unwrap_err().to_string();
         assert!(err.contains("round_trip"), "{err}");
         let mut inner = good.clone();
         let v = inner["report"]

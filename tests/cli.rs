@@ -160,6 +160,31 @@ fn a_bad_config_names_the_field_and_range() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// env-daemon plays no world it was not named: no default preset, and an
+/// unknown one is refused before any service exists.
+#[test]
+fn the_daemon_refuses_a_missing_or_unknown_world() {
+    let daemon = std::path::Path::new(env!("CARGO_BIN_EXE_skyfleet")).with_file_name("env-daemon");
+    let run = format!("c{}nw", std::process::id());
+    let out = std::process::Command::new(&daemon)
+        .args(["--run-id", &run])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("--preset") && err.contains("--config"),
+        "{err}"
+    );
+    let out = std::process::Command::new(&daemon)
+        .args(["--run-id", &run, "--preset", "table9"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("unknown preset `table9`"), "{err}");
+}
+
 #[test]
 fn bench_reports_a_rate() {
     let out = skyfleet(&[

@@ -399,16 +399,31 @@ fn the_python_agent_plays_whole_episodes_like_greedy() {
     assert_clean(&run);
 }
 
+/// A cargo example's binary, built beside the workspace binaries.
+fn example(name: &str) -> std::path::PathBuf {
+    let bin = std::path::Path::new(env!("CARGO_BIN_EXE_skyfleet"));
+    let path = bin.parent().unwrap().join("examples").join(name);
+    assert!(
+        path.is_file(),
+        "build it first (cargo build --workspace --all-targets): {} is missing",
+        path.display()
+    );
+    path
+}
+
+/// agent-worker's loop spoiled on purpose (agent-worker/examples/rogue-agent.rs)
+/// playing greedy, as an `--agent-cmd`.
+fn rogue_agent(flags: &str) -> String {
+    format!(
+        "{} --policy greedy {flags}",
+        example("rogue-agent").display()
+    )
+}
+
 /// examples/rust-agent, built as a cargo example beside the binaries.
 #[test]
 fn the_rust_example_agent_plays_exactly_like_random() {
-    let bin = std::path::Path::new(env!("CARGO_BIN_EXE_skyfleet"));
-    let agent = bin.parent().unwrap().join("examples/rust-agent");
-    assert!(
-        agent.is_file(),
-        "build it first (cargo build --all-targets): {} is missing",
-        agent.display()
-    );
+    let agent = example("rust-agent");
     let run = run_id("rs");
     let got = json_of(&rollout(
         &run,
@@ -436,24 +451,21 @@ fn bad_actions_are_refused_counted_and_the_run_goes_on() {
         ("duplicate", "duplicate", vec![]),
         ("silent", "missing", vec!["--action-timeout-ms", "100"]),
         (
+            "late --delay-ms 120",
             "late",
-            "late",
-            vec![
-                "--action-timeout-ms",
-                "50",
-                "--agent-arg=--delay-ms",
-                "--agent-arg=120",
-            ],
+            vec!["--action-timeout-ms", "50"],
         ),
     ];
     for (kind, counter, extra) in cases {
-        let run = run_id(&format!("bad{}", kind.replace('-', "")));
-        let mut args = vec![
-            "--agent-arg=--misbehave".to_string(),
-            format!("--agent-arg={kind}"),
-        ];
-        args.extend(extra.iter().map(|s| s.to_string()));
-        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let tag: String = kind
+            .chars()
+            .filter(char::is_ascii_lowercase)
+            .take(12)
+            .collect();
+        let run = run_id(&format!("bad{tag}"));
+        let agent = rogue_agent(&format!("--misbehave {kind}"));
+        let mut args = vec!["--agent-cmd", agent.as_str()];
+        args.extend(extra.iter().copied());
         let got = json_of(&rollout(&run, "train-oneshot", "greedy", 1, 2, 2, 3, &args));
         assert_eq!(got["episodes"], 2, "{kind}: the run finished");
         assert!(
@@ -475,7 +487,7 @@ fn bad_actions_are_refused_counted_and_the_run_goes_on() {
         2,
         2,
         3,
-        &["--agent-arg=--misbehave", "--agent-arg=unknown-world"],
+        &["--agent-cmd", &rogue_agent("--misbehave unknown-world")],
     ));
     assert_eq!(
         metrics(&got),
@@ -579,7 +591,7 @@ fn a_schema_mismatch_is_refused_on_both_sides() {
         1,
         1,
         0,
-        &["--agent-arg=--pretend-layout-hash", "--agent-arg=12345"],
+        &["--agent-cmd", &rogue_agent("--layout-hash 12345")],
     );
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
@@ -588,18 +600,45 @@ fn a_schema_mismatch_is_refused_on_both_sides() {
         "{err}"
     );
     assert_clean(&run);
-    // The daemon announces another layout: the agent refuses to join.
+    // A daemon announces another layout: the agent refuses to join. The
+    // "daemon" is this test: a live node of the daemon's name publishing
+    // the run's metadata with a foreign layout hash.
     let run = run_id("hsd");
-    let out = rollout(
-        &run,
-        "table1-row1",
-        "greedy",
-        1,
-        1,
-        1,
-        0,
-        &["--daemon-arg=--pretend-layout-hash", "--daemon-arg=12345"],
-    );
+    let out = {
+        use shm_schemas::{run, transport};
+        let cfg = world::Config::preset("table1-row1").unwrap();
+        let plan = env_daemon::RunPlan::new(cfg, &run, 1, 1).unwrap();
+        let meta = run::RunMeta {
+            layout_hash: 12345,
+            ..plan.meta()
+        };
+        let node = transport::node(&run::daemon_node(&run)).unwrap();
+        let service = transport::create_meta(&node, &run, 1).unwrap();
+        let publisher = service
+            .publisher_builder()
+            .initial_max_slice_len(64 * 1024)
+            .create()
+            .unwrap();
+        transport::send_bytes(&publisher, &serde_json::to_vec(&meta).unwrap()).unwrap();
+        let agent =
+            std::path::Path::new(env!("CARGO_BIN_EXE_skyfleet")).with_file_name("agent-worker");
+        let mut child = Command::new(agent)
+            .args(["--run-id", &run, "--shard", "0"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        // As the daemon does: a new subscriber gets the history once the
+        // publisher updates its connections.
+        let t0 = Instant::now();
+        while child.try_wait().unwrap().is_none() && t0.elapsed() < Duration::from_secs(60) {
+            let _ = iceoryx2::port::update_connections::UpdateConnections::update_connections(
+                &publisher,
+            );
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        child.wait_with_output().unwrap()
+    };
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
     assert!(
@@ -816,10 +855,10 @@ fn an_agent_that_reads_nothing_is_named_and_the_run_stops() {
             &[
                 "--action-timeout-ms",
                 timeout,
-                "--agent-arg=--misbehave",
-                "--agent-arg=deaf",
-                "--daemon-arg=--stall-timeout-ms",
-                "--daemon-arg=1500",
+                "--agent-cmd",
+                &rogue_agent("--misbehave deaf"),
+                "--stall-timeout-ms",
+                "1500",
             ],
         )
         .wait_with_output()
@@ -848,12 +887,7 @@ fn a_stopped_agent_is_named_and_the_run_stops() {
         "table1-row6",
         2,
         100_000,
-        &[
-            "--action-timeout-ms",
-            "100",
-            "--daemon-arg=--stall-timeout-ms",
-            "--daemon-arg=1000",
-        ],
+        &["--action-timeout-ms", "100", "--stall-timeout-ms", "1000"],
     );
     let after = Duration::from_millis(500);
     let (pid, stopped_at) =
@@ -1062,12 +1096,7 @@ fn chaos_every_fault_is_noticed_named_and_leaves_nothing() {
             "table1-row6",
             2,
             100_000,
-            &[
-                "--action-timeout-ms",
-                "200",
-                "--daemon-arg=--stall-timeout-ms",
-                "--daemon-arg=1000",
-            ],
+            &["--action-timeout-ms", "200", "--stall-timeout-ms", "1000"],
         );
         let after = Duration::from_millis(200 + draw(1000));
         let shard = draw(2) as u32;

@@ -4,6 +4,7 @@
 //! `DIR/vKKKKK/`, one `world-W.json` a world; the learner adds its own files
 //! to the same folder.
 
+use crate::DaemonError;
 use serde::{Deserialize, Serialize};
 use shm_schemas::training::{checkpoint_folder as folder, checkpoint_world_file as world_file};
 use std::collections::HashMap;
@@ -37,49 +38,61 @@ pub struct WorldState {
 
 /// Writes one world's state (to a temporary name first, so a reader never
 /// sees half a file).
-pub fn save(dir: &Path, version: u64, state: &WorldState) -> Result<(), String> {
+pub fn save(dir: &Path, version: u64, state: &WorldState) -> Result<(), DaemonError> {
     let path = world_file(dir, version, state.world);
-    std::fs::create_dir_all(folder(dir, version))
-        .map_err(|e| format!("creating {}: {e}", folder(dir, version).display()))?;
+    let folder = folder(dir, version);
+    std::fs::create_dir_all(&folder).map_err(|source| DaemonError::Write {
+        path: folder,
+        source,
+    })?;
     let tmp = path.with_extension("json.tmp");
     let text = serde_json::to_string(state).expect("a world state serialises");
-    std::fs::write(&tmp, text).map_err(|e| format!("writing {}: {e}", tmp.display()))?;
-    std::fs::rename(&tmp, &path).map_err(|e| format!("writing {}: {e}", path.display()))
+    std::fs::write(&tmp, text).map_err(|source| DaemonError::Write {
+        path: tmp.clone(),
+        source,
+    })?;
+    std::fs::rename(&tmp, &path).map_err(|source| DaemonError::Write { path, source })
 }
 
 /// Reads the states of worlds `0..worlds` of version `version`'s checkpoint,
 /// each checked against the run's config.
-pub fn load(dir: &Path, version: u64, worlds: u32, config: &Config) -> Result<Resumed, String> {
+pub fn load(
+    dir: &Path,
+    version: u64,
+    worlds: u32,
+    config: &Config,
+) -> Result<Resumed, DaemonError> {
     let mut states = HashMap::new();
     for w in 0..worlds {
         let path = world_file(dir, version, w);
+        let refuse = |why: String| DaemonError::Resume {
+            path: path.clone(),
+            why,
+        };
         let text = std::fs::read_to_string(&path).map_err(|e| {
-            format!(
-                "resuming: {}: {e} (was the checkpoint taken with --envs {worlds}?)",
-                path.display()
-            )
+            refuse(format!(
+                "{e} (was the checkpoint taken with --envs {worlds}?)"
+            ))
         })?;
-        let state: WorldState = serde_json::from_str(&text)
-            .map_err(|e| format!("resuming: {} is not a world state: {e}", path.display()))?;
+        let state: WorldState =
+            serde_json::from_str(&text).map_err(|e| refuse(format!("not a world state: {e}")))?;
         if state.world != w {
-            return Err(format!(
-                "resuming: {} holds world {}",
-                path.display(),
-                state.world
-            ));
+            return Err(refuse(format!("holds world {}", state.world)));
         }
         World::restore(config.clone(), state.snapshot.clone())
-            .map_err(|e| format!("resuming: {}: {e}", path.display()))?;
+            .map_err(|e| refuse(e.to_string()))?;
         states.insert(w, state);
     }
     if folder(dir, version)
         .join(format!("world-{worlds}.json"))
         .exists()
     {
-        return Err(format!(
-            "resuming: {} holds more than {worlds} worlds (was the checkpoint taken with another --envs?)",
-            folder(dir, version).display()
-        ));
+        return Err(DaemonError::Resume {
+            path: folder(dir, version),
+            why: format!(
+                "holds more than {worlds} worlds (was the checkpoint taken with another --envs?)"
+            ),
+        });
     }
     Ok(Resumed {
         version,

@@ -9,8 +9,10 @@
 
 pub mod backpressure;
 pub mod checkpoint;
+mod error;
 pub mod shard;
 
+pub use error::DaemonError;
 use shm_schemas::run::{self, Hello, RunMeta};
 use shm_schemas::transport::{self, Liveness};
 use shm_schemas::{LAYOUT_HASH, ObsLayout, SCHEMA_VERSION};
@@ -42,8 +44,6 @@ pub struct RunPlan {
     /// refused and counted. Empty: any hello of the run is taken.
     pub token: String,
     pub busy_poll: bool,
-    /// Test hook: stamp this layout hash into the metadata and every block.
-    pub pretend_layout_hash: Option<u64>,
     /// A training run: decisions per window (synchronous PPO's batch). The
     /// daemon then plays episodes until the learner's last version.
     pub train_batch: Option<u64>,
@@ -97,7 +97,7 @@ impl RunPlan {
         RunMeta {
             run_id: self.run_id.clone(),
             schema_version: SCHEMA_VERSION,
-            layout_hash: self.pretend_layout_hash.unwrap_or(LAYOUT_HASH),
+            layout_hash: LAYOUT_HASH,
             obs_words: self.layout.words(),
             cap_vehicles: self.layout.capacity.vehicles,
             cap_depots: self.layout.capacity.depots,
@@ -128,7 +128,7 @@ pub struct SharedRun {
     abort: Arc<AtomicBool>,
     /// Each shard's agent's pid, from its hello.
     pub agent_pids: Mutex<Vec<u32>>,
-    reason: Mutex<Option<String>>,
+    reason: Mutex<Option<DaemonError>>,
     /// When the handshake ended and play began.
     started: Mutex<Option<Instant>>,
     /// Training: the open window (= policy version), [`NO_WINDOW`] before the first.
@@ -160,7 +160,8 @@ impl SharedRun {
         }
     }
 
-    pub fn abort(&self, why: String) {
+    /// Stops the run; the first reason given is the one reported.
+    pub fn abort(&self, why: DaemonError) {
         let mut r = self.reason.lock().expect("no thread panics holding it");
         if r.is_none() {
             *r = Some(why);
@@ -188,11 +189,11 @@ impl SharedRun {
         let pids = self.agent_pids.lock().expect("no thread panics holding it");
         pids.get(shard as usize).copied().unwrap_or(0)
     }
-    pub fn reason(&self) -> Option<String> {
+    pub fn take_reason(&self) -> Option<DaemonError> {
         self.reason
             .lock()
             .expect("no thread panics holding it")
-            .clone()
+            .take()
     }
 }
 
@@ -201,21 +202,28 @@ pub type RunResult = shm_schemas::result::RunResult<EvalReport>;
 pub use shm_schemas::result::{Refusal, Rejections};
 
 impl RunPlan {
-    pub fn new(config: Config, run_id: &str, shards: u32, worlds: u32) -> Result<RunPlan, String> {
+    pub fn new(
+        config: Config,
+        run_id: &str,
+        shards: u32,
+        worlds: u32,
+    ) -> Result<RunPlan, DaemonError> {
         if !run::valid_run_id(run_id) {
-            return Err(format!(
-                "run id `{run_id}` must be 1 to 32 characters of [A-Za-z0-9_-]"
-            ));
+            return Err(DaemonError::RunId(run_id.to_string()));
         }
         if shards == 0 || shards > 256 {
-            return Err(format!(
-                "--workers = {shards} is out of range: allowed 1..=256"
-            ));
+            return Err(DaemonError::OutOfRange {
+                flag: "workers",
+                value: shards.into(),
+                allowed: "1..=256".into(),
+            });
         }
         if worlds < shards || worlds > 65_536 {
-            return Err(format!(
-                "--envs = {worlds} is out of range: allowed {shards}..=65536 (at least one world per worker)"
-            ));
+            return Err(DaemonError::OutOfRange {
+                flag: "envs",
+                value: worlds.into(),
+                allowed: format!("{shards}..=65536 (at least one world per worker)"),
+            });
         }
         Ok(RunPlan {
             run_id: run_id.to_string(),
@@ -234,7 +242,6 @@ impl RunPlan {
             )),
             token: String::new(),
             busy_poll: false,
-            pretend_layout_hash: None,
             train_batch: None,
             checkpoint: None,
             resume: None,
@@ -247,7 +254,7 @@ impl RunPlan {
 }
 
 /// Runs the whole plan; `progress(done)` is called as episodes finish.
-pub fn run(plan: &RunPlan, mut progress: impl FnMut(u64)) -> Result<RunResult, String> {
+pub fn run(plan: &RunPlan, mut progress: impl FnMut(u64)) -> Result<RunResult, DaemonError> {
     let node = transport::node(&format!("{}-main", run::daemon_node(&plan.run_id)))?;
     let cleaned = transport::cleanup_dead_nodes(&node);
     if cleaned > 0 {
@@ -259,17 +266,14 @@ pub fn run(plan: &RunPlan, mut progress: impl FnMut(u64)) -> Result<RunResult, S
         .store(plan.first_episode, Ordering::SeqCst);
     let threads = plan.threads.clamp(1, plan.shards);
     shared.threads.store(threads as usize, Ordering::SeqCst);
-    let outcome = std::thread::scope(|scope| -> Result<Vec<shard::ThreadResult>, String> {
+    let outcome = std::thread::scope(|scope| -> Result<Vec<shard::ThreadResult>, DaemonError> {
         let handles: Vec<_> = (0..threads)
             .map(|t| {
                 let shards: Vec<u32> = (0..plan.shards).filter(|s| s % threads == t).collect();
                 let shared = &shared;
+                // A failure is reported through `shared` at once, so the others stop.
                 scope.spawn(move || {
-                    let r = shard::run_thread(plan, shared, shards);
-                    if let Err(e) = &r {
-                        shared.abort(e.clone());
-                    }
-                    r
+                    shard::run_thread(plan, shared, shards).map_err(|e| shared.abort(e))
                 })
             })
             .collect();
@@ -282,8 +286,8 @@ pub fn run(plan: &RunPlan, mut progress: impl FnMut(u64)) -> Result<RunResult, S
             &mut hellos,
             &mut progress,
         );
-        if let Err(e) = &conducted {
-            shared.abort(e.clone());
+        if let Err(e) = conducted {
+            shared.abort(e);
         }
         let mut results = vec![shard::ThreadResult {
             rejections: hellos,
@@ -292,11 +296,11 @@ pub fn run(plan: &RunPlan, mut progress: impl FnMut(u64)) -> Result<RunResult, S
         for h in handles {
             match h.join() {
                 Ok(Ok(r)) => results.push(r),
-                Ok(Err(e)) => shared.abort(e),
-                Err(_) => shared.abort("a daemon thread panicked".into()),
+                Ok(Err(())) => {}
+                Err(_) => shared.abort(DaemonError::Panic("a daemon thread panicked".into())),
             }
         }
-        match shared.reason() {
+        match shared.take_reason() {
             Some(why) => Err(why),
             None => Ok(results),
         }
@@ -333,7 +337,7 @@ pub fn run(plan: &RunPlan, mut progress: impl FnMut(u64)) -> Result<RunResult, S
     }
     if let (Some(path), Some(replay)) = (&plan.record, &mut replay) {
         replay.episodes.sort_by_key(|e| e.episode);
-        replay.write(path)?;
+        replay.write(path).map_err(DaemonError::Replay)?;
     }
     // Metrics over episodes in index order: the same sums, whoever played them.
     episodes.sort_by_key(|(e, _)| *e);
@@ -360,7 +364,7 @@ fn conduct(
     threads: usize,
     hellos_refused: &mut Rejections,
     progress: &mut impl FnMut(u64),
-) -> Result<(), String> {
+) -> Result<(), DaemonError> {
     let agents = plan.shards as usize;
     let meta_service = transport::create_meta(node, &plan.run_id, agents)?;
     // Agents, the launcher and the learner watch it.
@@ -372,7 +376,7 @@ fn conduct(
     )?;
     let mut beats = 0u64;
     let mut last_beat = Instant::now() - Duration::from_secs(1);
-    let mut beat = || -> Result<(), String> {
+    let mut beat = || -> Result<(), DaemonError> {
         if last_beat.elapsed() >= Duration::from_millis(run::HEARTBEAT_MS) {
             last_beat = Instant::now();
             beats += 1;
@@ -393,10 +397,10 @@ fn conduct(
         .create()
         .map_err(transport::ctx("creating the metadata publisher"))?;
 
-    let wait = |what: &str| -> Result<(), String> {
+    let wait = |what: &'static str| -> Result<(), DaemonError> {
         match node.wait(Duration::from_millis(5)) {
             Ok(()) => Ok(()),
-            Err(_) => Err(format!("interrupted (SIGINT or SIGTERM) {what}")),
+            Err(_) => Err(DaemonError::Interrupted(what)),
         }
     };
     let window_service = match plan.train_batch {
@@ -440,10 +444,10 @@ fn conduct(
     while greeter.pids.contains(&0) {
         if t0.elapsed() > plan.hello_timeout {
             let missing: Vec<usize> = (0..agents).filter(|&s| greeter.pids[s] == 0).collect();
-            return Err(format!(
-                "no hello from the agents of shards {missing:?} within {:?}",
-                plan.hello_timeout
-            ));
+            return Err(DaemonError::NoHello {
+                missing,
+                waited: plan.hello_timeout,
+            });
         }
         // New subscribers get the metadata from history once we update.
         let _ =
@@ -495,7 +499,7 @@ fn conduct(
             let was_connecting = matches!(t, Trainer::Connecting { .. });
             if let Err(e) = t.advance(plan, node, shared, threads, w) {
                 let services: Vec<_> = window_service.iter().collect();
-                return Err(readers.stalled(&services).unwrap_or(e));
+                return Err(readers.stalled(&services).map_or(e, DaemonError::Stalled));
             }
             if was_connecting && !matches!(t, Trainer::Connecting { .. }) {
                 watched.push(run::learner_node(&plan.run_id));
@@ -516,11 +520,9 @@ fn conduct(
                         "is gone"
                     };
                     if s == agents {
-                        return Err(format!("the learner {what}; stopping the run"));
+                        return Err(DaemonError::Learner(format!("{what}; stopping the run")));
                     }
-                    return Err(format!(
-                        "the agent of shard {s} {what}; stopping the run (its worlds are not moved to other agents)"
-                    ));
+                    return Err(DaemonError::AgentGone { shard: s, what });
                 }
             }
         }
@@ -541,7 +543,7 @@ struct Greeter<'a> {
 }
 
 impl Greeter<'_> {
-    fn read(&mut self, hellos: &transport::BytesSubscriber) -> Result<(), String> {
+    fn read(&mut self, hellos: &transport::BytesSubscriber) -> Result<(), DaemonError> {
         while let Some(sample) = hellos
             .receive()
             .map_err(transport::ctx("receiving hellos"))?
@@ -553,7 +555,7 @@ impl Greeter<'_> {
 
     /// One hello's bytes: taken, refused and counted, or (a launched agent
     /// of another schema) the end of the run.
-    fn take(&mut self, bytes: &[u8]) -> Result<(), String> {
+    fn take(&mut self, bytes: &[u8]) -> Result<(), DaemonError> {
         use shm_schemas::result::Refusal::BadHello;
         let hello: Hello = match serde_json::from_slice(bytes) {
             Ok(h) => h,
@@ -576,7 +578,7 @@ impl Greeter<'_> {
                 self.refused.refuse(BadHello, format!("{who}: {why}"));
                 return Ok(());
             }
-            return Err(format!("refused: {why}"));
+            return Err(DaemonError::Refused(why));
         }
         let pid = &mut self.pids[hello.shard as usize];
         if *pid != 0 {
@@ -618,7 +620,7 @@ impl Trainer {
         shared: &SharedRun,
         threads: usize,
         window_pub: &transport::WordsPublisher,
-    ) -> Result<(), String> {
+    ) -> Result<(), DaemonError> {
         use shm_schemas::training::{
             WEIGHTS_HEADER_BYTES, WEIGHTS_LAST, WEIGHTS_MAGIC, WeightsHeader, WindowEnd,
         };
@@ -643,11 +645,10 @@ impl Trainer {
                         }
                     }
                     Err(_) if since.elapsed() > plan.hello_timeout => {
-                        return Err(format!(
-                            "no learner opened {} within {:?}",
-                            run::weights_service(&plan.run_id),
-                            plan.hello_timeout
-                        ));
+                        return Err(DaemonError::NoLearner {
+                            service: run::weights_service(&plan.run_id),
+                            waited: plan.hello_timeout,
+                        });
                     }
                     Err(_) => Trainer::Connecting { since },
                 }
@@ -664,14 +665,16 @@ impl Trainer {
                 {
                     let bytes = sample.payload();
                     if bytes.len() < WEIGHTS_HEADER_BYTES {
-                        return Err(
-                            "the learner sent a weights sample shorter than its header".into()
-                        );
+                        return Err(DaemonError::Learner(
+                            "sent a weights sample shorter than its header".into(),
+                        ));
                     }
                     let h: WeightsHeader =
                         bytemuck::pod_read_unaligned(&bytes[..WEIGHTS_HEADER_BYTES]);
                     if h.magic != WEIGHTS_MAGIC {
-                        return Err("the learner sent a weights sample without its magic".into());
+                        return Err(DaemonError::Learner(
+                            "sent a weights sample without its magic".into(),
+                        ));
                     }
                     arrived = Some(h);
                 }
@@ -698,10 +701,10 @@ impl Trainer {
                         }
                     }
                     Some(h) if h.version > next => {
-                        return Err(format!(
-                            "the learner published version {} while window {next} was awaited",
+                        return Err(DaemonError::Learner(format!(
+                            "published version {} while window {next} was awaited",
                             h.version
-                        ));
+                        )));
                     }
                     _ => Trainer::AwaitVersion {
                         weights,
@@ -788,7 +791,10 @@ mod tests {
         }
         assert_eq!((g.pids[0], g.pids[2]), (0, 0));
         let e = g.take(&hello("r", 2, 99, "0123456789abcdef")).unwrap_err();
-        assert!(e.contains("schema version mismatch"), "{e}");
+        assert!(
+            matches!(&e, DaemonError::Refused(why) if why.contains("schema version mismatch")),
+            "{e}"
+        );
         assert_eq!(refused.bad_hello, 5);
     }
 

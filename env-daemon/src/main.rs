@@ -6,7 +6,6 @@ use clap::Parser;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
-use world::Config;
 
 #[derive(Parser)]
 #[command(
@@ -18,10 +17,8 @@ struct Args {
     /// Names every service of the run.
     #[arg(long)]
     run_id: String,
-    #[arg(long, conflicts_with = "config")]
-    preset: Option<String>,
-    #[arg(long)]
-    config: Option<PathBuf>,
+    #[command(flatten)]
+    world: world::cli::WorldChoice,
     /// Shards, one agent each.
     #[arg(long, default_value_t = 1)]
     workers: u32,
@@ -79,19 +76,11 @@ struct Args {
     /// Record every episode's decisions into this replay file.
     #[arg(long, conflicts_with = "train_batch")]
     record: Option<PathBuf>,
-    /// Test hook: announce a different layout hash.
-    #[arg(long, hide = true)]
-    pretend_layout_hash: Option<u64>,
 }
 
 fn main() -> ExitCode {
     let a = Args::parse();
-    let config = match (&a.preset, &a.config) {
-        (Some(p), _) => Config::preset(p),
-        (None, Some(f)) => Config::from_file(f),
-        (None, None) => Config::preset("table1-row2"),
-    };
-    let config = match config {
+    let config = match a.world.load() {
         Ok(c) => c,
         Err(e) => {
             eprintln!("env-daemon: {e}");
@@ -127,7 +116,6 @@ fn main() -> ExitCode {
     // From the environment, not the command line, where any user's `ps` sees it.
     plan.token = shm_schemas::run::run_token_from_env();
     plan.busy_poll = a.busy_poll;
-    plan.pretend_layout_hash = a.pretend_layout_hash;
     plan.batched = a.batched;
     plan.first_episode = a.first_episode;
     plan.snapshot_dir = a.snapshot_dir.clone();

@@ -2,6 +2,7 @@
 //! out and action streams in. A world waits only for its own vehicles'
 //! actions; whichever world is answered first moves on first.
 
+use crate::DaemonError;
 use crate::backpressure::Readers;
 use crate::checkpoint::{self, WorldState};
 use crate::{Refusal, Rejections, RunPlan, SharedRun};
@@ -111,10 +112,10 @@ fn process_stopped(pid: u32) -> bool {
 }
 
 /// A failed send of `shard`'s, in words: the reader that held it, if one did.
-fn explain(readers: &Readers, streams: &[WordsService], shard: u32, e: String) -> String {
+fn explain(readers: &Readers, streams: &[WordsService], shard: u32, e: DaemonError) -> DaemonError {
     let streams: Vec<&WordsService> = streams.iter().collect();
     match readers.stalled(&streams) {
-        Some(why) => format!("shard {shard}: {why}"),
+        Some(why) => DaemonError::ReaderStalled { shard, why },
         None => e,
     }
 }
@@ -141,7 +142,7 @@ pub fn run_thread(
     plan: &RunPlan,
     shared: &SharedRun,
     shards: Vec<u32>,
-) -> Result<ThreadResult, String> {
+) -> Result<ThreadResult, DaemonError> {
     let node = transport::node(&run::daemon_node(&plan.run_id))?;
     let layout: ObsLayout = plan.layout;
     let mut ports = Vec::new();
@@ -300,7 +301,7 @@ pub fn run_thread(
             let mut pending = 0usize;
             let was_waiting = p.awaits_answers();
             for slot in &mut p.slots {
-                let why = |e| explain(&p.readers, &p.streams, p.shard, e);
+                let why = |e: DaemonError| explain(&p.readers, &p.streams, p.shard, e);
                 if slot.ready {
                     slot.ready = false;
                     slot.unsent = advance(plan, shared, slot, p.outcomes.as_ref(), &mut result)
@@ -398,11 +399,11 @@ pub fn run_thread(
             );
             match outcome {
                 Ok(WaitSetRunResult::TerminationRequest) | Ok(WaitSetRunResult::Interrupt) => {
-                    shared.abort("interrupted (SIGINT or SIGTERM)".into());
+                    shared.abort(DaemonError::Interrupted("while playing"));
                     break;
                 }
                 Ok(_) => {}
-                Err(e) => return Err(format!("waiting for actions: {e:?}")),
+                Err(e) => return Err(transport::ctx("waiting for actions")(e).into()),
             }
         }
         let now = Instant::now();
@@ -417,13 +418,11 @@ pub fn run_thread(
                 // (one long forward pass, say) reads what it is sent.
                 && (p.unread > 0 || process_stopped(shared.agent_pid(p.shard)))
             {
-                return Err(format!(
-                    "the agent of shard {} (pid {}) is alive but has answered nothing for {:.1} s \
-                     while its observations waited (hung, or not reading them); stopping the run",
-                    p.shard,
-                    shared.agent_pid(p.shard),
-                    now.duration_since(p.quiet_since).as_secs_f64()
-                ));
+                return Err(DaemonError::AgentHung {
+                    shard: p.shard,
+                    pid: shared.agent_pid(p.shard),
+                    silent: now.duration_since(p.quiet_since),
+                });
             }
             let mut timed_out = false;
             for slot in &mut p.slots {
@@ -458,7 +457,10 @@ pub fn run_thread(
                     let time = slot.world.time();
                     slot.world
                         .apply(&decisions)
-                        .map_err(|e| format!("world {}: {e}", slot.id))?;
+                        .map_err(|e| DaemonError::World {
+                            world: slot.id,
+                            why: e.to_string(),
+                        })?;
                     if let Some(r) = &mut slot.recorder {
                         r.step(time, &decisions);
                     }
@@ -491,7 +493,7 @@ pub fn run_thread(
 
 /// A world's slot: fresh, or as a resumed run's checkpoint left it (at an
 /// active timestep, its deciders' observations not yet sent).
-fn new_slot(plan: &RunPlan, id: u32) -> Result<Slot, String> {
+fn new_slot(plan: &RunPlan, id: u32) -> Result<Slot, DaemonError> {
     let mut slot = Slot {
         id,
         world: World::new(plan.config.clone()),
@@ -509,8 +511,12 @@ fn new_slot(plan: &RunPlan, id: u32) -> Result<Slot, String> {
     let Some(state) = plan.resume.as_ref().and_then(|r| r.worlds.get(&id)) else {
         return Ok(slot);
     };
-    slot.world = World::restore(plan.config.clone(), state.snapshot.clone())
-        .map_err(|e| format!("world {id}: {e}"))?;
+    slot.world = World::restore(plan.config.clone(), state.snapshot.clone()).map_err(|e| {
+        DaemonError::World {
+            world: id,
+            why: e.to_string(),
+        }
+    })?;
     slot.episode = state.episode;
     slot.played = state.played;
     if state.episode.is_some() {
@@ -546,7 +552,7 @@ fn advance(
     slot: &mut Slot,
     outcomes: Option<&WordsPublisher>,
     result: &mut ThreadResult,
-) -> Result<bool, String> {
+) -> Result<bool, DaemonError> {
     loop {
         if slot.episode.is_none() {
             // Training gives each world a fixed series of episodes (w, w + N,
@@ -612,7 +618,7 @@ fn send_episode_end(
     episode: u64,
     slot: u32,
     outcomes: &WordsPublisher,
-) -> Result<(), String> {
+) -> Result<(), DaemonError> {
     let stats = world.stats();
     let n = world.vehicles().len() as u32;
     let records: Vec<EpisodeEnd> = world
@@ -631,7 +637,10 @@ fn send_episode_end(
             n_vehicles: n,
         })
         .collect();
-    transport::send_words(outcomes, bytemuck::cast_slice(&records))
+    Ok(transport::send_words(
+        outcomes,
+        bytemuck::cast_slice(&records),
+    )?)
 }
 
 /// Sends a world's waiting deciders their observations, if the run is not
@@ -646,7 +655,7 @@ fn offer(
     training: Option<&TrainingPorts>,
     window: Option<u64>,
     scratch: &mut ObsScratch,
-) -> Result<usize, String> {
+) -> Result<usize, DaemonError> {
     let version = match (window, plan.train_batch) {
         (None, _) | (_, None) => 0,
         (Some(crate::NO_WINDOW), _) => return Ok(0),
@@ -682,13 +691,10 @@ fn offer(
             .map_err(transport::ctx("loaning an observation"))?;
         let mut sample = sample.write_from_fn(|_| 0u64);
         let bytes: &mut [u8] = bytemuck::cast_slice_mut(sample.payload_mut());
-        let mut writer = ObsWriter::new(&plan.layout, bytes).map_err(|e| e.to_string())?;
+        let mut writer = ObsWriter::new(&plan.layout, bytes)?;
         slot.world.observe(v, &mut writer, scratch);
         let (header, _) = writer.sections();
         header.policy_version = version;
-        if let Some(h) = plan.pretend_layout_hash {
-            header.layout_hash = h;
-        }
         sample
             .send()
             .map_err(transport::ctx("sending an observation"))?;
@@ -710,7 +716,7 @@ fn offer_batch(
     obs: &WordsPublisher,
     pending: usize,
     scratch: &mut ObsScratch,
-) -> Result<usize, String> {
+) -> Result<usize, DaemonError> {
     let words = plan.layout.words();
     let sample = obs
         .loan_slice_uninit(pending * words)
@@ -725,12 +731,8 @@ fn offer_batch(
             let block = blocks
                 .next()
                 .expect("the batch holds every pending decider");
-            let mut writer = ObsWriter::new(&plan.layout, bytemuck::cast_slice_mut(block))
-                .map_err(|e| e.to_string())?;
+            let mut writer = ObsWriter::new(&plan.layout, bytemuck::cast_slice_mut(block))?;
             slot.world.observe(o.vehicle, &mut writer, scratch);
-            if let Some(h) = plan.pretend_layout_hash {
-                writer.sections().0.layout_hash = h;
-            }
             o.decision = slot.world.vehicles()[o.vehicle as usize].decisions;
         }
         slot.answered = 0;
@@ -745,13 +747,13 @@ fn offer_batch(
 
 /// The world's state as `world-W.json` in `dir`, whole or not at all
 /// (written aside, then renamed).
-fn write_state(dir: &std::path::Path, slot: &Slot) -> Result<(), String> {
+fn write_state(dir: &std::path::Path, slot: &Slot) -> Result<(), DaemonError> {
     let path = dir.join(format!("world-{}.json", slot.id));
     let aside = dir.join(format!(".world-{}.json.part", slot.id));
     let text = serde_json::to_string(&slot.world.snapshot()).expect("a snapshot serialises");
     std::fs::write(&aside, text)
         .and_then(|_| std::fs::rename(&aside, &path))
-        .map_err(|e| format!("writing {}: {e}", path.display()))
+        .map_err(|source| DaemonError::Write { path, source })
 }
 
 /// Every vehicle's observation at the window's boundary, its `prev_reward`
@@ -762,14 +764,14 @@ fn send_boundary(
     boundary: &WordsPublisher,
     window: u64,
     scratch: &mut ObsScratch,
-) -> Result<(), String> {
+) -> Result<(), DaemonError> {
     for v in 0..slot.world.vehicles().len() {
         let sample = boundary
             .loan_slice_uninit(plan.layout.words())
             .map_err(transport::ctx("loaning a boundary observation"))?;
         let mut sample = sample.write_from_fn(|_| 0u64);
         let bytes: &mut [u8] = bytemuck::cast_slice_mut(sample.payload_mut());
-        let mut writer = ObsWriter::new(&plan.layout, bytes).map_err(|e| e.to_string())?;
+        let mut writer = ObsWriter::new(&plan.layout, bytes)?;
         slot.world.observe(v as VehicleId, &mut writer, scratch);
         let (header, _) = writer.sections();
         header.flags |= FLAG_BOUNDARY;
@@ -790,7 +792,7 @@ fn receive_actions(
     shared: &SharedRun,
     p: &mut ShardPorts,
     rej: &mut Rejections,
-) -> Result<bool, String> {
+) -> Result<bool, DaemonError> {
     let mut heard = false;
     while let Some(sample) = p
         .actions

@@ -10,7 +10,8 @@ use shm_schemas::training::{
     EPISODE_END_WORDS, EpisodeEnd, WEIGHTS_HEADER_BYTES, WindowEnd, encode_weights,
 };
 use shm_schemas::transport::{
-    self, BytesPublisher, BytesService, Ipc, Liveness, WordsService, WordsSubscriber,
+    self, BytesPublisher, BytesService, Ipc, Liveness, TransportError, WordsService,
+    WordsSubscriber,
 };
 use shm_schemas::{ActionRecord, LAYOUT_HASH, ObsReader, SCHEMA_VERSION};
 use std::time::{Duration, Instant};
@@ -45,8 +46,11 @@ pub struct Source {
 /// Why the learner cannot go on.
 #[derive(Debug, thiserror::Error)]
 pub enum SourceError {
+    #[error(transparent)]
+    Transport(#[from] TransportError),
+    /// The daemon broke the protocol.
     #[error("{0}")]
-    Transport(String),
+    Protocol(String),
     #[error("the daemon is gone while window {0} was being collected")]
     DaemonGone(u64),
     #[error("interrupted (SIGINT or SIGTERM)")]
@@ -57,36 +61,7 @@ pub enum SourceError {
 
 impl From<String> for SourceError {
     fn from(s: String) -> SourceError {
-        SourceError::Transport(s)
-    }
-}
-
-fn read_meta(node: &Node<Ipc>, run_id: &str) -> Result<RunMeta, SourceError> {
-    let daemon = [run::daemon_node(run_id)];
-    let service = transport::open_bytes_waiting(
-        node,
-        &run::meta_service(run_id),
-        Duration::from_secs(60),
-        || transport::liveness(&daemon)[0] == Liveness::Alive,
-    )?;
-    let sub = service
-        .subscriber_builder()
-        .create()
-        .map_err(transport::ctx("metadata subscriber"))?;
-    let t0 = Instant::now();
-    loop {
-        if let Some(sample) = sub.receive().map_err(transport::ctx("reading metadata"))? {
-            return serde_json::from_slice(sample.payload())
-                .map_err(|e| SourceError::Transport(format!("metadata is not valid JSON: {e}")));
-        }
-        if t0.elapsed() > Duration::from_millis(run::HELLO_TIMEOUT_MS) {
-            return Err(SourceError::Transport(format!(
-                "no metadata within {} ms",
-                run::HELLO_TIMEOUT_MS
-            )));
-        }
-        node.wait(Duration::from_millis(5))
-            .map_err(|_| SourceError::Interrupted)?;
+        SourceError::Protocol(s)
     }
 }
 
@@ -95,7 +70,11 @@ impl Source {
     /// `n_params` parameters.
     pub fn join(run_id: &str, n_params: usize) -> Result<Source, SourceError> {
         let node = transport::node(&run::learner_node(run_id))?;
-        let meta = read_meta(&node, run_id)?;
+        // Started after the daemon: its leaving ends the wait.
+        let daemon = [run::daemon_node(run_id)];
+        let meta = transport::read_meta_while(&node, run_id, Duration::from_secs(60), || {
+            transport::liveness(&daemon)[0] == Liveness::Alive
+        })?;
         if let Some(why) = run::check_schema(
             SCHEMA_VERSION,
             LAYOUT_HASH,
@@ -115,7 +94,7 @@ impl Source {
         }
         let mut services = Vec::new();
         let mut shards = Vec::new();
-        let sub = |s: &WordsService| -> Result<WordsSubscriber, String> {
+        let sub = |s: &WordsService| -> Result<WordsSubscriber, TransportError> {
             s.subscriber_builder()
                 .create()
                 .map_err(transport::ctx("a learner subscriber"))
@@ -163,12 +142,12 @@ impl Source {
         version: u64,
         flags: u32,
         params: &[f32],
-    ) -> Result<(), String> {
+    ) -> Result<(), TransportError> {
         transport::send_bytes(&self.weights, &encode_weights(arch, version, flags, params))
     }
 
     /// Moves everything waiting in the streams into `data`.
-    fn drain(&mut self, data: &mut WindowData) -> Result<(), String> {
+    fn drain(&mut self, data: &mut WindowData) -> Result<(), TransportError> {
         let r = &mut self.received;
         for s in &self.shards {
             while let Some(sample) = s
@@ -257,7 +236,7 @@ impl Source {
                 let end: WindowEnd =
                     bytemuck::pod_read_unaligned(bytemuck::cast_slice(sample.payload()));
                 if end.version != version {
-                    return Err(SourceError::Transport(format!(
+                    return Err(SourceError::Protocol(format!(
                         "the daemon closed window {} while {version} was open",
                         end.version
                     )));

@@ -16,7 +16,7 @@ pub mod weights;
 
 pub use batch::GraphBatch;
 pub use nets::{Architecture, PolicyNet, PolicyOutput};
-pub use registry::PolicyName;
+pub use registry::{NetArgs, PolicyName};
 
 use burn::module::Module;
 use burn::tensor::Device;

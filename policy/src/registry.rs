@@ -4,7 +4,7 @@
 
 use crate::{Architecture, NetPolicy, device};
 use clap::builder::PossibleValue;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::LazyLock;
 use world::Policy;
 
@@ -89,6 +89,65 @@ impl PolicyName {
                 .posg(weights, device_name, init_seed)
                 .map(world::Controller::Posg),
         }
+    }
+}
+
+/// How a network policy is made, as every binary's command line says it
+/// (flattened into skyfleet's commands and agent-worker).
+#[derive(clap::Args, Clone, Debug)]
+pub struct NetArgs {
+    /// Weights for a network policy (burn's record file); without, a seeded random initialisation.
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// Where a network runs: cpu (burn's flex backend) | wgpu.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Seed of a network's random initialisation (without --weights).
+    #[arg(long, default_value_t = 0)]
+    pub init_seed: u64,
+}
+
+impl Default for NetArgs {
+    fn default() -> NetArgs {
+        NetArgs {
+            weights: None,
+            device: "cpu".into(),
+            init_seed: 0,
+        }
+    }
+}
+
+impl NetArgs {
+    /// The controller for `name`: ODLA, a baseline, or a network.
+    pub fn controller(&self, name: PolicyName) -> Result<world::Controller, String> {
+        name.controller(self.weights.as_deref(), &self.device, self.init_seed)
+    }
+
+    /// The policy `name` as an agent plays it.
+    pub fn posg(&self, name: PolicyName) -> Result<Box<dyn Policy>, String> {
+        name.posg(self.weights.as_deref(), &self.device, self.init_seed)
+    }
+
+    /// The network `arch` itself (its weights can be swapped later).
+    pub fn network(&self, arch: Architecture) -> Result<NetPolicy, String> {
+        NetPolicy::new(
+            arch,
+            self.weights.as_deref(),
+            device(&self.device)?,
+            self.init_seed,
+        )
+        .map_err(|e| e.to_string())
+    }
+
+    /// The same arguments for another binary (agent-worker).
+    pub fn as_args(&self) -> Vec<String> {
+        let mut args = Vec::new();
+        if let Some(w) = &self.weights {
+            args.extend(["--weights".to_string(), w.display().to_string()]);
+        }
+        args.extend(["--device".to_string(), self.device.clone()]);
+        args.extend(["--init-seed".to_string(), self.init_seed.to_string()]);
+        args
     }
 }
 

@@ -87,9 +87,8 @@ where
     // threads the others; with two cores, part 1 is always the helper's,
     // so each part's tensors stay in one core's cache from one update to
     // the next. No thread waits on another pool's work while it has its own
-    // part to run: rayon's waiting yields the processor in a loop, and the
-    // earlier form (every part handed from a pool thread to a one-thread
-    // pool) made some 230 context switches an update, against 10 now.
+    // part to run: rayon's waiting yields the processor in a loop, a
+    // context switch each time (docs/PERFORMANCE.md has the counts).
     let pool = helpers();
     let threads = pool.current_num_threads() + 1;
     let mut done: Vec<Option<(GradientsParams, X)>> = (0..parts.len()).map(|_| None).collect();

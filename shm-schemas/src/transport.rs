@@ -23,17 +23,58 @@ pub type BytesSubscriber = Subscriber<Ipc, [u8], ()>;
 pub type EventListener = Listener<Ipc>;
 pub type EventNotifier = Notifier<Ipc>;
 
-/// Turns any iceoryx2 error into a sentence naming what failed.
-pub fn ctx<E: std::fmt::Debug>(what: impl std::fmt::Display) -> impl FnOnce(E) -> String {
-    move |e| format!("{what}: {e:?}")
+/// What went wrong in the shared-memory transport.
+#[derive(Debug, thiserror::Error)]
+pub enum TransportError {
+    /// An iceoryx2 call failed: what was being done, and iceoryx2's error.
+    #[error("{what}: {detail}")]
+    Ipc { what: String, detail: String },
+    /// SIGINT or SIGTERM ended a wait.
+    #[error("interrupted (SIGINT or SIGTERM)")]
+    Interrupted,
+    /// A service another process creates did not appear in time.
+    #[error("{cause} (waited {waited:?})")]
+    NotInTime {
+        #[source]
+        cause: Box<TransportError>,
+        waited: std::time::Duration,
+    },
+    /// A service another process creates will not appear: that process is gone.
+    #[error("{cause}: its creator is gone")]
+    CreatorGone {
+        #[source]
+        cause: Box<TransportError>,
+    },
+    #[error("no metadata on {service} within {waited:?}")]
+    NoMeta {
+        service: String,
+        waited: std::time::Duration,
+    },
+    #[error("metadata is not valid JSON: {0}")]
+    BadMeta(#[from] serde_json::Error),
 }
 
-fn service_name(name: &str) -> Result<ServiceName, String> {
+/// The binaries report errors as sentences.
+impl From<TransportError> for String {
+    fn from(e: TransportError) -> String {
+        e.to_string()
+    }
+}
+
+/// Turns any iceoryx2 error into a [`TransportError`] naming what failed.
+pub fn ctx<E: std::fmt::Debug>(what: impl std::fmt::Display) -> impl FnOnce(E) -> TransportError {
+    move |e| TransportError::Ipc {
+        what: what.to_string(),
+        detail: format!("{e:?}"),
+    }
+}
+
+fn service_name(name: &str) -> Result<ServiceName, TransportError> {
     ServiceName::new(name).map_err(ctx(format!("service name {name}")))
 }
 
 /// A node named `name`; SIGINT and SIGTERM end its waits instead of the process.
-pub fn node(name: &str) -> Result<Node<Ipc>, String> {
+pub fn node(name: &str) -> Result<Node<Ipc>, TransportError> {
     // iceoryx2 warns that it runs on its default config; only errors matter here.
     set_log_level_from_env_or(LogLevel::Error);
     let node_name = NodeName::new(name).map_err(ctx(format!("node name {name}")))?;
@@ -139,7 +180,11 @@ struct WordsLimits {
     subscribers: usize,
 }
 
-fn create_words(node: &Node<Ipc>, name: &str, l: WordsLimits) -> Result<WordsService, String> {
+fn create_words(
+    node: &Node<Ipc>,
+    name: &str,
+    l: WordsLimits,
+) -> Result<WordsService, TransportError> {
     node.service_builder(&service_name(name)?)
         .publish_subscribe::<[u64]>()
         .enable_safe_overflow(l.safe_overflow)
@@ -162,7 +207,7 @@ pub fn create_obs(
     shard: u32,
     s: ShardSizes,
     readers: usize,
-) -> Result<WordsService, String> {
+) -> Result<WordsService, TransportError> {
     let name = run::obs_service(run_id, shard);
     let limits = WordsLimits {
         safe_overflow: false,
@@ -181,7 +226,7 @@ pub fn create_obs_batched(
     node: &Node<Ipc>,
     run_id: &str,
     shard: u32,
-) -> Result<WordsService, String> {
+) -> Result<WordsService, TransportError> {
     let name = run::obs_service(run_id, shard);
     let limits = WordsLimits {
         safe_overflow: false,
@@ -204,7 +249,7 @@ pub fn obs_batch_publisher(
     service: &WordsService,
     s: ShardSizes,
     on_full: impl BackpressureFn + 'static,
-) -> Result<WordsPublisher, String> {
+) -> Result<WordsPublisher, TransportError> {
     service
         .publisher_builder()
         .initial_max_slice_len(s.obs_words * s.max_outstanding)
@@ -220,7 +265,7 @@ pub fn obs_publisher(
     service: &WordsService,
     s: ShardSizes,
     on_full: impl BackpressureFn + 'static,
-) -> Result<WordsPublisher, String> {
+) -> Result<WordsPublisher, TransportError> {
     service
         .publisher_builder()
         .initial_max_slice_len(s.obs_words)
@@ -239,7 +284,7 @@ pub fn create_actions(
     run_id: &str,
     shard: u32,
     s: ShardSizes,
-) -> Result<WordsService, String> {
+) -> Result<WordsService, TransportError> {
     let name = run::actions_service(run_id, shard);
     let limits = WordsLimits {
         safe_overflow: true,
@@ -254,7 +299,11 @@ pub fn create_actions(
 /// A training stream from the daemon to the learner (`boundary`,
 /// `outcomes`, `window`): nothing may be lost, so a full buffer makes the
 /// daemon wait. One reader (the learner, or a batched run's agent).
-pub fn create_stream(node: &Node<Ipc>, name: &str, buffer: usize) -> Result<WordsService, String> {
+pub fn create_stream(
+    node: &Node<Ipc>,
+    name: &str,
+    buffer: usize,
+) -> Result<WordsService, TransportError> {
     let limits = WordsLimits {
         safe_overflow: false,
         buffer: buffer.max(1),
@@ -270,7 +319,7 @@ pub fn stream_publisher(
     service: &WordsService,
     max_words: usize,
     on_full: impl BackpressureFn + 'static,
-) -> Result<WordsPublisher, String> {
+) -> Result<WordsPublisher, TransportError> {
     service
         .publisher_builder()
         .initial_max_slice_len(max_words.max(1))
@@ -283,7 +332,7 @@ pub fn stream_publisher(
 }
 
 /// Sends `words` as one sample.
-pub fn send_words(publisher: &WordsPublisher, words: &[u64]) -> Result<(), String> {
+pub fn send_words(publisher: &WordsPublisher, words: &[u64]) -> Result<(), TransportError> {
     let sample = publisher
         .loan_slice_uninit(words.len())
         .map_err(ctx("loaning a sample"))?;
@@ -297,7 +346,7 @@ pub fn create_weights(
     node: &Node<Ipc>,
     run_id: &str,
     readers: usize,
-) -> Result<BytesService, String> {
+) -> Result<BytesService, TransportError> {
     let name = run::weights_service(run_id);
     node.service_builder(&service_name(&name)?)
         .publish_subscribe::<[u8]>()
@@ -318,23 +367,28 @@ pub fn open_bytes_waiting(
     name: &str,
     deadline: std::time::Duration,
     alive: impl Fn() -> bool,
-) -> Result<BytesService, String> {
+) -> Result<BytesService, TransportError> {
     let t0 = std::time::Instant::now();
     loop {
         match open_bytes(node, name) {
             Ok(s) => return Ok(s),
-            Err(e) if t0.elapsed() > deadline => return Err(format!("{e} (waited {deadline:?})")),
+            Err(e) if t0.elapsed() > deadline => {
+                return Err(TransportError::NotInTime {
+                    cause: Box::new(e),
+                    waited: deadline,
+                });
+            }
             Err(e) if t0.elapsed() > std::time::Duration::from_secs(1) && !alive() => {
-                return Err(format!("{e}: its creator is gone"));
+                return Err(TransportError::CreatorGone { cause: Box::new(e) });
             }
             Err(_) => node
                 .wait(std::time::Duration::from_millis(5))
-                .map_err(|_| "interrupted (SIGINT or SIGTERM)".to_string())?,
+                .map_err(|_| TransportError::Interrupted)?,
         }
     }
 }
 
-pub fn open_words(node: &Node<Ipc>, name: &str) -> Result<WordsService, String> {
+pub fn open_words(node: &Node<Ipc>, name: &str) -> Result<WordsService, TransportError> {
     node.service_builder(&service_name(name)?)
         .publish_subscribe::<[u64]>()
         .open()
@@ -342,7 +396,7 @@ pub fn open_words(node: &Node<Ipc>, name: &str) -> Result<WordsService, String> 
 }
 
 /// An event service between the daemon and one shard's agent.
-pub fn create_event(node: &Node<Ipc>, name: &str) -> Result<EventService, String> {
+pub fn create_event(node: &Node<Ipc>, name: &str) -> Result<EventService, TransportError> {
     node.service_builder(&service_name(name)?)
         .event()
         .max_notifiers(4)
@@ -352,7 +406,7 @@ pub fn create_event(node: &Node<Ipc>, name: &str) -> Result<EventService, String
         .map_err(ctx(format!("creating {name}")))
 }
 
-pub fn open_event(node: &Node<Ipc>, name: &str) -> Result<EventService, String> {
+pub fn open_event(node: &Node<Ipc>, name: &str) -> Result<EventService, TransportError> {
     node.service_builder(&service_name(name)?)
         .event()
         .open()
@@ -360,7 +414,11 @@ pub fn open_event(node: &Node<Ipc>, name: &str) -> Result<EventService, String> 
 }
 
 /// The run's metadata (history 1, so a late joiner still reads it).
-pub fn create_meta(node: &Node<Ipc>, run_id: &str, agents: usize) -> Result<BytesService, String> {
+pub fn create_meta(
+    node: &Node<Ipc>,
+    run_id: &str,
+    agents: usize,
+) -> Result<BytesService, TransportError> {
     let name = run::meta_service(run_id);
     node.service_builder(&service_name(&name)?)
         .publish_subscribe::<[u8]>()
@@ -378,7 +436,7 @@ pub fn create_heartbeat(
     node: &Node<Ipc>,
     run_id: &str,
     readers: usize,
-) -> Result<WordsService, String> {
+) -> Result<WordsService, TransportError> {
     let name = run::heartbeat_service(run_id);
     let limits = WordsLimits {
         safe_overflow: true,
@@ -400,7 +458,7 @@ pub struct Heartbeat {
 
 impl Heartbeat {
     /// Opens run `run_id`'s heartbeat (it exists once the metadata is out).
-    pub fn open(node: &Node<Ipc>, run_id: &str) -> Result<Heartbeat, String> {
+    pub fn open(node: &Node<Ipc>, run_id: &str) -> Result<Heartbeat, TransportError> {
         let service = open_words(node, &run::heartbeat_service(run_id))?;
         let subscriber = service
             .subscriber_builder()
@@ -441,7 +499,11 @@ impl Heartbeat {
 
 /// Agents' hellos, one publisher each; one subscriber, the daemon, so no
 /// other process reads a hello (and the run token in it).
-pub fn create_hello(node: &Node<Ipc>, run_id: &str, agents: usize) -> Result<BytesService, String> {
+pub fn create_hello(
+    node: &Node<Ipc>,
+    run_id: &str,
+    agents: usize,
+) -> Result<BytesService, TransportError> {
     let name = run::hello_service(run_id);
     node.service_builder(&service_name(&name)?)
         .publish_subscribe::<[u8]>()
@@ -453,7 +515,7 @@ pub fn create_hello(node: &Node<Ipc>, run_id: &str, agents: usize) -> Result<Byt
         .map_err(ctx(format!("creating {name}")))
 }
 
-pub fn open_bytes(node: &Node<Ipc>, name: &str) -> Result<BytesService, String> {
+pub fn open_bytes(node: &Node<Ipc>, name: &str) -> Result<BytesService, TransportError> {
     node.service_builder(&service_name(name)?)
         .publish_subscribe::<[u8]>()
         .open()
@@ -461,7 +523,7 @@ pub fn open_bytes(node: &Node<Ipc>, name: &str) -> Result<BytesService, String> 
 }
 
 /// Sends `bytes` as one sample.
-pub fn send_bytes(publisher: &BytesPublisher, bytes: &[u8]) -> Result<(), String> {
+pub fn send_bytes(publisher: &BytesPublisher, bytes: &[u8]) -> Result<(), TransportError> {
     let sample = publisher
         .loan_slice_uninit(bytes.len())
         .map_err(ctx("loaning a sample"))?;
@@ -493,33 +555,37 @@ pub fn read_meta(
     node: &Node<Ipc>,
     run_id: &str,
     timeout: std::time::Duration,
-) -> Result<run::RunMeta, String> {
+) -> Result<run::RunMeta, TransportError> {
+    read_meta_while(node, run_id, timeout, || true)
+}
+
+/// [`read_meta`], giving up early once `alive()` says the daemon is gone
+/// (the learner, started after the daemon, knows it should be there).
+pub fn read_meta_while(
+    node: &Node<Ipc>,
+    run_id: &str,
+    timeout: std::time::Duration,
+    alive: impl Fn() -> bool,
+) -> Result<run::RunMeta, TransportError> {
     let t0 = std::time::Instant::now();
     let name = run::meta_service(run_id);
-    let pause = |ms| {
-        node.wait(std::time::Duration::from_millis(ms))
-            .map_err(|_| "interrupted (SIGINT or SIGTERM)".to_string())
-    };
-    let service = loop {
-        match open_bytes(node, &name) {
-            Ok(s) => break s,
-            Err(e) if t0.elapsed() > timeout => return Err(e),
-            Err(_) => pause(10)?,
-        }
-    };
+    let service = open_bytes_waiting(node, &name, timeout, alive)?;
     let sub = service
         .subscriber_builder()
         .create()
         .map_err(ctx("metadata subscriber"))?;
     loop {
         if let Some(sample) = sub.receive().map_err(ctx("reading metadata"))? {
-            return serde_json::from_slice(sample.payload())
-                .map_err(|e| format!("metadata is not valid JSON: {e}"));
+            return Ok(serde_json::from_slice(sample.payload())?);
         }
         if t0.elapsed() > timeout {
-            return Err(format!("no metadata on {name} within {timeout:?}"));
+            return Err(TransportError::NoMeta {
+                service: name,
+                waited: timeout,
+            });
         }
-        pause(5)?;
+        node.wait(std::time::Duration::from_millis(5))
+            .map_err(|_| TransportError::Interrupted)?;
     }
 }
 
@@ -528,7 +594,7 @@ pub fn read_meta(
 pub fn send_hello(
     node: &Node<Ipc>,
     hello: &run::Hello,
-) -> Result<(BytesService, BytesPublisher), String> {
+) -> Result<(BytesService, BytesPublisher), TransportError> {
     let service = open_bytes(node, &run::hello_service(&hello.run_id))?;
     let publisher = service
         .publisher_builder()

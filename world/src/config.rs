@@ -158,6 +158,8 @@ pub enum ConfigError {
     UnknownPreset { name: String, known: String },
     #[error("config file {path}: {message}")]
     File { path: String, message: String },
+    #[error("no world named: give --preset NAME or --config FILE")]
+    Missing,
 }
 
 /// Every preset, by name, with its TOML text (also in `world/presets/`).

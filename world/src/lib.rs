@@ -7,6 +7,7 @@
 //! world; [`eval`] drives that loop in-process.
 
 pub mod baselines;
+pub mod cli;
 pub mod config;
 pub mod eval;
 pub mod keyed;

@@ -1,0 +1,327 @@
+//! agent-worker: the policy side of a multi-process rollout. It reads the
+//! run's metadata and checks the schema, greets the daemon, then, each time
+//! its shard's observations are ready, reads every pending one in place,
+//! decides for all of them in one batch and sends one batch of actions back.
+//!
+//! A library beside the binary so that a test agent can wrap the same loop
+//! ([`Tamper`]; `examples/rogue-agent.rs`) while the shipped agent carries
+//! no test hook.
+
+use iceoryx2::prelude::*;
+use shm_schemas::run::{self, ACTION_WORDS, EVENT_ACTIONS_READY, EVENT_STOP, Hello, RunMeta};
+use shm_schemas::transport::{self, Liveness};
+use shm_schemas::{ActionRecord, LAYOUT_HASH, ObsReader, SCHEMA_VERSION};
+use std::time::{Duration, Instant};
+use world::{ActionChoice, decision_key};
+
+/// Which shard of which run, and the policy that plays it.
+#[derive(clap::Args, Clone, Debug)]
+pub struct WorkerArgs {
+    #[arg(long)]
+    pub run_id: String,
+    #[arg(long)]
+    pub shard: u32,
+    #[arg(long, value_enum, default_value = "greedy")]
+    pub policy: policy::PolicyName,
+    #[command(flatten)]
+    pub net: policy::NetArgs,
+    /// Spin instead of sleeping on events (benchmarks only).
+    #[arg(long)]
+    pub busy_poll: bool,
+}
+
+/// What a wrapping agent may change of what [`serve`] says. The shipped
+/// agent plays [`Honest`], whose calls compile to nothing.
+pub trait Tamper {
+    /// The hello, before it is sent.
+    fn hello(&mut self, _hello: &mut Hello) {}
+    /// Called once the hello is out, before the first observation is read.
+    fn greeted(&mut self, _node: &Node<transport::Ipc>) -> Result<(), String> {
+        Ok(())
+    }
+    /// A batch of actions, before it is sent.
+    fn actions(&mut self, _records: &mut Vec<ActionRecord>, _meta: &RunMeta) {}
+}
+
+/// Changes nothing.
+pub struct Honest;
+
+impl Tamper for Honest {}
+
+/// A network whose weights can change (a new policy version), or any other policy.
+// One value per process: its size does not matter.
+#[allow(clippy::large_enum_variant)]
+enum Acting {
+    Net(policy::NetPolicy),
+    Fixed(Box<dyn world::Policy>),
+}
+
+impl Acting {
+    fn new(args: &WorkerArgs) -> Result<Acting, String> {
+        match args.policy.architecture() {
+            Some(arch) => args.net.network(arch).map(Acting::Net),
+            None => args.net.posg(args.policy).map(Acting::Fixed),
+        }
+    }
+    fn policy(&mut self) -> &mut dyn world::Policy {
+        match self {
+            Acting::Net(n) => n,
+            Acting::Fixed(p) => p.as_mut(),
+        }
+    }
+}
+
+/// In a training run: the learner's weights, swapped in as each
+/// observation asks for its version.
+struct WeightsFollower {
+    _service: transport::BytesService,
+    sub: transport::BytesSubscriber,
+    learner: [String; 1],
+    version: Option<u64>,
+}
+
+impl WeightsFollower {
+    fn open(node: &Node<transport::Ipc>, run_id: &str) -> Result<WeightsFollower, String> {
+        let learner = [run::learner_node(run_id)];
+        let service = transport::open_bytes_waiting(
+            node,
+            &run::weights_service(run_id),
+            Duration::from_secs(60),
+            || transport::liveness(&learner)[0] == Liveness::Alive,
+        )?;
+        let sub = service
+            .subscriber_builder()
+            .create()
+            .map_err(transport::ctx("weights subscriber"))?;
+        Ok(WeightsFollower {
+            _service: service,
+            sub,
+            learner,
+            version: None,
+        })
+    }
+
+    /// Makes `net` version `wanted`, waiting for the learner to publish it.
+    fn ensure(
+        &mut self,
+        node: &Node<transport::Ipc>,
+        net: &mut policy::NetPolicy,
+        wanted: u64,
+    ) -> Result<(), String> {
+        let t0 = Instant::now();
+        let mut last_look = Instant::now();
+        while self.version != Some(wanted) {
+            if let Some(sample) = self
+                .sub
+                .receive()
+                .map_err(transport::ctx("receiving weights"))?
+            {
+                let (h, flat) = shm_schemas::training::decode_weights(sample.payload())
+                    .map_err(|e| format!("the learner's weights: {e}"))?;
+                if h.version > wanted {
+                    return Err(format!(
+                        "observations ask for policy version {wanted}, the learner is at {}",
+                        h.version
+                    ));
+                }
+                if h.version == wanted {
+                    net.load_flat(h.arch, &flat)?;
+                    self.version = Some(wanted);
+                }
+                continue;
+            }
+            if last_look.elapsed() > Duration::from_millis(250) {
+                last_look = Instant::now();
+                if transport::liveness(&self.learner)[0] != Liveness::Alive {
+                    return Err(format!(
+                        "the learner is gone while version {wanted} was awaited"
+                    ));
+                }
+            }
+            if t0.elapsed() > Duration::from_secs(120) {
+                return Err(format!("policy version {wanted} did not come within 120 s"));
+            }
+            node.wait(Duration::from_micros(200))
+                .map_err(|_| "interrupted (SIGINT or SIGTERM)".to_string())?;
+        }
+        Ok(())
+    }
+}
+
+/// Plays `args.shard` of run `args.run_id` until the daemon says stop;
+/// returns the decisions answered.
+pub fn serve(args: &WorkerArgs, tamper: &mut impl Tamper) -> Result<u64, String> {
+    let mut acting = Acting::new(args)?;
+    let node = transport::node(&run::agent_node(&args.run_id, args.shard))?;
+    let meta = transport::read_meta(
+        &node,
+        &args.run_id,
+        Duration::from_millis(run::HELLO_TIMEOUT_MS),
+    )?;
+    let mut follower = if meta.trains {
+        if !matches!(acting, Acting::Net(_)) {
+            return Err(format!(
+                "run {} trains a network, but this agent plays `{}`",
+                meta.run_id, args.policy
+            ));
+        }
+        Some(WeightsFollower::open(&node, &args.run_id)?)
+    } else {
+        None
+    };
+    if let Some(why) = run::check_schema(
+        SCHEMA_VERSION,
+        LAYOUT_HASH,
+        meta.schema_version,
+        meta.layout_hash,
+    ) {
+        return Err(format!("refused to join run {}: {why}", meta.run_id));
+    }
+    if args.shard >= meta.shards {
+        return Err(format!(
+            "shard {} does not exist: the run has {} shards",
+            args.shard, meta.shards
+        ));
+    }
+    let obs = transport::open_words(&node, &run::obs_service(&args.run_id, args.shard))?;
+    let actions = transport::open_words(&node, &run::actions_service(&args.run_id, args.shard))?;
+    let obs_ready = transport::open_event(&node, &run::obs_ready_event(&args.run_id, args.shard))?;
+    let actions_ready =
+        transport::open_event(&node, &run::actions_ready_event(&args.run_id, args.shard))?;
+    let sub = obs
+        .subscriber_builder()
+        .create()
+        .map_err(transport::ctx("observation subscriber"))?;
+    let max_batch = obs.static_config().subscriber_max_borrowed_samples();
+    let publisher = actions
+        .publisher_builder()
+        .initial_max_slice_len(max_batch * ACTION_WORDS)
+        .allocation_strategy(AllocationStrategy::PowerOfTwo)
+        .create()
+        .map_err(transport::ctx("action publisher"))?;
+    let listener = obs_ready
+        .listener_builder()
+        .create()
+        .map_err(transport::ctx("obs-ready listener"))?;
+    let notifier = actions_ready
+        .notifier_builder()
+        .create()
+        .map_err(transport::ctx("actions-ready notifier"))?;
+
+    let agent = format!("agent-worker {}", args.policy);
+    let mut hello = Hello::new(&args.run_id, args.shard, &agent);
+    tamper.hello(&mut hello);
+    let _hello = transport::send_hello(&node, &hello)?;
+    tamper.greeted(&node)?;
+
+    let daemon = [run::daemon_node(&args.run_id)];
+    let mut heartbeat = transport::Heartbeat::open(&node, &args.run_id)?;
+    let mut last_check = Instant::now();
+    let mut decisions = 0u64;
+    let mut samples = Vec::with_capacity(max_batch);
+    let mut draws = Vec::with_capacity(max_batch);
+    let mut choices: Vec<ActionChoice> = Vec::with_capacity(max_batch);
+    let mut stop = false;
+    while !stop {
+        if args.busy_poll {
+            let _ = listener.try_wait(|e| stop |= e.id.as_value() == EVENT_STOP);
+        } else {
+            listener
+                .timed_wait(
+                    |e| stop |= e.id.as_value() == EVENT_STOP,
+                    Duration::from_millis(100),
+                )
+                .map_err(transport::ctx("waiting for observations"))?;
+        }
+        if node.wait(Duration::ZERO).is_err() {
+            return Err("interrupted (SIGINT or SIGTERM)".into());
+        }
+        while samples.len() < max_batch {
+            match sub
+                .receive()
+                .map_err(transport::ctx("receiving observations"))?
+            {
+                Some(s) => samples.push(s),
+                None => break,
+            }
+        }
+        if samples.is_empty() {
+            if last_check.elapsed() > Duration::from_millis(250) {
+                last_check = Instant::now();
+                // Two looks 100 ms apart, so a node list caught mid-update does not count.
+                if transport::liveness(&daemon)[0] != Liveness::Alive {
+                    std::thread::sleep(Duration::from_millis(100));
+                    let _ = listener.try_wait(|e| stop |= e.id.as_value() == EVENT_STOP);
+                    if !stop && transport::liveness(&daemon)[0] != Liveness::Alive {
+                        return Err("the daemon is gone; exiting".into());
+                    }
+                }
+                if let Some(quiet) = heartbeat.silent() {
+                    return Err(format!(
+                        "the daemon is alive but has not beaten for {:.1} s (hung or stopped); exiting",
+                        quiet.as_secs_f64()
+                    ));
+                }
+            }
+            continue;
+        }
+        let mut readers = Vec::with_capacity(samples.len());
+        for s in &samples {
+            match ObsReader::new(bytemuck::cast_slice(s.payload())) {
+                Ok(r) => readers.push(r),
+                Err(e) => eprintln!(
+                    "agent-worker shard {}: skipped an observation: {e}",
+                    args.shard
+                ),
+            }
+        }
+        draws.clear();
+        draws.extend(readers.iter().map(|r| {
+            let h = r.header();
+            decision_key(meta.seed, h.episode, h.vehicle, h.decision)
+        }));
+        let mut version = 0u32;
+        if let (Some(f), Acting::Net(net)) = (&mut follower, &mut acting)
+            && let Some(r) = readers.first()
+        {
+            version = r.header().policy_version;
+            f.ensure(&node, net, version as u64)?;
+        }
+        acting.policy().act_batch(&readers, &draws, &mut choices);
+        let mut records: Vec<ActionRecord> = readers
+            .iter()
+            .zip(&choices)
+            .map(|(r, c)| {
+                let h = r.header();
+                ActionRecord {
+                    episode: h.episode,
+                    world: h.world,
+                    vehicle: h.vehicle,
+                    decision: h.decision,
+                    depot: c.depot as u32,
+                    log_prob: c.log_prob,
+                    value: c.value,
+                    policy_version: version,
+                    _reserved: 0,
+                }
+            })
+            .collect();
+        decisions += records.len() as u64;
+        drop(readers);
+        samples.clear();
+        tamper.actions(&mut records, &meta);
+        if records.is_empty() {
+            continue;
+        }
+        let words: &[u64] = bytemuck::cast_slice(&records);
+        let sample = publisher
+            .loan_slice_uninit(words.len())
+            .map_err(transport::ctx("loaning actions"))?;
+        let sample = sample.write_from_fn(|i| words[i]);
+        sample.send().map_err(transport::ctx("sending actions"))?;
+        notifier
+            .notify_with_custom_event_id(EventId::new(EVENT_ACTIONS_READY))
+            .map_err(transport::ctx("notifying actions-ready"))?;
+    }
+    Ok(decisions)
+}

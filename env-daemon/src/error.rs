@@ -1,0 +1,86 @@
+//! What stops a run, as the daemon's callers see it: one variant a cause,
+//! each with the sentence the binary prints.
+
+use shm_schemas::transport::TransportError;
+use std::path::PathBuf;
+use std::time::Duration;
+
+#[derive(Debug, thiserror::Error)]
+pub enum DaemonError {
+    /// A setting out of range: nothing was started.
+    #[error("--{flag} = {value} is out of range: allowed {allowed}")]
+    OutOfRange {
+        flag: &'static str,
+        value: u64,
+        allowed: String,
+    },
+    #[error("run id `{0}` must be 1 to 32 characters of [A-Za-z0-9_-]")]
+    RunId(String),
+    #[error(transparent)]
+    Transport(#[from] TransportError),
+    /// SIGINT or SIGTERM, and what the daemon was doing.
+    #[error("interrupted (SIGINT or SIGTERM) {0}")]
+    Interrupted(&'static str),
+    #[error("no hello from the agents of shards {missing:?} within {waited:?}")]
+    NoHello {
+        missing: Vec<usize>,
+        waited: Duration,
+    },
+    /// The run's own agent speaks another schema: the run cannot be played.
+    #[error("refused: {0}")]
+    Refused(String),
+    /// An agent process died or left.
+    #[error(
+        "the agent of shard {shard} {what}; stopping the run (its worlds are not moved to other agents)"
+    )]
+    AgentGone { shard: usize, what: &'static str },
+    /// An agent alive but answering nothing while its observations wait.
+    #[error(
+        "the agent of shard {shard} (pid {pid}) is alive but has answered nothing for {:.1} s \
+         while its observations waited (hung, or not reading them); stopping the run",
+        silent.as_secs_f64()
+    )]
+    AgentHung {
+        shard: u32,
+        pid: u32,
+        silent: Duration,
+    },
+    /// A reader held the daemon's sends past its bound (the shard, and who).
+    #[error("shard {shard}: {why}")]
+    ReaderStalled { shard: u32, why: String },
+    /// A reader held the run's sends past its bound.
+    #[error("{0}")]
+    Stalled(String),
+    #[error("no learner opened {service} within {waited:?}")]
+    NoLearner { service: String, waited: Duration },
+    /// The learner died, or broke the weights protocol.
+    #[error("the learner {0}")]
+    Learner(String),
+    /// A world refused what it was given.
+    #[error("world {world}: {why}")]
+    World { world: u32, why: String },
+    /// An observation block could not be written.
+    #[error("{0}")]
+    Observation(#[from] shm_schemas::SchemaError),
+    #[error("writing {path}: {source}")]
+    Write {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    /// A checkpoint that cannot be resumed from.
+    #[error("resuming: {path}: {why}")]
+    Resume { path: PathBuf, why: String },
+    /// The replay could not be written at the end of the run.
+    #[error("{0}")]
+    Replay(String),
+    /// A run thread stopped with a panic.
+    #[error("{0}")]
+    Panic(String),
+}
+
+/// The binaries report errors as sentences.
+impl From<DaemonError> for String {
+    fn from(e: DaemonError) -> String {
+        e.to_string()
+    }
+}

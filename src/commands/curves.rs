@@ -1,0 +1,31 @@
+//! `skyfleet curves`: several runs' training curves in one chart.
+
+use crate::curve;
+use clap::Args;
+use std::path::PathBuf;
+
+#[derive(Args)]
+pub struct CurvesArgs {
+    /// NAME=DIR pairs: each DIR holds a run's metrics.jsonl.
+    #[arg(required = true)]
+    pub runs: Vec<String>,
+    /// The chart: PNG for a .png name, SVG otherwise.
+    #[arg(long, default_value = "curves.png")]
+    pub out: PathBuf,
+}
+
+pub fn run(args: &CurvesArgs) -> Result<(), String> {
+    let mut runs = Vec::new();
+    for r in &args.runs {
+        let (name, dir) = r
+            .split_once('=')
+            .ok_or_else(|| format!("`{r}` is not NAME=DIR"))?;
+        runs.push((
+            name.to_string(),
+            curve::read_metrics(&PathBuf::from(dir).join("metrics.jsonl"))?,
+        ));
+    }
+    curve::draw(&runs, &args.out)?;
+    println!("wrote {}", args.out.display());
+    Ok(())
+}

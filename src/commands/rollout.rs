@@ -1,0 +1,126 @@
+//! `skyfleet rollout`: episodes over shared memory, env-daemon and W agents.
+
+use super::{load, progress_bar};
+use crate::rollout;
+use clap::Args;
+use policy::{NetArgs, PolicyName};
+use std::path::PathBuf;
+use world::cli::WorldChoice;
+
+#[derive(Args)]
+pub struct RolloutArgs {
+    #[command(flatten)]
+    pub world: WorldChoice,
+    #[command(flatten)]
+    pub net: NetArgs,
+    /// Agent processes, one shard of the worlds each.
+    #[arg(long, default_value_t = 1)]
+    pub workers: u32,
+    /// Worlds played at once (at least one per worker).
+    #[arg(long, default_value_t = 4)]
+    pub envs: u32,
+    /// Daemon threads stepping the worlds.
+    #[arg(long, default_value_t = 1)]
+    pub threads: u32,
+    /// What agent-worker runs (passed to --agent-cmd as SKYFLEET_POLICY).
+    #[arg(long, value_enum, default_value = "greedy")]
+    pub policy: PolicyName,
+    #[arg(long, default_value_t = 20)]
+    pub episodes: u64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Start this command for each worker slot instead of agent-worker;
+    /// `--run-id R --shard S` are appended (and set as SKYFLEET_RUN_ID, SKYFLEET_SHARD).
+    #[arg(long)]
+    pub agent_cmd: Option<String>,
+    /// Names the run's services (default: a fresh id).
+    #[arg(long)]
+    pub run_id: Option<String>,
+    /// An observation unanswered this long gets the fallback action.
+    #[arg(long, default_value_t = shm_schemas::run::ACTION_TIMEOUT_MS)]
+    pub action_timeout_ms: u64,
+    /// Spin instead of sleeping on events (benchmarks).
+    #[arg(long)]
+    pub busy_poll: bool,
+    /// Print exactly one JSON object on stdout.
+    #[arg(long)]
+    pub json: bool,
+    /// Record every episode's decisions to this replay file (`skyfleet render --replay`).
+    #[arg(long)]
+    pub record: Option<PathBuf>,
+    /// An agent that was sent observations and answers nothing for this
+    /// long is named and the run stops (default: 10 s, at least four action timeouts).
+    #[arg(long)]
+    pub stall_timeout_ms: Option<u64>,
+}
+
+pub fn run(args: &RolloutArgs) -> Result<(), String> {
+    // Refuse a bad config here, before any process starts.
+    load(&args.world)?;
+    if args.agent_cmd.is_none() {
+        // Refuse an unknown policy or a bad weights file before any process starts.
+        args.net.controller(args.policy)?;
+    }
+    if let Some(path) = &args.record {
+        world::replay::Replay::check_target(path)?;
+    }
+    let world_args = args.world.as_args();
+    let plan = rollout::Rollout {
+        world_args,
+        workers: args.workers,
+        envs: args.envs,
+        threads: args.threads,
+        // A plugged-in agent is reported (and recorded) as what it is.
+        policy: match &args.agent_cmd {
+            Some(_) => "agent".to_string(),
+            None => args.policy.name().to_string(),
+        },
+        episodes: args.episodes,
+        seed: args.seed,
+        agent_cmd: args.agent_cmd.clone(),
+        run_id: args.run_id.clone(),
+        action_timeout_ms: args.action_timeout_ms,
+        busy_poll: args.busy_poll,
+        agent_args: args.net.as_args(),
+        daemon_args: args
+            .record
+            .iter()
+            .flat_map(|f| ["--record".to_string(), f.display().to_string()])
+            .chain(
+                args.stall_timeout_ms
+                    .iter()
+                    .flat_map(|ms| ["--stall-timeout-ms".to_string(), ms.to_string()]),
+            )
+            .collect(),
+    };
+    let bar = progress_bar(args.episodes, "episodes", args.json);
+    let result = rollout::run(&plan, &bar);
+    bar.finish_and_clear();
+    let result = result?;
+    let rejected = serde_json::to_value(&result.rejected).expect("counts serialise");
+    if args.json {
+        let mut report = serde_json::to_value(&result.report).expect("a report serialises");
+        let obj = report.as_object_mut().expect("a report is an object");
+        obj.insert("workers".into(), args.workers.into());
+        obj.insert("envs".into(), args.envs.into());
+        obj.insert("rejected".into(), rejected);
+        obj.insert("published".into(), result.published.into());
+        obj.insert(
+            "unbalanced_episodes".into(),
+            result.unbalanced_episodes.into(),
+        );
+        println!("{report}");
+    } else {
+        if let Some(p) = &args.world.preset {
+            println!("preset            {p}");
+        }
+        println!("workers           {} ({} worlds)", args.workers, args.envs);
+        println!("{}", result.report);
+        println!("rejected actions  {rejected}");
+        println!(
+            "books             {} observations published, {} episodes unbalanced",
+            result.published, result.unbalanced_episodes
+        );
+    }
+    Ok(())
+}

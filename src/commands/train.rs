@@ -1,0 +1,160 @@
+//! `skyfleet train`: PPO over shared memory, then the curve and a summary.
+
+use super::{load, progress_bar};
+use crate::{curve, train};
+use clap::Args;
+use std::path::PathBuf;
+use world::cli::WorldChoice;
+
+#[derive(Args)]
+pub struct TrainArgs {
+    /// The training world: a named preset.
+    #[arg(long, default_value = "train-oneshot", conflicts_with = "world")]
+    pub preset: String,
+    /// The training world: a TOML world config file instead of a preset.
+    #[arg(long)]
+    pub world: Option<PathBuf>,
+    /// The network to train.
+    #[arg(long, value_enum, default_value = "hetgat-encdec-masked")]
+    pub policy: policy::Architecture,
+    /// Train until this many decisions were used (SPEC: 300,000).
+    #[arg(long, default_value_t = 300_000)]
+    pub decisions: u64,
+    /// Agent processes, one shard of the worlds each.
+    #[arg(long, default_value_t = 1)]
+    pub workers: u32,
+    /// Worlds played at once.
+    #[arg(long, default_value_t = 16)]
+    pub envs: u32,
+    /// Where the learner's update runs: cpu | wgpu (agents stay on the CPU).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Seeds the episodes and the minibatch shuffles.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Seeds the network's initialisation.
+    #[arg(long, default_value_t = 0)]
+    pub init_seed: u64,
+    /// The training config (TOML; see `skyfleet train-config`); SPEC's settings where left out.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Where metrics, the curve, checkpoints and weights go.
+    #[arg(long, default_value = "runs/train")]
+    pub out: PathBuf,
+    /// Continue the interrupted run in --out from its last checkpoint (the
+    /// same settings; its result equals an uninterrupted run's).
+    #[arg(long)]
+    pub resume: bool,
+    /// Print exactly one JSON object on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn run(args: &TrainArgs) -> Result<(), String> {
+    // --world, not --config: that flag names the training config here.
+    let world = match &args.world {
+        Some(f) => WorldChoice::file(f.clone()),
+        None => WorldChoice::preset(&args.preset),
+    };
+    load(&world)?;
+    let world_args = world.as_args();
+    policy::device(&args.device)?;
+    let config = match &args.config {
+        Some(p) => learner::TrainConfig::from_file(p).map_err(|e| e.to_string())?,
+        None => learner::TrainConfig::default(),
+    };
+    if args.envs < args.workers || args.workers == 0 {
+        return Err(format!(
+            "--envs = {} is out of range: allowed {}..=65536 (at least one world per worker)",
+            args.envs,
+            args.workers.max(1)
+        ));
+    }
+    let launch = train::Launch {
+        policy: args.policy.name().to_string(),
+        world_args: world_args.clone(),
+        envs: args.envs,
+        seed: args.seed,
+        init_seed: args.init_seed,
+    };
+    let resume = if args.resume {
+        Some(train::resume_point(&args.out, &launch)?)
+    } else {
+        train::fresh_out(&args.out, &launch)?;
+        None
+    };
+    let plan = train::Training {
+        world_args,
+        resume,
+        checkpoint_every: config.checkpoint_every,
+        policy: args.policy.name().to_string(),
+        decisions: args.decisions,
+        batch: config.batch_decisions,
+        workers: args.workers,
+        envs: args.envs,
+        device: args.device.clone(),
+        seed: args.seed,
+        init_seed: args.init_seed,
+        out: args.out.clone(),
+        train_config: args.config.clone(),
+    };
+    let bar = progress_bar(args.decisions, "decisions", args.json);
+    let result = train::run(&plan, |p| train::show(&bar, p));
+    bar.finish_and_clear();
+    let result = result?;
+    let rows = curve::read_metrics(&args.out.join("metrics.jsonl"))?;
+    let runs = [(args.policy.name().to_string(), rows)];
+    curve::draw(&runs, &args.out.join("curve.svg"))?;
+    curve::draw(&runs, &args.out.join("curve.png"))?;
+    if args.json {
+        println!("{result}");
+        return Ok(());
+    }
+    let f = |k: &str| result[k].as_f64().unwrap_or(f64::NAN);
+    println!("policy             {}", args.policy);
+    println!(
+        "decisions          {} in {} updates",
+        result["decisions"], result["updates"]
+    );
+    println!("episodes           {}", result["episodes"]);
+    println!(
+        "wall               {:.1} s ({:.0} decisions/s, {:.2} updates/s)",
+        f("wall_s"),
+        f("decisions_per_s"),
+        f("updates_per_s")
+    );
+    println!(
+        "time               collect {:.0} %, update {:.0} %, publish {:.0} %",
+        100.0 * f("collect_share"),
+        100.0 * f("update_share"),
+        100.0 * f("publish_share")
+    );
+    println!(
+        "samples            published {} = used {} + dropped {}",
+        result["published"], result["used"], result["dropped"]
+    );
+    if let Some(v) = result["resumed_from_version"].as_u64() {
+        println!(
+            "resumed            from the checkpoint of version {v}; the {} decisions after it were played again",
+            result["decisions_redone"]
+        );
+    }
+    println!(
+        "last window reward {:.1}; best evaluation {:.1}",
+        f("last_fleet_reward"),
+        f("best_eval_fleet_reward")
+    );
+    println!(
+        "wrote              {} (metrics.csv, metrics.jsonl, curve.png, curve.svg, final.bpk, best.bpk, checkpoints/)",
+        args.out.display()
+    );
+    println!(
+        "evaluate with      skyfleet eval --preset {} --policy {} --weights {}",
+        args.world
+            .as_ref()
+            .map_or(args.preset.clone(), |_| "NAME".into()),
+        args.policy,
+        args.out.join("final.bpk").display()
+    );
+    Ok(())
+}
