@@ -192,6 +192,8 @@ pub fn run(r: &Rollout, bar: &ProgressBar) -> Result<DaemonResult, RolloutError>
     if !shm_schemas::run::valid_run_id(&run_id) {
         return Err(RolloutError::RunId(run_id));
     }
+    // This user's private iceoryx2 exists before any agent looks for it.
+    transport::config()?;
     // Only the agents started here may greet the daemon (docs/protocol.md).
     let token = shm_schemas::run::fresh_run_token().map_err(RolloutError::Token)?;
     let _ = ctrlc::set_handler(|| INTERRUPTED.store(true, Ordering::SeqCst));

@@ -121,6 +121,8 @@ pub fn run(
     mut on_progress: impl FnMut(&serde_json::Value),
 ) -> Result<serde_json::Value, String> {
     let run_id = fresh_run_id();
+    // This user's private iceoryx2 exists before any agent looks for it.
+    shm_schemas::transport::config()?;
     // Only the agents started here may greet the daemon (docs/protocol.md).
     let token = shm_schemas::run::fresh_run_token()?;
     let _ = ctrlc::set_handler(|| INTERRUPTED.store(true, Ordering::SeqCst));

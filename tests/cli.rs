@@ -183,6 +183,20 @@ fn the_daemon_refuses_a_missing_or_unknown_world() {
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("unknown preset `table9`"), "{err}");
+    // The launcher checks the stall bound before it starts anything.
+    let out = skyfleet(&[
+        "rollout",
+        "--preset",
+        "table1-row1",
+        "--stall-timeout-ms",
+        "10",
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("--stall-timeout-ms = 10 is out of range: allowed 2000.."),
+        "{err}"
+    );
 }
 
 #[test]

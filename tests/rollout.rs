@@ -411,7 +411,7 @@ fn example(name: &str) -> std::path::PathBuf {
     path
 }
 
-/// agent-worker's loop spoiled on purpose (agent-worker/examples/rogue-agent.rs)
+/// agent-worker's loop spoiled on purpose (tests/support/rogue_agent.rs)
 /// playing greedy, as an `--agent-cmd`.
 fn rogue_agent(flags: &str) -> String {
     format!(
@@ -530,6 +530,120 @@ fn a_killed_worker_stops_the_run_with_a_clear_error() {
         "noticed and stopped after {took:?}"
     );
     assert_clean(&run);
+}
+
+/// A second user's process can neither list a run's private directory, nor
+/// open its shared-memory files (the machine-wide management segment
+/// included), nor join its iceoryx2 or open its services; the run plays on
+/// exactly as in-process play. Needs root (it creates the user).
+#[test]
+fn a_second_user_can_neither_read_nor_reach_nor_stall_a_run() {
+    if shm_schemas::private::euid() != 0 {
+        eprintln!("skipped: creating a second user needs root (CI runs as root)");
+        return;
+    }
+    let user = "skyfleet-probe";
+    let known = Command::new("id")
+        .arg(user)
+        .output()
+        .unwrap()
+        .status
+        .success();
+    if !known {
+        let made = Command::new("useradd")
+            .args([
+                "--system",
+                "--no-create-home",
+                "--shell",
+                "/usr/sbin/nologin",
+                user,
+            ])
+            .status()
+            .unwrap();
+        assert!(made.success(), "useradd {user}");
+    }
+    // Where the second user can run it (the target dir may be under /root).
+    let dir = std::env::temp_dir().join(format!("skyfleet-probe-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let probe = dir.join("probe");
+    std::fs::copy(example("second-user-probe"), &probe).unwrap();
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o755)).unwrap();
+    std::fs::set_permissions(&probe, std::fs::Permissions::from_mode(0o755)).unwrap();
+
+    let run = run_id("user2");
+    let child = spawn_rollout(&run, "table1-row6", 2, 40, &[]);
+    let t0 = Instant::now();
+    while shm_schemas::transport::services_of_run(&run).len() < 4 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "the run did not start"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let private = shm_schemas::private::runtime_dir(0);
+    let prefix = shm_schemas::private::prefix().unwrap();
+    let out = Command::new("setpriv")
+        .args(["--reuid", user, "--regid", user, "--clear-groups", "--"])
+        .arg(&probe)
+        .args([
+            "--run-id",
+            &run,
+            "--dir",
+            private.to_str().unwrap(),
+            "--prefix",
+            prefix,
+        ])
+        .env_clear()
+        .env("PATH", "/usr/bin:/bin")
+        .output()
+        .unwrap();
+    std::fs::remove_dir_all(&dir).ok();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let seen: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(
+        seen["seen"].as_u64().unwrap() > 0,
+        "the probe looked at the run's files: {seen}"
+    );
+    assert_eq!(seen["listed"], false, "{seen}");
+    assert_eq!(seen["opened"], 0, "{seen}");
+    assert_eq!(seen["joined"], false, "{seen}");
+    assert_eq!(seen["reached"], 0, "{seen}");
+    let got = json_of(&child.wait_with_output().unwrap());
+    assert_eq!(
+        metrics(&got),
+        metrics(&eval("table1-row6", "greedy", 40, 5))
+    );
+    assert_eq!(got["rejected"]["bad_hello"], 0, "{}", got["rejected"]);
+    assert_clean(&run);
+    // A private directory another user made (to read or block our runs) is refused.
+    let uid = String::from_utf8(
+        Command::new("id")
+            .args(["-u", user])
+            .output()
+            .unwrap()
+            .stdout,
+    )
+    .unwrap();
+    let planted = std::env::temp_dir().join(format!("skyfleet-planted-{}", std::process::id()));
+    std::fs::create_dir_all(&planted).unwrap();
+    std::os::unix::fs::chown(&planted, Some(uid.trim().parse().unwrap()), None).unwrap();
+    let out = skyfleet()
+        .args(["rollout", "--preset", "table1-row1", "--episodes", "1"])
+        .env(shm_schemas::private::RUNTIME_DIR_ENV, &planted)
+        .output()
+        .unwrap();
+    std::fs::remove_dir_all(&planted).ok();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("belongs to uid") && err.contains("SKYFLEET_RUNTIME_DIR"),
+        "{err}"
+    );
 }
 
 #[test]

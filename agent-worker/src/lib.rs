@@ -4,7 +4,7 @@
 //! decides for all of them in one batch and sends one batch of actions back.
 //!
 //! A library beside the binary so that a test agent can wrap the same loop
-//! ([`Tamper`]; `examples/rogue-agent.rs`) while the shipped agent carries
+//! ([`Tamper`]; `tests/support/rogue_agent.rs`) while the shipped agent carries
 //! no test hook.
 
 use iceoryx2::prelude::*;

@@ -41,7 +41,7 @@ pub struct WorldState {
 pub fn save(dir: &Path, version: u64, state: &WorldState) -> Result<(), DaemonError> {
     let path = world_file(dir, version, state.world);
     let folder = folder(dir, version);
-    std::fs::create_dir_all(&folder).map_err(|source| DaemonError::Write {
+    std::fs::create_dir_all(&folder).map_err(|source| DaemonError::CreateDir {
         path: folder,
         source,
     })?;
@@ -65,33 +65,37 @@ pub fn load(
     let mut states = HashMap::new();
     for w in 0..worlds {
         let path = world_file(dir, version, w);
-        let refuse = |why: String| DaemonError::Resume {
+        let text = std::fs::read_to_string(&path).map_err(|source| DaemonError::ResumeRead {
             path: path.clone(),
-            why,
-        };
-        let text = std::fs::read_to_string(&path).map_err(|e| {
-            refuse(format!(
-                "{e} (was the checkpoint taken with --envs {worlds}?)"
-            ))
+            worlds,
+            source,
         })?;
         let state: WorldState =
-            serde_json::from_str(&text).map_err(|e| refuse(format!("not a world state: {e}")))?;
+            serde_json::from_str(&text).map_err(|source| DaemonError::NotAState {
+                path: path.clone(),
+                source,
+            })?;
         if state.world != w {
-            return Err(refuse(format!("holds world {}", state.world)));
+            return Err(DaemonError::WrongWorld {
+                path,
+                world: state.world,
+            });
         }
-        World::restore(config.clone(), state.snapshot.clone())
-            .map_err(|e| refuse(e.to_string()))?;
+        World::restore(config.clone(), state.snapshot.clone()).map_err(|e| {
+            DaemonError::BadState {
+                path: path.clone(),
+                why: e.to_string(),
+            }
+        })?;
         states.insert(w, state);
     }
     if folder(dir, version)
         .join(format!("world-{worlds}.json"))
         .exists()
     {
-        return Err(DaemonError::Resume {
+        return Err(DaemonError::TooManyWorlds {
             path: folder(dir, version),
-            why: format!(
-                "holds more than {worlds} worlds (was the checkpoint taken with another --envs?)"
-            ),
+            worlds,
         });
     }
     Ok(Resumed {

@@ -18,9 +18,12 @@ pub enum DaemonError {
     RunId(String),
     #[error(transparent)]
     Transport(#[from] TransportError),
-    /// SIGINT or SIGTERM, and what the daemon was doing.
+    /// SIGINT or SIGTERM while playing ...
+    #[error("interrupted (SIGINT or SIGTERM)")]
+    Interrupted,
+    /// ... or at another step of the run.
     #[error("interrupted (SIGINT or SIGTERM) {0}")]
-    Interrupted(&'static str),
+    InterruptedWhile(&'static str),
     #[error("no hello from the agents of shards {missing:?} within {waited:?}")]
     NoHello {
         missing: Vec<usize>,
@@ -62,20 +65,49 @@ pub enum DaemonError {
     /// An observation block could not be written.
     #[error("{0}")]
     Observation(#[from] shm_schemas::SchemaError),
-    #[error("writing {path}: {source}")]
+    #[error("writing {}: {source}", path.display())]
     Write {
         path: PathBuf,
         source: std::io::Error,
     },
-    /// A checkpoint that cannot be resumed from.
-    #[error("resuming: {path}: {why}")]
-    Resume { path: PathBuf, why: String },
+    #[error("creating {}: {source}", path.display())]
+    CreateDir {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    /// A checkpoint that cannot be resumed from: a world's file missing ...
+    #[error(
+        "resuming: {}: {source} (was the checkpoint taken with --envs {worlds}?)",
+        path.display()
+    )]
+    ResumeRead {
+        path: PathBuf,
+        worlds: u32,
+        source: std::io::Error,
+    },
+    /// ... not a world state ...
+    #[error("resuming: {} is not a world state: {source}", path.display())]
+    NotAState {
+        path: PathBuf,
+        source: serde_json::Error,
+    },
+    /// ... another world's ...
+    #[error("resuming: {} holds world {world}", path.display())]
+    WrongWorld { path: PathBuf, world: u32 },
+    /// ... a state the world refuses ...
+    #[error("resuming: {}: {why}", path.display())]
+    BadState { path: PathBuf, why: String },
+    /// ... or more worlds than the run has.
+    #[error(
+        "resuming: {} holds more than {worlds} worlds (was the checkpoint taken with another --envs?)",
+        path.display()
+    )]
+    TooManyWorlds { path: PathBuf, worlds: u32 },
     /// The replay could not be written at the end of the run.
     #[error("{0}")]
     Replay(String),
-    /// A run thread stopped with a panic.
-    #[error("{0}")]
-    Panic(String),
+    #[error("a daemon thread panicked")]
+    ThreadPanicked,
 }
 
 /// The binaries report errors as sentences.

@@ -297,7 +297,7 @@ pub fn run(plan: &RunPlan, mut progress: impl FnMut(u64)) -> Result<RunResult, D
             match h.join() {
                 Ok(Ok(r)) => results.push(r),
                 Ok(Err(())) => {}
-                Err(_) => shared.abort(DaemonError::Panic("a daemon thread panicked".into())),
+                Err(_) => shared.abort(DaemonError::ThreadPanicked),
             }
         }
         match shared.take_reason() {
@@ -400,7 +400,7 @@ fn conduct(
     let wait = |what: &'static str| -> Result<(), DaemonError> {
         match node.wait(Duration::from_millis(5)) {
             Ok(()) => Ok(()),
-            Err(_) => Err(DaemonError::Interrupted(what)),
+            Err(_) => Err(DaemonError::InterruptedWhile(what)),
         }
     };
     let window_service = match plan.train_batch {

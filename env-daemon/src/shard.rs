@@ -399,7 +399,7 @@ pub fn run_thread(
             );
             match outcome {
                 Ok(WaitSetRunResult::TerminationRequest) | Ok(WaitSetRunResult::Interrupt) => {
-                    shared.abort(DaemonError::Interrupted("while playing"));
+                    shared.abort(DaemonError::Interrupted);
                     break;
                 }
                 Ok(_) => {}

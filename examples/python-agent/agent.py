@@ -123,6 +123,19 @@ def greedy(block, offsets):
     return h, choice
 
 
+def private_config():
+    """This user's own iceoryx2 (docs/protocol.md, "Isolation"); the launcher made both parts."""
+    d = os.environ.get("SKYFLEET_RUNTIME_DIR") or (
+        os.path.join(os.environ["XDG_RUNTIME_DIR"], "skyfleet")
+        if os.environ.get("XDG_RUNTIME_DIR") else f"/tmp/skyfleet-{os.geteuid()}")
+    with open(os.path.join(d, "iox2-prefix")) as f:
+        prefix = f.read().strip()
+    config = iox2.config.default()
+    config.global_cfg.root_path = iox2.Path.new(os.path.join(d, "iceoryx2") + "/")
+    config.global_cfg.prefix = iox2.FileName.new(prefix)
+    return config
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run-id", default=os.environ.get("SKYFLEET_RUN_ID"))
@@ -132,6 +145,7 @@ def main():
     iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
     node = (
         iox2.NodeBuilder.new()
+        .config(private_config())
         .name(iox2.NodeName.new(f"skyfleet/{run}/agent/{shard}"))
         .create(iox2.ServiceType.Ipc)
     )

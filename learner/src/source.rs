@@ -59,12 +59,6 @@ pub enum SourceError {
     Refused { run: String, why: String },
 }
 
-impl From<String> for SourceError {
-    fn from(s: String) -> SourceError {
-        SourceError::Protocol(s)
-    }
-}
-
 impl Source {
     /// Joins run `run_id` as its learner, with a weights publisher sized for
     /// `n_params` parameters.

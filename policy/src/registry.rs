@@ -107,16 +107,6 @@ pub struct NetArgs {
     pub init_seed: u64,
 }
 
-impl Default for NetArgs {
-    fn default() -> NetArgs {
-        NetArgs {
-            weights: None,
-            device: "cpu".into(),
-            init_seed: 0,
-        }
-    }
-}
-
 impl NetArgs {
     /// The controller for `name`: ODLA, a baseline, or a network.
     pub fn controller(&self, name: PolicyName) -> Result<world::Controller, String> {

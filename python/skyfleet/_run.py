@@ -23,6 +23,7 @@ import numpy as np
 import iceoryx2 as iox2
 
 from . import _wire as wire
+from . import _private
 from .errors import ConfigError, DaemonError, SkyfleetError
 
 _runs = itertools.count()
@@ -222,7 +223,7 @@ class Run:
 
     def _join(self):
         iox2.set_log_level_from_env_or(iox2.LogLevel.Fatal)
-        self.node = iox2.NodeBuilder.new().name(iox2.NodeName.new(f"skyfleet/{self.run_id}/agent/0")).create(iox2.ServiceType.Ipc)
+        self.node = _private.node(f"skyfleet/{self.run_id}/agent/0")
         deadline = time.monotonic() + 30
         while True:
             self._check_daemon("stopped before publishing the run's metadata")
@@ -410,7 +411,7 @@ class _Shard:
     def __init__(self, run, index, node):
         self.index = index
         self.stopped = False
-        self.node = node or iox2.NodeBuilder.new().name(iox2.NodeName.new(f"skyfleet/{run.run_id}/agent/{index}")).create(iox2.ServiceType.Ipc)
+        self.node = node or _private.node(f"skyfleet/{run.run_id}/agent/{index}")
         base = f"skyfleet/{run.run_id}/shard/{index}"
         obs = run._pubsub(f"{base}/obs", ctypes.c_uint64, self.node)
         actions = run._pubsub(f"{base}/actions", ctypes.c_uint64, self.node)

@@ -41,7 +41,8 @@ def figures(report):
 def shm_files():
     """iceoryx2's files: shared memory, and its node and service records."""
     found = set()
-    for top in ("/dev/shm", "/tmp/iceoryx2"):
+    from skyfleet import _private
+    for top in ("/dev/shm", _private.runtime_dir()):
         for root, _, files in os.walk(top):
             found |= {os.path.join(root, f) for f in files}
     return found

@@ -10,6 +10,8 @@
 
 mod layout;
 mod observation;
+#[cfg(feature = "transport")]
+pub mod private;
 pub mod result;
 pub mod run;
 pub mod training;

@@ -1,7 +1,7 @@
 //! The iceoryx2 services of a run, created by the daemon with the sizes the
 //! run needs and opened by agents, so that every side agrees on them.
 
-use crate::run;
+use crate::{private, run};
 use iceoryx2::node::NodeView;
 use iceoryx2::port::BackpressureFn;
 use iceoryx2::port::listener::Listener;
@@ -52,6 +52,9 @@ pub enum TransportError {
     },
     #[error("metadata is not valid JSON: {0}")]
     BadMeta(#[from] serde_json::Error),
+    /// This user's private iceoryx2 ([`crate::private`]) cannot be set up.
+    #[error("isolation: {0}")]
+    Private(String),
 }
 
 /// The binaries report errors as sentences.
@@ -73,16 +76,24 @@ fn service_name(name: &str) -> Result<ServiceName, TransportError> {
     ServiceName::new(name).map_err(ctx(format!("service name {name}")))
 }
 
-/// A node named `name`; SIGINT and SIGTERM end its waits instead of the process.
+/// A node named `name` in this user's private iceoryx2 ([`crate::private`]);
+/// SIGINT and SIGTERM end its waits instead of the process.
 pub fn node(name: &str) -> Result<Node<Ipc>, TransportError> {
-    // iceoryx2 warns that it runs on its default config; only errors matter here.
     set_log_level_from_env_or(LogLevel::Error);
     let node_name = NodeName::new(name).map_err(ctx(format!("node name {name}")))?;
-    NodeBuilder::new()
+    let node = NodeBuilder::new()
+        .config(config()?)
         .name(&node_name)
         .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
         .create::<Ipc>()
-        .map_err(ctx(format!("creating node {name}")))
+        .map_err(ctx(format!("creating node {name}")))?;
+    private::seal_shared_segments().map_err(TransportError::Private)?;
+    Ok(node)
+}
+
+/// This user's iceoryx2 config: every node, listing and service of skyfleet uses it.
+pub fn config() -> Result<&'static Config, TransportError> {
+    private::config().map_err(TransportError::Private)
 }
 
 /// Removes what crashed processes left in shared memory; returns how many
@@ -114,7 +125,10 @@ pub fn liveness(names: &[String]) -> Vec<Liveness> {
 
 fn liveness_once(names: &[String]) -> (Vec<Liveness>, bool) {
     let mut out = vec![Liveness::Missing; names.len()];
-    let listed = Node::<Ipc>::list(Config::global_config(), |state| {
+    let Ok(config) = config() else {
+        return (out, true);
+    };
+    let listed = Node::<Ipc>::list(config, |state| {
         let (details, alive) = match &state {
             NodeState::Alive(view) => (view.details().clone(), true),
             NodeState::Dead(view) => (view.details().clone(), false),
@@ -145,7 +159,10 @@ pub fn subscribers_of(service: &WordsService) -> Vec<(u128, String, u32)> {
         CallbackProgression::Continue
     });
     let mut nodes = Vec::new();
-    let _ = Node::<Ipc>::list(Config::global_config(), |state| {
+    let Ok(config) = config() else {
+        return Vec::new();
+    };
+    let _ = Node::<Ipc>::list(config, |state| {
         if let NodeState::Alive(view) = &state
             && let Some(d) = view.details()
         {
@@ -536,16 +553,16 @@ pub fn services_of_run(run_id: &str) -> Vec<String> {
     let prefix = format!("skyfleet/{run_id}/");
     let mut found = Vec::new();
     use iceoryx2::service::Service as _;
-    let _ = Ipc::list(
-        Config::global_config(),
-        |s: iceoryx2::service::ServiceDetails<Ipc>| {
-            let name = s.static_details.name().as_str().to_string();
-            if name.starts_with(&prefix) {
-                found.push(name);
-            }
-            CallbackProgression::Continue
-        },
-    );
+    let Ok(config) = config() else {
+        return found;
+    };
+    let _ = Ipc::list(config, |s: iceoryx2::service::ServiceDetails<Ipc>| {
+        let name = s.static_details.name().as_str().to_string();
+        if name.starts_with(&prefix) {
+            found.push(name);
+        }
+        CallbackProgression::Continue
+    });
     found
 }
 

@@ -70,7 +70,7 @@ pub fn run(args: &BenchArgs) -> Result<(), String> {
 }
 
 /// End-to-end rollouts with random agents beside the in-process `base` rate.
-pub fn bench_rollouts(args: &BenchArgs, base: f64) -> Result<serde_json::Value, String> {
+fn bench_rollouts(args: &BenchArgs, base: f64) -> Result<serde_json::Value, String> {
     let world_args = args.world.as_args();
     // A single world first: its time per round trip is the latency.
     // (workers, worlds, daemon threads, episodes)

@@ -45,7 +45,7 @@ impl WorldChoice {
         match (&self.preset, &self.config) {
             (Some(p), _) => vec!["--preset".into(), p.clone()],
             (_, Some(f)) => vec!["--config".into(), f.display().to_string()],
-            (None, None) => vec![],
+            (None, None) => unreachable!("clap requires --preset or --config"),
         }
     }
 }

@@ -1,7 +1,7 @@
 //! rogue-agent: agent-worker's own loop, spoiled on purpose, for the
 //! daemon's tests (tests/rollout.rs): it sends bad actions, answers late,
 //! goes deaf, or claims another layout. A test tool, never shipped (cargo
-//! builds examples for tests, not for `cargo build --release`).
+//! builds it with the tests, not with `cargo build --release`).
 
 use agent_worker::{Tamper, WorkerArgs, serve};
 use clap::{Parser, ValueEnum};

@@ -1,0 +1,165 @@
+//! Each user's own iceoryx2: a private directory (0700) for the node and
+//! service records, and a random prefix for the shared-memory files, so a
+//! process of another user can neither see, open nor block a run's files.
+//! Every side of a run (daemon, agents, learner, the Python package)
+//! derives both from the same rule (docs/protocol.md, "Isolation").
+
+use iceoryx2::prelude::*;
+use std::os::unix::fs::{DirBuilderExt, MetadataExt, PermissionsExt};
+use std::path::{Path as FsPath, PathBuf};
+use std::sync::LazyLock;
+
+/// Overrides where the private directory is.
+pub const RUNTIME_DIR_ENV: &str = "SKYFLEET_RUNTIME_DIR";
+/// The file in the private directory that holds the prefix.
+pub const PREFIX_FILE: &str = "iox2-prefix";
+/// Where the shared-memory files are (POSIX shm_open on Linux).
+pub const SHM_DIR: &str = "/dev/shm";
+
+/// The private directory: `$SKYFLEET_RUNTIME_DIR`, else
+/// `$XDG_RUNTIME_DIR/skyfleet`, else `/tmp/skyfleet-<uid>`.
+pub fn runtime_dir(uid: u32) -> PathBuf {
+    let var = |name| std::env::var_os(name).filter(|v| !v.is_empty());
+    if let Some(d) = var(RUNTIME_DIR_ENV) {
+        return PathBuf::from(d);
+    }
+    if let Some(d) = var("XDG_RUNTIME_DIR") {
+        return PathBuf::from(d).join("skyfleet");
+    }
+    PathBuf::from(format!("/tmp/skyfleet-{uid}"))
+}
+
+pub fn euid() -> u32 {
+    // SAFETY: geteuid has no preconditions and cannot fail.
+    unsafe { libc::geteuid() }
+}
+
+/// This user's iceoryx2 config (root path and prefix), made once.
+pub fn config() -> Result<&'static Config, String> {
+    static CONFIG: LazyLock<Result<Config, String>> = LazyLock::new(make);
+    CONFIG.as_ref().map_err(Clone::clone)
+}
+
+/// This user's shared-memory file prefix.
+pub fn prefix() -> Result<&'static str, String> {
+    static PREFIX: LazyLock<Result<String, String>> =
+        LazyLock::new(|| prefix_in(&runtime_dir(euid())));
+    PREFIX.as_deref().map_err(Clone::clone)
+}
+
+fn make() -> Result<Config, String> {
+    let prefix = prefix()?;
+    let root = runtime_dir(euid()).join("iceoryx2");
+    private_dir(&root)?;
+    let mut config = Config::default();
+    let root_text = format!("{}/", root.display());
+    let path = Path::new(root_text.as_bytes())
+        .map_err(|e| format!("{} cannot be iceoryx2's root: {e:?}", root.display()))?;
+    config.global.set_root_path(&path);
+    config.global.prefix = FileName::new(prefix.as_bytes())
+        .map_err(|e| format!("{prefix} cannot be a file prefix: {e:?}"))?;
+    Ok(config)
+}
+
+/// `dir` exists, is a directory (not a link), is ours, and only we may enter it.
+pub fn private_dir(dir: &FsPath) -> Result<(), String> {
+    let uid = euid();
+    if let Some(parent) = dir.parent()
+        && !parent.exists()
+    {
+        std::fs::create_dir_all(parent)
+            .map_err(|e| format!("creating {}: {e}", parent.display()))?;
+    }
+    match std::fs::DirBuilder::new().mode(0o700).create(dir) {
+        Ok(()) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
+        Err(e) => return Err(format!("creating {}: {e}", dir.display())),
+    }
+    let m = std::fs::symlink_metadata(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    if !m.is_dir() || m.uid() != uid {
+        return Err(format!(
+            "{} is not a directory of uid {uid} (it belongs to uid {}): another user could \
+             read or block skyfleet's runs there; remove it, or set {RUNTIME_DIR_ENV} to a \
+             directory of your own",
+            dir.display(),
+            m.uid()
+        ));
+    }
+    if m.mode() & 0o077 != 0 {
+        std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o700))
+            .map_err(|e| format!("making {} private: {e}", dir.display()))?;
+    }
+    Ok(())
+}
+
+/// The prefix kept in `dir`: made once, at random, so another user cannot
+/// guess the names of a run's files before they exist.
+fn prefix_in(dir: &FsPath) -> Result<String, String> {
+    private_dir(dir)?;
+    let file = dir.join(PREFIX_FILE);
+    if !file.exists() {
+        let mut bytes = [0u8; 8];
+        use std::io::Read;
+        std::fs::File::open("/dev/urandom")
+            .and_then(|mut f| f.read_exact(&mut bytes))
+            .map_err(|e| format!("reading /dev/urandom: {e}"))?;
+        let hex: String = bytes.iter().map(|b| format!("{b:02x}")).collect();
+        // Written aside, then linked: a process racing us reads a whole file.
+        let aside = dir.join(format!(".{PREFIX_FILE}.{}", std::process::id()));
+        std::fs::write(&aside, format!("sf_{hex}_\n"))
+            .map_err(|e| format!("writing {}: {e}", aside.display()))?;
+        let linked = std::fs::hard_link(&aside, &file);
+        let _ = std::fs::remove_file(&aside);
+        if let Err(e) = linked
+            && e.kind() != std::io::ErrorKind::AlreadyExists
+        {
+            return Err(format!("writing {}: {e}", file.display()));
+        }
+    }
+    let text =
+        std::fs::read_to_string(&file).map_err(|e| format!("reading {}: {e}", file.display()))?;
+    let prefix = text.trim().to_string();
+    let valid = prefix.len() == 20
+        && prefix.starts_with("sf_")
+        && prefix.ends_with('_')
+        && prefix[3..19].bytes().all(|b| b.is_ascii_hexdigit());
+    if !valid {
+        return Err(format!(
+            "{} holds `{prefix}`, not a prefix sf_<16 hex digits>_; remove it",
+            file.display()
+        ));
+    }
+    Ok(prefix)
+}
+
+/// iceoryx2 makes its machine-wide management segments writable by every
+/// user; ours are made ours alone (a file of our prefix that another user
+/// owns is refused: it was planted).
+pub fn seal_shared_segments() -> Result<(), String> {
+    let prefix = prefix()?;
+    let uid = euid();
+    let Ok(entries) = std::fs::read_dir(SHM_DIR) else {
+        return Ok(());
+    };
+    for entry in entries.flatten() {
+        let name = entry.file_name();
+        let Some(name) = name.to_str() else { continue };
+        if !name.starts_with(prefix) {
+            continue;
+        }
+        let Ok(m) = entry.path().symlink_metadata() else {
+            continue;
+        };
+        if m.uid() != uid {
+            return Err(format!(
+                "{SHM_DIR}/{name} has this user's prefix but belongs to uid {}: refused",
+                m.uid()
+            ));
+        }
+        if m.mode() & 0o077 != 0 {
+            std::fs::set_permissions(entry.path(), std::fs::Permissions::from_mode(0o600))
+                .map_err(|e| format!("making {SHM_DIR}/{name} private: {e}"))?;
+        }
+    }
+    Ok(())
+}
