@@ -46,12 +46,26 @@ pub fn save(dir: &Path, version: u64, state: &WorldState) -> Result<(), DaemonEr
         source,
     })?;
     let tmp = path.with_extension("json.tmp");
-    let text = serde_json::to_string(state).expect("a world state serialises");
+    let text = seal(&serde_json::to_string(state).expect("a world state serialises"));
     std::fs::write(&tmp, text).map_err(|source| DaemonError::Write {
         path: tmp.clone(),
         source,
     })?;
     std::fs::rename(&tmp, &path).map_err(|source| DaemonError::Write { path, source })
+}
+
+/// The JSON of a world's state and a trailer line, `crc32 XXXXXXXX`, of it:
+/// a damaged file that still parses (a digit changed) is refused, never
+/// resumed from.
+fn seal(body: &str) -> String {
+    format!("{body}\ncrc32 {:08x}\n", crc32fast::hash(body.as_bytes()))
+}
+
+/// The body of a sealed file whose checksum holds.
+fn unseal(text: &str) -> Option<&str> {
+    let (body, trailer) = text.strip_suffix('\n')?.rsplit_once('\n')?;
+    let crc = u32::from_str_radix(trailer.strip_prefix("crc32 ")?, 16).ok()?;
+    (trailer.len() == 14 && crc == crc32fast::hash(body.as_bytes())).then_some(body)
 }
 
 /// Reads the states of worlds `0..worlds` of version `version`'s checkpoint,
@@ -70,8 +84,9 @@ pub fn load(
             worlds,
             source,
         })?;
+        let body = unseal(&text).ok_or_else(|| DaemonError::Damaged { path: path.clone() })?;
         let state: WorldState =
-            serde_json::from_str(&text).map_err(|source| DaemonError::NotAState {
+            serde_json::from_str(body).map_err(|source| DaemonError::NotAState {
                 path: path.clone(),
                 source,
             })?;
@@ -102,4 +117,52 @@ pub fn load(
         version,
         worlds: states,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every one-byte change of a saved state is refused, whether or not the
+    /// file still parses; the whole file loads.
+    #[test]
+    fn a_damaged_world_state_is_refused_never_resumed() {
+        let dir = std::env::temp_dir().join(format!("skyfleet-ckpt-{}", std::process::id()));
+        let config = Config::preset("train-oneshot").unwrap();
+        let mut world = World::new(config.clone());
+        world.reset(9, 3, 0);
+        let state = WorldState {
+            world: 0,
+            episode: Some(3),
+            played: 4,
+            snapshot: world.snapshot(),
+        };
+        save(&dir, 1, &state).unwrap();
+        let resumed = load(&dir, 1, 1, &config).unwrap();
+        assert_eq!(resumed.worlds[&0], state);
+        let path = world_file(&dir, 1, 0);
+        let good = std::fs::read(&path).unwrap();
+        let mut refused = 0;
+        for at in (0..good.len()).step_by(7) {
+            let mut bad = good.clone();
+            bad[at] = match bad[at] {
+                d @ b'0'..=b'9' => b'0' + (d - b'0' + 1) % 10,
+                b'x' => b'y',
+                _ => b'x',
+            };
+            std::fs::write(&path, &bad).unwrap();
+            let err = load(&dir, 1, 1, &config).unwrap_err();
+            assert!(err.to_string().starts_with("resuming: "), "{err}");
+            refused += 1;
+        }
+        // Without its trailer (an older skyfleet's file) too.
+        let body = &good[..good.len() - 16];
+        std::fs::write(&path, body).unwrap();
+        assert!(matches!(
+            load(&dir, 1, 1, &config),
+            Err(DaemonError::Damaged { .. })
+        ));
+        std::fs::remove_dir_all(&dir).ok();
+        assert!(refused > 50, "{refused} damaged files tried");
+    }
 }

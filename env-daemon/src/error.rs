@@ -94,6 +94,12 @@ pub enum DaemonError {
     /// ... another world's ...
     #[error("resuming: {} holds world {world}", path.display())]
     WrongWorld { path: PathBuf, world: u32 },
+    /// ... damaged (its checksum does not hold) ...
+    #[error(
+        "resuming: {} is damaged: its crc32 trailer does not match (or is missing)",
+        path.display()
+    )]
+    Damaged { path: PathBuf },
     /// ... a state the world refuses ...
     #[error("resuming: {}: {why}", path.display())]
     BadState { path: PathBuf, why: String },
