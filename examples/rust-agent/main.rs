@@ -10,8 +10,7 @@ use shm_schemas::transport::{self, Liveness, ctx as e};
 use shm_schemas::{ActionRecord, LAYOUT_HASH, ObsReader, SCHEMA_VERSION};
 use std::time::Duration;
 
-/// The value after `name` on the command line (the launcher appends
-/// `--run-id R --shard S`).
+/// The value after `name` (the launcher appends `--run-id R --shard S`).
 fn flag(name: &str) -> Result<String, String> {
     let args: Vec<String> = std::env::args().collect();
     let i = args.iter().position(|a| a == name);
@@ -48,7 +47,6 @@ fn main() -> Result<(), String> {
     let actions = transport::open_words(&node, &run::actions_service(&run_id, shard))?;
     let ready = transport::open_event(&node, &run::obs_ready_event(&run_id, shard))?;
     let answered = transport::open_event(&node, &run::actions_ready_event(&run_id, shard))?;
-
     let sub = obs.subscriber_builder().create().map_err(e("obs"))?;
     let most = obs.static_config().subscriber_max_borrowed_samples();
     let publisher = actions.publisher_builder();
@@ -78,7 +76,12 @@ fn main() -> Result<(), String> {
         }
         let daemon = [run::daemon_node(&run_id)];
         if records.is_empty() && transport::liveness(&daemon)[0] != Liveness::Alive {
-            return Err("the daemon is gone".into());
+            // A daemon that said STOP may be gone before the event is read.
+            std::thread::sleep(Duration::from_millis(100));
+            let _ = listener.try_wait(|a: EventActivation| stop |= a.id.as_value() == EVENT_STOP);
+            if !stop {
+                return Err("the daemon is gone".into());
+            }
         }
         if !records.is_empty() {
             let words: &[u64] = bytemuck::cast_slice(&records);
