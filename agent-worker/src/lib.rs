@@ -214,7 +214,7 @@ pub fn serve(args: &WorkerArgs, tamper: &mut impl Tamper) -> Result<u64, String>
     let _hello = transport::send_hello(&node, &hello)?;
     tamper.greeted(&node)?;
 
-    let daemon = [run::daemon_node(&args.run_id)];
+    let daemon = run::daemon_node(&args.run_id);
     let mut heartbeat = transport::Heartbeat::open(&node, &args.run_id)?;
     let mut last_check = Instant::now();
     let mut decisions = 0u64;
@@ -248,13 +248,8 @@ pub fn serve(args: &WorkerArgs, tamper: &mut impl Tamper) -> Result<u64, String>
         if samples.is_empty() {
             if last_check.elapsed() > Duration::from_millis(250) {
                 last_check = Instant::now();
-                // Two looks 100 ms apart, so a node list caught mid-update does not count.
-                if transport::liveness(&daemon)[0] != Liveness::Alive {
-                    std::thread::sleep(Duration::from_millis(100));
-                    let _ = listener.try_wait(|e| stop |= e.id.as_value() == EVENT_STOP);
-                    if !stop && transport::liveness(&daemon)[0] != Liveness::Alive {
-                        return Err("the daemon is gone; exiting".into());
-                    }
+                if transport::daemon_gone(&daemon, &listener, &mut stop) {
+                    return Err("the daemon is gone; exiting".into());
                 }
                 if let Some(quiet) = heartbeat.silent() {
                     return Err(format!(

@@ -101,16 +101,13 @@ fn main() -> ExitCode {
     plan.action_timeout = Duration::from_millis(a.action_timeout_ms);
     plan.hello_timeout = Duration::from_millis(a.hello_timeout_ms);
     plan.stall_timeout = match a.stall_timeout_ms {
-        Some(ms) if ms < 1000.max(a.action_timeout_ms) => {
-            // Below a second a dead agent (noticed in 0.4 s) could read as hung.
-            eprintln!(
-                "env-daemon: --stall-timeout-ms = {ms} is out of range: allowed {}.. \
-                 (at least 1000 and the action timeout)",
-                1000.max(a.action_timeout_ms)
-            );
-            return ExitCode::from(2);
+        Some(ms) => {
+            if let Err(e) = shm_schemas::run::check_stall_timeout(ms, a.action_timeout_ms) {
+                eprintln!("env-daemon: {e}");
+                return ExitCode::from(2);
+            }
+            Duration::from_millis(ms)
         }
-        Some(ms) => Duration::from_millis(ms),
         None => env_daemon::RunPlan::default_stall_timeout(plan.action_timeout),
     };
     // From the environment, not the command line, where any user's `ps` sees it.

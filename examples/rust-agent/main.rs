@@ -6,7 +6,7 @@
 
 use iceoryx2::prelude::*;
 use shm_schemas::run::{self, ACTION_WORDS, EVENT_ACTIONS_READY, EVENT_STOP, Hello};
-use shm_schemas::transport::{self, Liveness, ctx as e};
+use shm_schemas::transport::{self, ctx as e};
 use shm_schemas::{ActionRecord, LAYOUT_HASH, ObsReader, SCHEMA_VERSION};
 use std::time::Duration;
 
@@ -59,6 +59,7 @@ fn main() -> Result<(), String> {
         .map_err(e("actions-ready"))?;
     let _hello = transport::send_hello(&node, &Hello::new(&run_id, shard, "rust-agent"))?;
     // 3. Play: on each wake-up answer every pending block in one batch.
+    let daemon = run::daemon_node(&run_id);
     let mut stop = false;
     while !stop {
         let wake = |a: EventActivation| stop |= a.id.as_value() == EVENT_STOP;
@@ -74,14 +75,8 @@ fn main() -> Result<(), String> {
                 choose(&obs, meta.seed),
             ));
         }
-        let daemon = [run::daemon_node(&run_id)];
-        if records.is_empty() && transport::liveness(&daemon)[0] != Liveness::Alive {
-            // A daemon that said STOP may be gone before the event is read.
-            std::thread::sleep(Duration::from_millis(100));
-            let _ = listener.try_wait(|a: EventActivation| stop |= a.id.as_value() == EVENT_STOP);
-            if !stop {
-                return Err("the daemon is gone".into());
-            }
+        if records.is_empty() && transport::daemon_gone(&daemon, &listener, &mut stop) {
+            return Err("the daemon is gone".into());
         }
         if !records.is_empty() {
             let words: &[u64] = bytemuck::cast_slice(&records);

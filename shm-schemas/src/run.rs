@@ -13,6 +13,20 @@ pub const HELLO_TIMEOUT_MS: u64 = 30_000;
 /// An agent that is sent observations and answers nothing for this long
 /// (and at least four action timeouts) is hung: the run names it and stops.
 pub const STALL_TIMEOUT_MS: u64 = 10_000;
+
+/// Refuses a stall bound below a second (a dead agent, noticed in 0.4 s,
+/// could read as hung) or below the action timeout. The launcher and the
+/// daemon both check with it.
+pub fn check_stall_timeout(ms: u64, action_timeout_ms: u64) -> Result<(), String> {
+    let least = 1000.max(action_timeout_ms);
+    if ms < least {
+        return Err(format!(
+            "--stall-timeout-ms = {ms} is out of range: allowed {least}.. \
+             (at least 1000 and the action timeout)"
+        ));
+    }
+    Ok(())
+}
 /// The daemon beats on `heartbeat` this often while it runs.
 pub const HEARTBEAT_MS: u64 = 200;
 /// A daemon alive in the node list that has not beaten for this long is

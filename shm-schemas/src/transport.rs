@@ -149,6 +149,20 @@ fn liveness_once(names: &[String]) -> (Vec<Liveness>, bool) {
     (out, listed.is_ok())
 }
 
+/// Whether an agent's daemon (node `daemon`) is gone: not alive in two
+/// looks 100 ms apart, with no STOP pending on `listener` between them (a
+/// daemon that said STOP may leave before the event is read: `stop` is set
+/// then, and it is not gone but done).
+pub fn daemon_gone(daemon: &str, listener: &EventListener, stop: &mut bool) -> bool {
+    let daemon = [daemon.to_string()];
+    if liveness(&daemon)[0] == Liveness::Alive {
+        return false;
+    }
+    std::thread::sleep(std::time::Duration::from_millis(100));
+    let _ = listener.try_wait(|e| *stop |= e.id.as_value() == run::EVENT_STOP);
+    !*stop && liveness(&daemon)[0] != Liveness::Alive
+}
+
 /// Every subscriber of `service`: its port id (what a backpressure handler
 /// is told) and the name and pid of its node (empty and 0 if not listed).
 pub fn subscribers_of(service: &WordsService) -> Vec<(u128, String, u32)> {

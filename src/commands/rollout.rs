@@ -57,13 +57,8 @@ pub struct RolloutArgs {
 pub fn run(args: &RolloutArgs) -> Result<(), String> {
     // Refuse a bad config here, before any process starts.
     load(&args.world)?;
-    let least = 1000.max(args.action_timeout_ms);
-    if let Some(ms) = args.stall_timeout_ms
-        && ms < least
-    {
-        return Err(format!(
-            "--stall-timeout-ms = {ms} is out of range: allowed {least}.. (at least 1000 and the action timeout)"
-        ));
+    if let Some(ms) = args.stall_timeout_ms {
+        shm_schemas::run::check_stall_timeout(ms, args.action_timeout_ms)?;
     }
     if args.agent_cmd.is_none() {
         // Refuse an unknown policy or a bad weights file before any process starts.
