@@ -162,6 +162,16 @@ mod tests {
             load(&dir, 1, 1, &config),
             Err(DaemonError::Damaged { .. })
         ));
+        // Sealed with a valid checksum, but impossible: refused by the world.
+        let mut crafted = state.clone();
+        crafted.snapshot.in_flight += 1;
+        let text = seal(&serde_json::to_string(&crafted).unwrap());
+        std::fs::write(&path, text).unwrap();
+        let err = load(&dir, 1, 1, &config).unwrap_err();
+        assert!(
+            matches!(&err, DaemonError::BadState { .. }) && err.to_string().contains("in flight"),
+            "{err}"
+        );
         std::fs::remove_dir_all(&dir).ok();
         assert!(refused > 50, "{refused} damaged files tried");
     }

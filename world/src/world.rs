@@ -392,7 +392,164 @@ impl World {
         w.stats = snap.stats;
         w.deciders = snap.deciders;
         w.positions = snap.positions;
+        w.check_state()
+            .map_err(|why| format!("the snapshot is not a state of play: {why}"))?;
         Ok(w)
+    }
+
+    /// Every invariant of play a restored state must keep, so that a file
+    /// with a valid checksum and an impossible state (crafted, or written by
+    /// a buggy build) is refused rather than played, and nothing a world
+    /// does later (an index, a subtraction, a Poisson draw) can fail on it.
+    fn check_state(&self) -> Result<(), String> {
+        let cfg = &self.cfg;
+        let n_nodes = self.nodes.len();
+        let (t, horizon) = (self.t, cfg.episode.horizon);
+        let fail = |what: String| Err::<(), String>(what);
+        let finite = |p: Pos| p.x.is_finite() && p.y.is_finite();
+        if t > horizon {
+            return fail(format!("time {t} is past the horizon {horizon}"));
+        }
+        if self.events_done_at.is_some_and(|e| e > t) {
+            return fail("events were processed after the present".into());
+        }
+        let g = cfg.world.grid_size as f64;
+        if let Some(n) = self
+            .nodes
+            .iter()
+            .position(|&p| !finite(p) || p.x < 0.0 || p.y < 0.0 || p.x > g || p.y > g)
+        {
+            return fail(format!("node {n} lies outside the {g} x {g} area"));
+        }
+        let top_rate = cfg.world.yield_.rates().into_iter().fold(0.0, f64::max);
+        let most_lambda = top_rate * cfg.world.rate_multiplier;
+        let mut queued = 0u64;
+        for (d, depot) in self.depots.iter().enumerate() {
+            if !(0.0..=most_lambda).contains(&depot.lambda) {
+                return fail(format!("depot {d}'s arrival rate {}", depot.lambda));
+            }
+            let alpha = 1.0 - ALPHA_SPREAD..=3.0 + ALPHA_SPREAD;
+            if !alpha.contains(&depot.alpha) {
+                return fail(format!("depot {d}'s expected size {}", depot.alpha));
+            }
+            if depot.queue.len() > cfg.world.p_max as usize {
+                return fail(format!("depot {d} queues more than p_max requests"));
+            }
+            let mut last_id = None;
+            for r in &depot.queue {
+                if r.depot as usize != d || last_id.is_some_and(|l| r.id <= l) {
+                    return fail(format!(
+                        "request {} is out of place in depot {d}'s queue",
+                        r.id
+                    ));
+                }
+                last_id = Some(r.id);
+                self.check_request(r, t)?;
+            }
+            queued += depot.queue.len() as u64;
+        }
+        let mut classes = Vec::with_capacity(self.vehicles.len());
+        for (class, &count) in cfg.world.fleet.iter().enumerate() {
+            classes.extend(std::iter::repeat_n(class as u8 + 1, count as usize));
+        }
+        let (mut carrying, mut decisions) = (0u64, 0u64);
+        let (mut reward, mut by_class) = (0.0, [0.0; 3]);
+        for (v, veh) in self.vehicles.iter().enumerate() {
+            let bad = |what: &str| fail(format!("vehicle {v}'s {what}"));
+            if veh.capacity != classes[v] {
+                return bad("capacity class is not the fleet's");
+            }
+            if veh.node as usize >= n_nodes || veh.n_legs > 2 {
+                return bad("node or legs");
+            }
+            let legs = &veh.legs[..veh.n_legs as usize];
+            if legs
+                .iter()
+                .any(|l| !finite(l.from) || !finite(l.to) || l.start > l.end)
+            {
+                return bad("legs");
+            }
+            if cfg.episode.mode == Mode::OnDemand && veh.decisions > cfg.episode.max_decisions {
+                return bad("decisions exceed T");
+            }
+            if !veh.reward.is_finite() || !veh.last_reward.is_finite() {
+                return bad("reward");
+            }
+            if let Some(p) = veh.pending {
+                let due = p.at > t || (p.at == t && self.events_done_at != Some(t));
+                if !p.reward.is_finite() || p.at != veh.available_at || !due {
+                    return bad("pending reward");
+                }
+                if let Some(r) = p.delivers {
+                    if r.size > veh.capacity || r.destination != veh.node {
+                        return bad("payload");
+                    }
+                    self.check_request(&r, t)?;
+                    carrying += 1;
+                }
+            }
+            decisions += veh.decisions as u64;
+            reward += veh.reward;
+            by_class[veh.capacity as usize - 1] += veh.reward;
+        }
+        let s = &self.stats;
+        if self.in_flight != carrying {
+            return fail(format!(
+                "{} requests in flight, {carrying} carried",
+                self.in_flight
+            ));
+        }
+        // The books: every entered request is queued, carried or delivered.
+        let drawn: u64 = s.drawn_by_size.iter().sum();
+        let entered: u64 = s.arrivals_by_size.iter().sum();
+        if s.requests != entered
+            || drawn != s.requests + s.dropped
+            || (0..3).any(|i| s.arrivals_by_size[i] > s.drawn_by_size[i])
+            || s.requests != s.delivered + queued + carrying
+            || s.requests != self.next_request_id as u64
+        {
+            return fail("its counts of requests do not balance".into());
+        }
+        let end = if self.done { t } else { 0 };
+        if s.decisions != decisions || s.empty_decisions > s.decisions || s.end_time != end {
+            return fail("its counts of decisions do not balance".into());
+        }
+        let near = |a: f64, b: f64| (a - b).abs() <= 1e-6 * (1.0 + a.abs().max(b.abs()));
+        if !near(s.fleet_reward, reward) || (0..3).any(|c| !near(s.reward_by_class[c], by_class[c]))
+        {
+            return fail("the fleet reward is not the sum of the vehicles' rewards".into());
+        }
+        let mut seen = vec![false; self.vehicles.len()];
+        for &v in &self.deciders {
+            if std::mem::replace(&mut seen[v as usize], true) {
+                return fail(format!("vehicle {v} decides twice"));
+            }
+        }
+        if (self.done && !self.deciders.is_empty()) || !self.positions.iter().all(|&p| finite(p)) {
+            return fail("its deciders or positions".into());
+        }
+        Ok(())
+    }
+
+    /// A request as the world draws it: its own depot, another node, a size,
+    /// its payoff for that trip, an arrival in the past.
+    fn check_request(&self, r: &Request, t: u32) -> Result<(), String> {
+        let (d, dest) = (r.depot as usize, r.destination as usize);
+        let ok = d < self.depots.len()
+            && dest < self.nodes.len()
+            && dest != d
+            && (1..=3).contains(&r.size)
+            && r.arrived_at <= t
+            && r.id < self.next_request_id
+            && r.payoff == payoff(&self.cfg, self.nodes[d].dist(self.nodes[dest]), r.size);
+        if ok {
+            Ok(())
+        } else {
+            Err(format!(
+                "request {} is not one the world could have drawn",
+                r.id
+            ))
+        }
     }
 
     /// Starts episode `episode` of a run seeded `seed`, played in `world_slot`.

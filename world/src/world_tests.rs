@@ -577,3 +577,121 @@ fn a_restored_snapshot_plays_on_as_the_world_it_was_taken_from() {
     let err = World::restore(small, snap).err().unwrap();
     assert!(err.contains("depots") || err.contains("nodes"), "{err}");
 }
+
+/// Plays `w` on with a fixed rule for at most `steps` active timesteps.
+fn play_on(w: &mut World, steps: usize) {
+    for _ in 0..steps {
+        let Some(d) = w.next_deciders() else { return };
+        let (d, t) = (d.to_vec(), w.time());
+        let n = w.depots().len() as u32;
+        let acts: Vec<_> = d
+            .iter()
+            .map(|&v| (v, Decision::Depot(((v * 7 + t) % n) as NodeId)))
+            .collect();
+        w.apply(&acts).unwrap();
+    }
+}
+
+#[test]
+fn every_state_of_play_keeps_the_invariants_a_restore_checks() {
+    for preset in ["train-oneshot", "table1-row2", "table1-row6"] {
+        let c = Config::preset(preset).unwrap();
+        let mut w = World::new(c.clone());
+        w.check_state().unwrap();
+        for episode in 0..3 {
+            w.reset(11, episode, 0);
+            while !w.is_done() {
+                w.check_state().unwrap_or_else(|e| panic!("{preset}: {e}"));
+                play_on(&mut w, 1);
+                w.check_state().unwrap_or_else(|e| panic!("{preset}: {e}"));
+            }
+        }
+    }
+}
+
+/// Every numeric or boolean leaf of a real mid-episode state, changed to
+/// each of a few values and sealed as a valid file would be: the restore
+/// refuses it, or the world it gives plays on without a panic and its
+/// books still balance. A change to a count the books tie (the stats but
+/// empty decisions, requests in flight, the next request id) is always
+/// refused.
+#[test]
+fn a_crafted_state_is_refused_or_plays_on_with_balanced_books() {
+    use serde_json::Value;
+    fn leaves(v: &Value, path: String, out: &mut Vec<String>) {
+        match v {
+            Value::Number(_) | Value::Bool(_) => out.push(path),
+            Value::Array(a) => (0..a.len()).for_each(|i| leaves(&a[i], format!("{path}/{i}"), out)),
+            Value::Object(o) => o
+                .iter()
+                .for_each(|(k, x)| leaves(x, format!("{path}/{k}"), out)),
+            _ => {}
+        }
+    }
+    let (mut refused, mut played) = (0, 0);
+    for (preset, steps) in [("table1-row2", 40), ("train-oneshot", 6)] {
+        let c = Config::preset(preset).unwrap();
+        let mut w = World::new(c.clone());
+        w.reset(5, 2, 1);
+        play_on(&mut w, steps);
+        w.next_deciders().unwrap();
+        let good = serde_json::to_value(w.snapshot()).unwrap();
+        let mut paths = Vec::new();
+        leaves(&good, String::new(), &mut paths);
+        for path in &paths {
+            let x = &good.pointer(path).unwrap();
+            let tries: Vec<Value> = match x {
+                Value::Bool(b) => vec![Value::Bool(!b)],
+                _ => {
+                    let f = x.as_f64().unwrap();
+                    [f + 1.0, f - 1.0, 0.0, 4294967295.0, 1e300, f * 2.0 + 0.5]
+                        .into_iter()
+                        .filter(|&y| y != f)
+                        .map(|y| match y.fract() == 0.0 && y >= 0.0 && y < 1e19 {
+                            true => Value::from(y as u64),
+                            false => Value::from(y),
+                        })
+                        .collect()
+                }
+            };
+            let tied = (path.starts_with("/stats") && !path.contains("empty_decisions"))
+                || path == "/in_flight"
+                || path == "/next_request_id";
+            for y in tries {
+                let mut bad = good.clone();
+                *bad.pointer_mut(path).unwrap() = y.clone();
+                let Ok(snap) = serde_json::from_value::<WorldSnapshot>(bad) else {
+                    refused += 1;
+                    continue;
+                };
+                match World::restore(c.clone(), snap) {
+                    Err(e) => {
+                        assert!(
+                            e.contains("not a state of play") || e.contains("names a"),
+                            "{e}"
+                        );
+                        refused += 1;
+                    }
+                    Ok(mut r) => {
+                        assert!(!tied, "{preset} {path} = {y}: taken");
+                        let outcome =
+                            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                                play_on(&mut r, 400);
+                                r.check_state()
+                            }));
+                        match outcome {
+                            Ok(Ok(())) => played += 1,
+                            Ok(Err(e)) => panic!("{preset} {path} = {y}: books after play: {e}"),
+                            Err(_) => panic!("{preset} {path} = {y}: play panicked"),
+                        }
+                    }
+                }
+            }
+        }
+    }
+    eprintln!("crafted states: {refused} refused, {played} taken and played on");
+    assert!(
+        refused > 1000 && played > 100,
+        "{refused} refused, {played} played"
+    );
+}
