@@ -647,9 +647,12 @@ fn a_crafted_state_is_refused_or_plays_on_with_balanced_books() {
                     [f + 1.0, f - 1.0, 0.0, 4294967295.0, 1e300, f * 2.0 + 0.5]
                         .into_iter()
                         .filter(|&y| y != f)
-                        .map(|y| match y.fract() == 0.0 && y >= 0.0 && y < 1e19 {
-                            true => Value::from(y as u64),
-                            false => Value::from(y),
+                        .map(|y| {
+                            if y.fract() == 0.0 && (0.0..1e19).contains(&y) {
+                                Value::from(y as u64)
+                            } else {
+                                Value::from(y)
+                            }
                         })
                         .collect()
                 }
