@@ -31,6 +31,11 @@ pub struct Training {
     pub init_seed: u64,
     pub out: PathBuf,
     pub train_config: Option<PathBuf>,
+    /// An agent or the learner stopped (SIGSTOP) or silent this long is
+    /// hung (the daemon's `--stall-timeout-ms`).
+    pub stall_timeout: Duration,
+    /// The learner printing no progress line for this long is hung.
+    pub learner_timeout: Duration,
 }
 
 /// What makes a run the same run: a resumed one must match the interrupted
@@ -139,6 +144,10 @@ pub fn run(
         ])
         .args(["--seed", &t.seed.to_string(), "--policy-name", &t.policy])
         .args(["--train-batch", &t.batch.to_string()])
+        .args([
+            "--stall-timeout-ms",
+            &t.stall_timeout.as_millis().to_string(),
+        ])
         .env(shm_schemas::run::RUN_TOKEN_ENV, &token)
         .stdout(Stdio::null());
     if t.checkpoint_every > 0 {
@@ -223,7 +232,10 @@ pub fn run(
         Ok(rx)
     })();
     let outcome = match started {
-        Ok(rx) => supervise(&mut children, &rx, &mut on_progress, &run_id),
+        Ok(rx) => {
+            let watch = LearnerWatch::new(t.stall_timeout, t.learner_timeout);
+            supervise(&mut children, &rx, &mut on_progress, &run_id, watch)
+        }
         Err(e) => Err(e),
     };
     end_run(&mut children, &run_id);
@@ -235,12 +247,14 @@ fn supervise(
     rx: &mpsc::Receiver<LearnerLine>,
     on_progress: &mut impl FnMut(&serde_json::Value),
     run_id: &str,
+    mut learner_watch: LearnerWatch,
 ) -> Result<serde_json::Value, String> {
     let learner = children.len() - 1;
     let mut watch = DaemonWatch::new(run_id)?;
     let mut result = None;
     loop {
         while let Ok(line) = rx.try_recv() {
+            learner_watch.progressed();
             match line {
                 LearnerLine::Progress(p) => on_progress(&p),
                 LearnerLine::Result(r) => result = Some(r),
@@ -296,7 +310,64 @@ fn supervise(
         if matches!(children[0].1.try_wait(), Ok(None)) {
             watch.check(children[0].1.id())?;
         }
+        learner_watch.check(children[learner].1.id())?;
         std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// The launcher's look at a living learner: one stopped (SIGSTOP, a
+/// debugger) for the stall bound, or printing no progress line for the
+/// learner timeout, is hung. The daemon waits for the learner as long as it
+/// lives (its update and evaluations take what they take), so without this
+/// a hung learner would hold the run for ever.
+pub(crate) struct LearnerWatch {
+    stall: Duration,
+    timeout: Duration,
+    last_progress: Instant,
+    stopped_since: Option<Instant>,
+    last_look: Instant,
+}
+
+impl LearnerWatch {
+    pub(crate) fn new(stall: Duration, timeout: Duration) -> LearnerWatch {
+        LearnerWatch {
+            stall,
+            timeout,
+            last_progress: Instant::now(),
+            stopped_since: None,
+            last_look: Instant::now(),
+        }
+    }
+
+    fn progressed(&mut self) {
+        self.last_progress = Instant::now();
+    }
+
+    /// Looks (every 100 ms) at the learner `pid`.
+    fn check(&mut self, pid: u32) -> Result<(), String> {
+        if self.last_look.elapsed() < Duration::from_millis(100) {
+            return Ok(());
+        }
+        self.last_look = Instant::now();
+        if shm_schemas::transport::process_stopped(pid) {
+            let since = *self.stopped_since.get_or_insert_with(Instant::now);
+            if since.elapsed() >= self.stall {
+                return Err(format!(
+                    "the learner (pid {pid}) has been stopped (SIGSTOP or a debugger) for {:.1} s: hung; the run was stopped",
+                    since.elapsed().as_secs_f64()
+                ));
+            }
+        } else {
+            self.stopped_since = None;
+        }
+        let quiet = self.last_progress.elapsed();
+        if quiet >= self.timeout {
+            return Err(format!(
+                "the learner (pid {pid}) printed no progress for {:.0} s (--learner-timeout-s): hung; the run was stopped",
+                quiet.as_secs_f64()
+            ));
+        }
+        Ok(())
     }
 }
 

@@ -197,6 +197,24 @@ fn the_daemon_refuses_a_missing_or_unknown_world() {
         err.contains("--stall-timeout-ms = 10 is out of range: allowed 2000.."),
         "{err}"
     );
+    // So does the training launcher, for its bounds on agents and the learner.
+    for (flag, value, says) in [
+        (
+            "--stall-timeout-ms",
+            "10",
+            "--stall-timeout-ms = 10 is out of range: allowed 2000..",
+        ),
+        (
+            "--learner-timeout-s",
+            "0",
+            "--learner-timeout-s = 0 is out of range: allowed 1..=86400",
+        ),
+    ] {
+        let out = skyfleet(&["train", "--out", "/nonexistent/never-made", flag, value]);
+        assert_eq!(out.status.code(), Some(2));
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(says), "{err}");
+    }
 }
 
 #[test]

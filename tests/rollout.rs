@@ -726,7 +726,7 @@ fn a_schema_mismatch_is_refused_on_both_sides() {
             layout_hash: 12345,
             ..plan.meta()
         };
-        let node = transport::node(&run::daemon_node(&run)).unwrap();
+        let node = transport::node(&shm_schemas::run::daemon_node(&run)).unwrap();
         let service = transport::create_meta(&node, &run, 1).unwrap();
         let publisher = service
             .publisher_builder()
@@ -1127,51 +1127,81 @@ fn a_stopped_daemon_is_noticed_by_its_agents_and_the_launcher() {
 }
 
 #[test]
-fn an_agent_leaves_a_daemon_that_stopped_beating() {
-    // The agent alone (no launcher): it must not wait for ever.
-    let run = run_id("agentleaves");
+fn every_agent_leaves_a_daemon_that_stopped_beating() {
+    // Each agent alone with its daemon (no launcher): none may wait for
+    // ever. agent-worker and both example agents, side by side.
+    let root = env!("CARGO_MANIFEST_DIR");
     let dir = std::path::Path::new(env!("CARGO_BIN_EXE_skyfleet"))
         .parent()
         .unwrap()
         .to_path_buf();
-    let mut daemon = Command::new(dir.join("env-daemon"))
-        .args([
-            "--run-id",
-            &run,
-            "--preset",
-            "table1-row6",
-            "--workers",
-            "1",
-            "--envs",
-            "1",
-        ])
-        .args(["--episodes", "100000"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let agent = Command::new(dir.join("agent-worker"))
-        .args(["--run-id", &run, "--shard", "0", "--policy", "greedy"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let agents: [(&str, Vec<String>); 3] = [
+        (
+            "agent-worker",
+            vec![
+                dir.join("agent-worker").display().to_string(),
+                "--policy".into(),
+                "greedy".into(),
+            ],
+        ),
+        (
+            "rust-agent",
+            vec![example("rust-agent").display().to_string()],
+        ),
+        (
+            "python-agent",
+            vec![
+                format!("{root}/.venv/bin/python"),
+                format!("{root}/examples/python-agent/agent.py"),
+            ],
+        ),
+    ];
+    let mut runs = Vec::new();
+    for (name, cmd) in &agents {
+        let run = run_id(&format!("leave{}", &name[..2]));
+        let daemon = Command::new(dir.join("env-daemon"))
+            .args(["--run-id", &run, "--preset", "table1-row6"])
+            .args(["--workers", "1", "--envs", "1", "--episodes", "100000"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        drop(await_meta(&run));
+        let agent = Command::new(&cmd[0])
+            .args(&cmd[1..])
+            .args(["--run-id", &run, "--shard", "0"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        runs.push((*name, run, daemon, agent));
+    }
     std::thread::sleep(Duration::from_millis(1500));
-    unsafe { libc::kill(daemon.id() as i32, libc::SIGSTOP) };
+    for (_, _, daemon, _) in &runs {
+        unsafe { libc::kill(daemon.id() as i32, libc::SIGSTOP) };
+    }
     let stopped_at = Instant::now();
-    let out = agent.wait_with_output().unwrap();
-    let took = stopped_at.elapsed();
-    unsafe { libc::kill(daemon.id() as i32, libc::SIGKILL) };
-    daemon.wait().unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success());
-    assert!(err.contains("has not beaten"), "{err}");
-    assert!(
-        took < Duration::from_secs(10),
-        "the agent left after {took:?}"
-    );
-    // What the killed daemon left goes with the next run's start.
-    assert_next_run_cleans("afterstop", &[&run]);
+    let mut played = Vec::new();
+    for (name, run, mut daemon, mut agent) in runs {
+        // An agent that would wait for ever is killed, and the test fails.
+        while agent.try_wait().unwrap().is_none() && stopped_at.elapsed() < Duration::from_secs(15)
+        {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let took = stopped_at.elapsed();
+        let _ = agent.kill();
+        let out = agent.wait_with_output().unwrap();
+        unsafe { libc::kill(daemon.id() as i32, libc::SIGKILL) };
+        daemon.wait().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{name}: {err}");
+        assert!(err.contains("has not beaten"), "{name}: {err}");
+        assert!(took < Duration::from_secs(10), "{name} left after {took:?}");
+        played.push(run);
+    }
+    // What the killed daemons left goes with the next run's start.
+    let played: Vec<&str> = played.iter().map(String::as_str).collect();
+    assert_next_run_cleans("afterstop", &played);
 }
 
 /// A seeded loop of faults (`SKYFLEET_CHAOS_RUNS` runs, 10 by default): each
@@ -1417,4 +1447,87 @@ fn a_soak_at_full_rate_keeps_memory_descriptors_and_books_flat() {
         workers + 1
     );
     assert_clean(&run);
+}
+
+/// What a daemon thread does at a run's end, in two processes: a stream
+/// publisher sends its last samples (episode ends, say) and its process
+/// ends cleanly (ports, service and node dropped) before the reader has
+/// read them. A reader that was connected during the run (it had read
+/// earlier samples, as every agent and the learner have) still reads every
+/// one of them, in order, after the publisher's process is gone: iceoryx2
+/// keeps a gone sender's undelivered data for a connected reader. An
+/// episode end sent before STOP is not lost with its publisher.
+#[test]
+fn samples_sent_before_the_publisher_ended_are_all_read_after() {
+    use shm_schemas::transport;
+    const SENT: u64 = 40;
+    let service = |run: &str| shm_schemas::run::outcomes_service(run, 0);
+    if let Ok(run) = std::env::var("SKYFLEET_TEST_PUBLISHER_OF") {
+        // The publishing process: half, then (once that was read) the rest and end.
+        let go_on = std::path::PathBuf::from(std::env::var("SKYFLEET_TEST_GO_ON").unwrap());
+        let node = transport::node(&shm_schemas::run::daemon_node(&run)).unwrap();
+        let stream = transport::create_stream(&node, &service(&run), 64).unwrap();
+        let on_full =
+            |_: &iceoryx2::port::BackpressureInfo| iceoryx2::port::BackpressureAction::Retry;
+        let publisher = transport::stream_publisher(&stream, 8, on_full).unwrap();
+        use iceoryx2::service::port_factory::PortFactory as _;
+        while stream.dynamic_config().number_of_subscribers() == 0 {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        for i in 0..SENT {
+            if i == SENT / 2 {
+                while !go_on.exists() {
+                    std::thread::sleep(Duration::from_millis(5));
+                }
+            }
+            transport::send_words(&publisher, &[i, i * i]).unwrap();
+        }
+        return;
+    }
+    let run = run_id("endread");
+    let go_on = std::env::temp_dir().join(format!("skyfleet-{run}-go-on"));
+    let mut child = Command::new(std::env::current_exe().unwrap())
+        .args([
+            "samples_sent_before_the_publisher_ended_are_all_read_after",
+            "--exact",
+        ])
+        .env("SKYFLEET_TEST_PUBLISHER_OF", &run)
+        .env("SKYFLEET_TEST_GO_ON", &go_on)
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let node = transport::node(&format!("skyfleet/{run}/reader")).unwrap();
+    let t0 = Instant::now();
+    let stream = loop {
+        if let Ok(s) = transport::open_words(&node, &service(&run)) {
+            break s;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(20), "no stream");
+        std::thread::sleep(Duration::from_millis(5));
+    };
+    let reader = stream.subscriber_builder().create().unwrap();
+    let mut got = Vec::new();
+    // During the run: the first half, read as it comes.
+    while got.len() < SENT as usize / 2 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "the first half did not come"
+        );
+        match reader.receive().unwrap() {
+            Some(s) => got.push(s.payload().to_vec()),
+            None => std::thread::sleep(Duration::from_millis(1)),
+        }
+    }
+    std::fs::write(&go_on, b"").unwrap();
+    assert!(child.wait().unwrap().success());
+    // The publisher's process is gone; only now is the rest read.
+    while let Some(s) = reader.receive().unwrap() {
+        got.push(s.payload().to_vec());
+    }
+    std::fs::remove_file(&go_on).ok();
+    let want: Vec<Vec<u64>> = (0..SENT).map(|i| vec![i, i * i]).collect();
+    assert_eq!(got, want);
+    drop(reader);
+    drop(stream);
+    assert_next_run_cleans("endreadafter", &[&run]);
 }

@@ -428,3 +428,213 @@ fn on_the_gpu_the_learner_trains_a_tiny_budget() {
     assert!(out_dir.join("final.bpk").is_file());
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// A training run in `out` with a long budget and short bounds, for faults.
+fn spawn_faulty_run(out: &Path, extra: &[&str]) -> std::process::Child {
+    let cfg = out.with_extension("toml");
+    std::fs::write(
+        &cfg,
+        "batch_decisions = 240\nminibatch = 48\nepochs = 2\neval_every = 0\ncheckpoint_every = 2\n",
+    )
+    .unwrap();
+    skyfleet()
+        .args(["train", "--preset", "train-oneshot", "--policy", "hetgcn"])
+        .args(["--decisions", "1000000", "--envs", "4", "--workers", "2"])
+        .args(["--stall-timeout-ms", "2000", "--json", "--config"])
+        .arg(&cfg)
+        .arg("--out")
+        .arg(out)
+        .args(extra)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+/// The learner of the run in `out` once it is up, and its run id.
+fn learner_of(out: &Path) -> (i32, String) {
+    let t0 = Instant::now();
+    loop {
+        let found: Vec<i32> = pids_of(&format!("--out {}", out.display()))
+            .into_iter()
+            .filter(|&p| cmdline(p).contains("--run-id"))
+            .collect();
+        if let [pid] = found[..] {
+            let run = cmdline(pid)
+                .split(' ')
+                .skip_while(|a| *a != "--run-id")
+                .nth(1)
+                .unwrap()
+                .to_string();
+            return (pid, run);
+        }
+        assert!(t0.elapsed() < Duration::from_secs(60), "no learner up");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// The launcher's output once it ends; one still running after `within`
+/// (a fault nobody noticed) is killed, and its output shows it.
+fn wait_or_kill(
+    mut child: std::process::Child,
+    run: &str,
+    within: Duration,
+) -> std::process::Output {
+    let t0 = Instant::now();
+    while child.try_wait().unwrap().is_none() && t0.elapsed() < within {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    if child.try_wait().unwrap().is_none() {
+        // The run's processes hold the launcher's stderr open: they go too.
+        let _ = child.kill();
+        for pid in pids_of(&format!("--run-id {run} ")) {
+            unsafe { libc::kill(pid, libc::SIGKILL) };
+        }
+    }
+    child.wait_with_output().unwrap()
+}
+
+/// Waits (at most `within`) until no process of run `run` is left.
+fn assert_none_left(run: &str, within: Duration, what: &str) {
+    let t0 = Instant::now();
+    while !pids_of(&format!("--run-id {run} ")).is_empty() {
+        assert!(
+            t0.elapsed() < within,
+            "{what}: processes of the run are left"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// A seeded loop of faults during training, each at a random moment after
+/// the first update: the learner killed or stopped, the daemon or a worker
+/// stopped, the launcher killed, and a learner that prints no progress
+/// within its bound. Each is noticed and named, the run stops with an
+/// error, no process is left, and the next run's start removes what the
+/// dead left in shared memory.
+#[test]
+fn chaos_in_training_every_fault_is_noticed_named_and_leaves_nothing() {
+    let dir = scratch("chaos");
+    let mut state = 0x2545_F491_4F6C_DD1Du64;
+    let mut draw = move |n: u64| {
+        state ^= state >> 12;
+        state ^= state << 25;
+        state ^= state >> 27;
+        state.wrapping_mul(0x9E37_79B9_7F4A_7C15) % n
+    };
+    let faults = [
+        ("learner", libc::SIGKILL),
+        ("learner", libc::SIGSTOP),
+        ("daemon", libc::SIGSTOP),
+        ("worker", libc::SIGSTOP),
+        ("launcher", libc::SIGKILL),
+        ("learner timeout", 0),
+    ];
+    let mut runs = Vec::new();
+    for (i, &(role, sig)) in faults.iter().enumerate() {
+        let out = dir.join(format!("run{i}"));
+        let extra: &[&str] = match role {
+            "learner timeout" => &["--learner-timeout-s", "1"],
+            _ => &[],
+        };
+        let mut child = spawn_faulty_run(&out, extra);
+        let (learner, run) = learner_of(&out);
+        runs.push(run.clone());
+        let what = format!("run {i}: {role} signal {sig}");
+        let at = if sig == 0 {
+            Instant::now()
+        } else {
+            // In play: the first update is done, then a random moment.
+            let t0 = Instant::now();
+            while !out.join("metrics.jsonl").is_file() {
+                assert!(t0.elapsed() < Duration::from_secs(60), "{what}: no update");
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            std::thread::sleep(Duration::from_millis(draw(1000)));
+            let shard = draw(2);
+            let pid = match role {
+                "learner" => learner,
+                "launcher" => child.id() as i32,
+                "daemon" => pids_of(&format!("--run-id {run} "))
+                    .into_iter()
+                    .find(|&p| cmdline(p).contains("env-daemon"))
+                    .unwrap(),
+                _ => pids_of(&format!("--run-id {run} --shard {shard} "))[0],
+            };
+            unsafe { libc::kill(pid, sig) };
+            Instant::now()
+        };
+        if role == "launcher" {
+            child.wait().unwrap();
+            assert_none_left(&run, Duration::from_secs(5), &what);
+            continue;
+        }
+        let out = wait_or_kill(child, &run, Duration::from_secs(30));
+        let took = at.elapsed();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{what}: {err}");
+        let named = match (role, sig) {
+            ("learner", libc::SIGKILL) => err.contains(&format!(
+                "the learner (pid {learner}) stopped with signal 9"
+            )),
+            ("learner", _) => {
+                err.contains(&format!("the learner (pid {learner}) has been stopped"))
+            }
+            ("daemon", _) => err.contains("has not beaten"),
+            ("worker", _) => err.contains("the agent of shard"),
+            _ => err.contains(&format!(
+                "the learner (pid {learner}) printed no progress for 1 s"
+            )),
+        };
+        assert!(named, "{what}: the error names it: {err}");
+        // The bound (2 s stall, 5 s heartbeat), the launcher's grace, slack.
+        assert!(took < Duration::from_secs(12), "{what}: took {took:?}");
+        assert_none_left(&run, Duration::from_secs(1), &what);
+    }
+    // The next run's start removes whatever the dead left.
+    let out = skyfleet()
+        .args(["rollout", "--preset", "train-oneshot", "--policy", "random"])
+        .args(["--episodes", "1", "--json"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for run in &runs {
+        let left = shm_schemas::transport::services_of_run(run);
+        assert!(left.is_empty(), "run {run} left {left:?}");
+    }
+    eprintln!(
+        "chaos in training: {} faults injected, all noticed and cleaned up",
+        faults.len()
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// A daemon thread that stops showing life (here: its checkpoint write
+/// blocks on a FIFO, as on a hung file system) is named by the daemon,
+/// whose conductor would otherwise beat on behind it; the run stops.
+#[test]
+fn a_stuck_daemon_thread_is_named_and_the_run_stops() {
+    let dir = scratch("stuck");
+    let out = dir.join("run");
+    let child = spawn_faulty_run(&out, &[]);
+    let (_, run) = learner_of(&out);
+    // The first checkpoint (version 2) is written as window 1 closes.
+    let folder = out.join("checkpoints/v00002");
+    std::fs::create_dir_all(&folder).unwrap();
+    let fifo = std::ffi::CString::new(folder.join("world-0.json.tmp").to_str().unwrap()).unwrap();
+    assert_eq!(unsafe { libc::mkfifo(fifo.as_ptr(), 0o600) }, 0);
+    let out = wait_or_kill(child, &run, Duration::from_secs(90));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("daemon thread 0 (shards 0, 1) has shown no life for")
+            && err.contains("writing a world's checkpoint: stuck"),
+        "{err}"
+    );
+    assert_none_left(&run, Duration::from_secs(1), "stuck thread");
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -214,9 +214,7 @@ pub fn serve(args: &WorkerArgs, tamper: &mut impl Tamper) -> Result<u64, String>
     let _hello = transport::send_hello(&node, &hello)?;
     tamper.greeted(&node)?;
 
-    let daemon = run::daemon_node(&args.run_id);
-    let mut heartbeat = transport::Heartbeat::open(&node, &args.run_id)?;
-    let mut last_check = Instant::now();
+    let mut daemon = transport::DaemonWatch::open(&node, &args.run_id)?;
     let mut decisions = 0u64;
     let mut samples = Vec::with_capacity(max_batch);
     let mut draws = Vec::with_capacity(max_batch);
@@ -246,18 +244,9 @@ pub fn serve(args: &WorkerArgs, tamper: &mut impl Tamper) -> Result<u64, String>
             }
         }
         if samples.is_empty() {
-            if last_check.elapsed() > Duration::from_millis(250) {
-                last_check = Instant::now();
-                if transport::daemon_gone(&daemon, &listener, &mut stop) {
-                    return Err("the daemon is gone; exiting".into());
-                }
-                if let Some(quiet) = heartbeat.silent() {
-                    return Err(format!(
-                        "the daemon is alive but has not beaten for {:.1} s (hung or stopped); exiting",
-                        quiet.as_secs_f64()
-                    ));
-                }
-            }
+            daemon
+                .check(&listener, &mut stop)
+                .map_err(|e| format!("{e}; exiting"))?;
             continue;
         }
         let mut readers = Vec::with_capacity(samples.len());

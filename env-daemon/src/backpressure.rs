@@ -9,6 +9,7 @@
 //! learner is noticed by the conductor) fails any waiting send, and
 //! [`Readers::stalled`] names who held it.
 
+use crate::{Activity, Pulses};
 use iceoryx2::port::{BackpressureAction, BackpressureInfo};
 use shm_schemas::transport::{self, WordsService};
 use std::collections::HashMap;
@@ -55,6 +56,8 @@ pub struct Readers {
     state: Arc<Mutex<State>>,
     stopping: Arc<AtomicBool>,
     bounds: Bounds,
+    /// The daemon thread whose sends wait here: each wait shows it alive.
+    thread: Option<(Arc<Pulses>, usize)>,
 }
 
 impl Readers {
@@ -64,7 +67,14 @@ impl Readers {
             state: Arc::default(),
             stopping,
             bounds,
+            thread: None,
         }
+    }
+
+    /// Sends of daemon thread `thread` wait here.
+    pub fn of_thread(mut self, pulses: Arc<Pulses>, thread: usize) -> Readers {
+        self.thread = Some((pulses, thread));
+        self
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, State> {
@@ -97,6 +107,9 @@ impl Readers {
     ) -> impl Fn(&BackpressureInfo) -> BackpressureAction + Send + 'static {
         let readers = self.clone();
         move |info: &BackpressureInfo| {
+            if let Some((pulses, thread)) = &readers.thread {
+                pulses.beat(*thread, Activity::Sending);
+            }
             if readers.stopping.load(Ordering::SeqCst) {
                 return BackpressureAction::DiscardDataAndFail;
             }

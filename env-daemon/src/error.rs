@@ -114,6 +114,18 @@ pub enum DaemonError {
     Replay(String),
     #[error("a daemon thread panicked")]
     ThreadPanicked,
+    #[error(
+        "daemon thread {thread} (shards {shards}) has shown no life for {:.1} s, {doing}: stuck; stopping the run",
+        silent.as_secs_f64()
+    )]
+    ThreadStuck {
+        thread: usize,
+        shards: String,
+        doing: crate::Activity,
+        silent: std::time::Duration,
+    },
+    #[error("a daemon thread did not end after the run stopped")]
+    ThreadsHung,
 }
 
 /// The binaries report errors as sentences.

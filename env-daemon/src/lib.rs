@@ -147,15 +147,102 @@ pub struct SharedRun {
     pub threads_done: AtomicUsize,
     /// Shards told STOP: their agents may exit, which is then no death.
     stopped: Mutex<Vec<u32>>,
+    /// When each thread last showed life (shared with its publishers'
+    /// handlers, which wait inside its sends).
+    pub pulses: Arc<Pulses>,
+}
+
+/// What a daemon thread was doing when it last showed life.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(u8)]
+pub enum Activity {
+    Playing = 0,
+    /// Inside a send, waiting for a reader's full buffer.
+    Sending = 1,
+    WritingCheckpoint = 2,
+    WritingState = 3,
+    Done = 4,
+}
+
+impl std::fmt::Display for Activity {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Activity::Playing => "playing",
+            Activity::Sending => "sending to a reader",
+            Activity::WritingCheckpoint => "writing a world's checkpoint",
+            Activity::WritingState => "writing a world's state",
+            Activity::Done => "done",
+        })
+    }
+}
+
+/// Each daemon thread's last sign of life: its loop, or a bounded wait
+/// inside a send. The heartbeat comes from the conductor, so a thread that
+/// stopped (a write that never returns, a deadlock) would go unnoticed
+/// behind it; the conductor reads these instead and names the thread.
+pub struct Pulses {
+    epoch: Instant,
+    /// Per thread: (milliseconds since `epoch`) << 8 | activity.
+    last: Vec<AtomicU64>,
+}
+
+impl Default for Pulses {
+    fn default() -> Self {
+        Pulses::new(0)
+    }
+}
+
+impl Pulses {
+    pub fn new(threads: usize) -> Pulses {
+        Pulses {
+            epoch: Instant::now(),
+            last: (0..threads).map(|_| AtomicU64::new(0)).collect(),
+        }
+    }
+
+    /// Thread `thread` is alive, doing `what`.
+    pub fn beat(&self, thread: usize, what: Activity) {
+        let ms = self.epoch.elapsed().as_millis() as u64;
+        if let Some(p) = self.last.get(thread) {
+            p.store(ms << 8 | what as u64, Ordering::Relaxed);
+        }
+    }
+
+    /// The thread silent the longest, if one (not done) has been for `bound`.
+    pub fn stuck(&self, bound: Duration) -> Option<(usize, Activity, Duration)> {
+        let now = self.epoch.elapsed().as_millis() as u64;
+        let acts = [
+            Activity::Playing,
+            Activity::Sending,
+            Activity::WritingCheckpoint,
+            Activity::WritingState,
+            Activity::Done,
+        ];
+        self.last
+            .iter()
+            .enumerate()
+            .map(|(t, p)| {
+                let v = p.load(Ordering::Relaxed);
+                let what = acts[((v & 0xff) as usize).min(4)];
+                (t, what, Duration::from_millis(now.saturating_sub(v >> 8)))
+            })
+            .filter(|&(_, what, quiet)| what != Activity::Done && quiet >= bound)
+            .max_by_key(|&(_, _, quiet)| quiet)
+    }
 }
 
 /// No training window has opened yet.
 pub const NO_WINDOW: u64 = u64::MAX;
 
+/// A daemon thread silent this long is stuck: its loop passes every 20 ms,
+/// and its waits inside sends show life as they go.
+pub const THREAD_STUCK: Duration = Duration::from_millis(run::DAEMON_SILENCE_MS);
+
 impl SharedRun {
-    pub fn new() -> SharedRun {
+    pub fn new(threads: usize) -> SharedRun {
         SharedRun {
             window: AtomicU64::new(NO_WINDOW),
+            pulses: Arc::new(Pulses::new(threads)),
             ..SharedRun::default()
         }
     }
@@ -260,11 +347,11 @@ pub fn run(plan: &RunPlan, mut progress: impl FnMut(u64)) -> Result<RunResult, D
     if cleaned > 0 {
         eprintln!("env-daemon: removed what {cleaned} dead node(s) left in shared memory");
     }
-    let shared = SharedRun::new();
+    let threads = plan.threads.clamp(1, plan.shards);
+    let shared = SharedRun::new(threads as usize);
     shared
         .next_episode
         .store(plan.first_episode, Ordering::SeqCst);
-    let threads = plan.threads.clamp(1, plan.shards);
     shared.threads.store(threads as usize, Ordering::SeqCst);
     let outcome = std::thread::scope(|scope| -> Result<Vec<shard::ThreadResult>, DaemonError> {
         let handles: Vec<_> = (0..threads)
@@ -273,7 +360,10 @@ pub fn run(plan: &RunPlan, mut progress: impl FnMut(u64)) -> Result<RunResult, D
                 let shared = &shared;
                 // A failure is reported through `shared` at once, so the others stop.
                 scope.spawn(move || {
-                    shard::run_thread(plan, shared, shards).map_err(|e| shared.abort(e))
+                    let played = shard::run_thread(plan, shared, t as usize, shards)
+                        .map_err(|e| shared.abort(e));
+                    shared.pulses.beat(t as usize, Activity::Done);
+                    played
                 })
             })
             .collect();
@@ -288,6 +378,18 @@ pub fn run(plan: &RunPlan, mut progress: impl FnMut(u64)) -> Result<RunResult, D
         );
         if let Err(e) = conducted {
             shared.abort(e);
+        }
+        // A thread that does not end soon after the stop never will (a
+        // write that hangs): the scope would wait for it for ever, so the
+        // daemon says why and exits; the next run removes what it leaves.
+        let t0 = Instant::now();
+        while handles.iter().any(|h| !h.is_finished()) && t0.elapsed() < THREAD_STUCK {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        if handles.iter().any(|h| !h.is_finished()) {
+            let why = shared.take_reason().unwrap_or(DaemonError::ThreadsHung);
+            eprintln!("env-daemon: {why}");
+            std::process::exit(1);
         }
         let mut results = vec![shard::ThreadResult {
             rejections: hellos,
@@ -507,6 +609,15 @@ fn conduct(
         }
         if last_check.elapsed() >= Duration::from_millis(200) {
             last_check = Instant::now();
+            if let Some((thread, doing, silent)) = shared.pulses.stuck(THREAD_STUCK) {
+                let shards = (0..plan.shards).filter(|s| s % threads as u32 == thread as u32);
+                return Err(DaemonError::ThreadStuck {
+                    thread,
+                    shards: shards.map(|s| s.to_string()).collect::<Vec<_>>().join(", "),
+                    doing,
+                    silent,
+                });
+            }
             for (s, state) in transport::liveness(&watched).into_iter().enumerate() {
                 unseen[s] = if state == Liveness::Alive || (s < agents && shared.is_stopped(s)) {
                     0

@@ -5,7 +5,7 @@
 use crate::DaemonError;
 use crate::backpressure::Readers;
 use crate::checkpoint::{self, WorldState};
-use crate::{Refusal, Rejections, RunPlan, SharedRun};
+use crate::{Activity, Refusal, Rejections, RunPlan, SharedRun};
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use shm_schemas::run::{self, ACTION_WORDS, EVENT_OBS_READY, EVENT_STOP};
@@ -99,18 +99,6 @@ impl ShardPorts {
     }
 }
 
-/// Whether process `pid` is stopped (SIGSTOP, or a debugger's trace stop).
-fn process_stopped(pid: u32) -> bool {
-    let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
-        return false;
-    };
-    // The state follows the parenthesised command name, which may hold spaces.
-    let state = stat
-        .rsplit_once(')')
-        .and_then(|(_, rest)| rest.trim_start().chars().next());
-    matches!(state, Some('T' | 't'))
-}
-
 /// A failed send of `shard`'s, in words: the reader that held it, if one did.
 fn explain(readers: &Readers, streams: &[WordsService], shard: u32, e: DaemonError) -> DaemonError {
     let streams: Vec<&WordsService> = streams.iter().collect();
@@ -141,8 +129,11 @@ pub struct ThreadResult {
 pub fn run_thread(
     plan: &RunPlan,
     shared: &SharedRun,
+    thread: usize,
     shards: Vec<u32>,
 ) -> Result<ThreadResult, DaemonError> {
+    let alive = |what: Activity| shared.pulses.beat(thread, what);
+    alive(Activity::Playing);
     let node = transport::node(&run::daemon_node(&plan.run_id))?;
     let layout: ObsLayout = plan.layout;
     let mut ports = Vec::new();
@@ -158,7 +149,8 @@ pub fn run_thread(
             obs_words: layout.words(),
             max_outstanding: (worlds.len() * plan.config.n_vehicles() as usize).max(1),
         };
-        let readers = Readers::new(&plan.run_id, shared.abort_flag(), plan.bounds());
+        let readers = Readers::new(&plan.run_id, shared.abort_flag(), plan.bounds())
+            .of_thread(shared.pulses.clone(), thread);
         let obs = if plan.batched {
             transport::create_obs_batched(&node, &plan.run_id, shard)?
         } else {
@@ -249,6 +241,7 @@ pub fn run_thread(
         if shared.aborted() {
             return Ok(ThreadResult::default());
         }
+        alive(Activity::Playing);
         std::thread::sleep(Duration::from_millis(2));
     }
 
@@ -277,6 +270,7 @@ pub fn run_thread(
     // Training: the window this thread has reported closed.
     let mut closed_for: Option<u64> = None;
     loop {
+        alive(Activity::Playing);
         if shared.aborted() || shared.finish.load(Ordering::SeqCst) {
             break;
         }
@@ -326,7 +320,7 @@ pub fn run_thread(
                     || (slot.unsent && slot.held_in.is_some() && slot.held_in == window);
             }
             if pending > 0 {
-                sent += offer_batch(plan, &mut p.slots, &p.obs, pending, &mut scratch)
+                sent += offer_batch(plan, &mut p.slots, &p.obs, pending, &mut scratch, &alive)
                     .map_err(|e| explain(&p.readers, &p.streams, p.shard, e))?;
             }
             let undelivered = p.readers.take_undelivered();
@@ -363,6 +357,7 @@ pub fn run_thread(
                     && (w + 1) % c.every == 0
                 {
                     for slot in ports.iter().flat_map(|p| &p.slots) {
+                        alive(Activity::WritingCheckpoint);
                         checkpoint::save(
                             &c.dir,
                             w + 1,
@@ -416,7 +411,7 @@ pub fn run_thread(
                 && now.duration_since(p.quiet_since) >= plan.stall_timeout
                 // Silent and not reading (or stopped): hung. A slow agent
                 // (one long forward pass, say) reads what it is sent.
-                && (p.unread > 0 || process_stopped(shared.agent_pid(p.shard)))
+                && (p.unread > 0 || transport::process_stopped(shared.agent_pid(p.shard)))
             {
                 return Err(DaemonError::AgentHung {
                     shard: p.shard,
@@ -486,6 +481,7 @@ pub fn run_thread(
     while shared.threads_done.load(Ordering::SeqCst) < shared.threads.load(Ordering::SeqCst)
         && !shared.aborted()
     {
+        alive(Activity::Playing);
         std::thread::sleep(Duration::from_millis(2));
     }
     Ok(result)
@@ -716,6 +712,7 @@ fn offer_batch(
     obs: &WordsPublisher,
     pending: usize,
     scratch: &mut ObsScratch,
+    alive: &impl Fn(Activity),
 ) -> Result<usize, DaemonError> {
     let words = plan.layout.words();
     let sample = obs
@@ -725,6 +722,7 @@ fn offer_batch(
     let mut blocks = sample.payload_mut().chunks_exact_mut(words);
     for slot in slots.iter_mut().filter(|s| s.unsent) {
         if let Some(dir) = &plan.snapshot_dir {
+            alive(Activity::WritingState);
             write_state(dir, slot)?;
         }
         for o in slot.outstanding.iter_mut() {
@@ -908,7 +906,7 @@ mod tests {
         let config = world::Config::preset("table1-row2").unwrap();
         let mut plan = RunPlan::new(config, "fuzz", 1, 3).unwrap();
         plan.episodes = 3;
-        let shared = SharedRun::new();
+        let shared = SharedRun::new(1);
         let mut result = ThreadResult::default();
         let mut slots: Vec<Slot> = (0..3).map(|id| new_slot(&plan, id).unwrap()).collect();
         for (i, slot) in slots.iter_mut().enumerate() {

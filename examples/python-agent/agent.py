@@ -16,6 +16,7 @@ import json
 import os
 import struct
 import sys
+import time
 
 import iceoryx2 as iox2
 
@@ -24,6 +25,7 @@ LAYOUT_HASH = 0x6DC423C5B8A4F124
 EVENT_OBS_READY = 1
 EVENT_STOP = 2
 EVENT_ACTIONS_READY = 1
+DAEMON_SILENCE_S = 5.0  # the daemon beats every 0.2 s (protocol.md)
 
 HEADER = struct.Struct("<IIQQIIIIHHHHHHHHIIIIIfII")  # 88 bytes, protocol.md
 
@@ -189,6 +191,8 @@ def main():
         sample.payload()[i] = b
     sample.assume_init().send()
 
+    heartbeat = open_pubsub(node, f"skyfleet/{run}/heartbeat", ctypes.c_uint64).subscriber_builder().create()
+    quiet_since = None
     stop = False
     while not stop:
         for event in listener.timed_wait(iox2.Duration.from_millis(100)):
@@ -204,6 +208,16 @@ def main():
             records += [episode, world | vehicle << 32, decision | depot << 32, 0, 0]
             del obs
         if not records:
+            # A daemon that stops beating is hung, stopped or dead: leave.
+            beat = False
+            while (sample := heartbeat.receive()) is not None:
+                sample.delete()
+                beat = True
+            now = time.monotonic()
+            quiet_since = None if beat else (quiet_since or now)
+            if not stop and quiet_since is not None and now - quiet_since > DAEMON_SILENCE_S:
+                print(f"python agent: the daemon has not beaten for {now - quiet_since:.1f} s (hung, stopped or gone); exiting", file=sys.stderr)
+                return 4
             continue
         out = publisher.loan_slice_uninit(len(records))
         words = out.payload()

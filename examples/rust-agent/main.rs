@@ -59,7 +59,7 @@ fn main() -> Result<(), String> {
         .map_err(e("actions-ready"))?;
     let _hello = transport::send_hello(&node, &Hello::new(&run_id, shard, "rust-agent"))?;
     // 3. Play: on each wake-up answer every pending block in one batch.
-    let daemon = run::daemon_node(&run_id);
+    let mut daemon = transport::DaemonWatch::open(&node, &run_id)?;
     let mut stop = false;
     while !stop {
         let wake = |a: EventActivation| stop |= a.id.as_value() == EVENT_STOP;
@@ -75,8 +75,9 @@ fn main() -> Result<(), String> {
                 choose(&obs, meta.seed),
             ));
         }
-        if records.is_empty() && transport::daemon_gone(&daemon, &listener, &mut stop) {
-            return Err("the daemon is gone".into());
+        if records.is_empty() {
+            // Gone from the node list, or alive and not beating: leave.
+            daemon.check(&listener, &mut stop)?;
         }
         if !records.is_empty() {
             let words: &[u64] = bytemuck::cast_slice(&records);

@@ -55,6 +55,12 @@ pub enum TransportError {
     /// This user's private iceoryx2 ([`crate::private`]) cannot be set up.
     #[error("isolation: {0}")]
     Private(String),
+    /// An agent's daemon left the node list (it died, or ended without STOP).
+    #[error("the daemon is gone")]
+    DaemonGone,
+    /// An agent's daemon is listed but its heartbeat stopped: hung or stopped.
+    #[error("the daemon is alive but has not beaten for {:.1} s (hung or stopped)", .0.as_secs_f64())]
+    DaemonSilent(std::time::Duration),
 }
 
 /// The binaries report errors as sentences.
@@ -149,6 +155,19 @@ fn liveness_once(names: &[String]) -> (Vec<Liveness>, bool) {
     (out, listed.is_ok())
 }
 
+/// Whether process `pid` is stopped (SIGSTOP, or a debugger's trace stop):
+/// alive to the node list, yet doing nothing.
+pub fn process_stopped(pid: u32) -> bool {
+    let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
+        return false;
+    };
+    // The state follows the parenthesised command name, which may hold spaces.
+    let state = stat
+        .rsplit_once(')')
+        .and_then(|(_, rest)| rest.trim_start().chars().next());
+    matches!(state, Some('T' | 't'))
+}
+
 /// Whether an agent's daemon (node `daemon`) is gone: not alive in two
 /// looks 100 ms apart, with no STOP pending on `listener` between them (a
 /// daemon that said STOP may leave before the event is read: `stop` is set
@@ -161,6 +180,47 @@ pub fn daemon_gone(daemon: &str, listener: &EventListener, stop: &mut bool) -> b
     std::thread::sleep(std::time::Duration::from_millis(100));
     let _ = listener.try_wait(|e| *stop |= e.id.as_value() == run::EVENT_STOP);
     !*stop && liveness(&daemon)[0] != Liveness::Alive
+}
+
+/// An agent's watch on its daemon while it has nothing to read: gone from
+/// the node list ([`daemon_gone`]), or listed and silent on its heartbeat
+/// for [`run::DAEMON_SILENCE_MS`] (SIGSTOP, a deadlock). Looks at most every
+/// 250 ms.
+pub struct DaemonWatch {
+    daemon: String,
+    heartbeat: Heartbeat,
+    last_look: std::time::Instant,
+}
+
+impl DaemonWatch {
+    /// Run `run_id`'s daemon, once its metadata is out.
+    pub fn open(node: &Node<Ipc>, run_id: &str) -> Result<DaemonWatch, TransportError> {
+        Ok(DaemonWatch {
+            daemon: run::daemon_node(run_id),
+            heartbeat: Heartbeat::open(node, run_id)?,
+            last_look: std::time::Instant::now(),
+        })
+    }
+
+    /// After an empty wake-up: an error once the daemon is gone or silent.
+    /// `stop` is set when a STOP was pending (the daemon ended well).
+    pub fn check(
+        &mut self,
+        listener: &EventListener,
+        stop: &mut bool,
+    ) -> Result<(), TransportError> {
+        if self.last_look.elapsed() < std::time::Duration::from_millis(250) {
+            return Ok(());
+        }
+        self.last_look = std::time::Instant::now();
+        if daemon_gone(&self.daemon, listener, stop) {
+            return Err(TransportError::DaemonGone);
+        }
+        match self.heartbeat.silent() {
+            Some(quiet) if !*stop => Err(TransportError::DaemonSilent(quiet)),
+            _ => Ok(()),
+        }
+    }
 }
 
 /// Every subscriber of `service`: its port id (what a backpressure handler

@@ -48,6 +48,14 @@ pub struct TrainArgs {
     /// Print exactly one JSON object on stdout.
     #[arg(long)]
     pub json: bool,
+    /// An agent that was sent observations and answers nothing, or the
+    /// learner stopped (SIGSTOP), for this long is named and the run stops.
+    #[arg(long, default_value_t = shm_schemas::run::STALL_TIMEOUT_MS)]
+    pub stall_timeout_ms: u64,
+    /// The learner printing no progress line (one an update) for this long
+    /// is hung: the run stops, its last checkpoint kept.
+    #[arg(long, default_value_t = 600)]
+    pub learner_timeout_s: u64,
 }
 
 pub fn run(args: &TrainArgs) -> Result<(), String> {
@@ -59,6 +67,16 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
     load(&world)?;
     let world_args = world.as_args();
     policy::device(&args.device)?;
+    shm_schemas::run::check_stall_timeout(
+        args.stall_timeout_ms,
+        shm_schemas::run::ACTION_TIMEOUT_MS,
+    )?;
+    if !(1..=86_400).contains(&args.learner_timeout_s) {
+        return Err(format!(
+            "--learner-timeout-s = {} is out of range: allowed 1..=86400",
+            args.learner_timeout_s
+        ));
+    }
     let config = match &args.config {
         Some(p) => learner::TrainConfig::from_file(p).map_err(|e| e.to_string())?,
         None => learner::TrainConfig::default(),
@@ -97,6 +115,8 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
         init_seed: args.init_seed,
         out: args.out.clone(),
         train_config: args.config.clone(),
+        stall_timeout: std::time::Duration::from_millis(args.stall_timeout_ms),
+        learner_timeout: std::time::Duration::from_secs(args.learner_timeout_s),
     };
     let bar = progress_bar(args.decisions, "decisions", args.json);
     let result = train::run(&plan, |p| train::show(&bar, p));
