@@ -1273,12 +1273,15 @@ fn chaos_every_fault_is_noticed_named_and_leaves_nothing() {
                 _ => err.contains("has not beaten"),
             };
             assert!(named, "{what}: the error names it: {err}");
-            // Noticed within the bound (1 s stall or 5 s heartbeat), plus
-            // the launcher's 3 s grace for a stopped process.
-            assert!(
-                at.elapsed() < Duration::from_secs(12),
-                "{what}: took {:?}",
-                at.elapsed()
+            // A death ends the run within 2 s; a hang after its bound (1 s
+            // stall or 5 s heartbeat), plus the launcher's 3 s grace for a
+            // stopped process.
+            let bound = if sig == libc::SIGKILL { 2 } else { 12 };
+            let took = at.elapsed();
+            assert!(took < Duration::from_secs(bound), "{what}: took {took:?}");
+            eprintln!(
+                "{what}: named, stopped and gone in {:.2} s",
+                took.as_secs_f64()
             );
             assert!(
                 pids_with(&format!("--run-id {run} ")).is_empty(),

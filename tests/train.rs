@@ -323,6 +323,12 @@ fn a_killed_learner_stops_the_run_and_resume_ends_as_if_uninterrupted() {
     let err = String::from_utf8_lossy(&refused.stderr);
     assert!(!refused.status.success() && err.contains("--seed"), "{err}");
 
+    // What the killed run had done after its last checkpoint, to be redone.
+    let before: Vec<Value> = std::fs::read_to_string(out_dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
     let out = train(&out_dir, "2").arg("--resume").output().unwrap();
     assert!(
         out.status.success(),
@@ -332,6 +338,23 @@ fn a_killed_learner_stops_the_run_and_resume_ends_as_if_uninterrupted() {
     let r: Value = serde_json::from_slice(&out.stdout).unwrap();
     let from = r["resumed_from_version"].as_u64().unwrap();
     assert!(from >= 2 && from.is_multiple_of(2), "{r}");
+    // It reports the decisions lost with the kill (played again), no more.
+    let at = |u: u64| {
+        before
+            .iter()
+            .find(|row| row["update"] == u)
+            .map_or(0, |row| row["decisions"].as_u64().unwrap())
+    };
+    let reached = before
+        .iter()
+        .map(|row| row["decisions"].as_u64().unwrap())
+        .max()
+        .unwrap();
+    assert_eq!(
+        r["decisions_redone"].as_u64(),
+        Some(reached - at(from)),
+        "{r}"
+    );
     let weights = |d: &Path| {
         let device = policy::device("cpu").unwrap();
         let net = policy::PolicyNet::new(policy::Architecture::HetGcn, &device);
@@ -525,7 +548,9 @@ fn chaos_in_training_every_fault_is_noticed_named_and_leaves_nothing() {
     let faults = [
         ("learner", libc::SIGKILL),
         ("learner", libc::SIGSTOP),
+        ("daemon", libc::SIGKILL),
         ("daemon", libc::SIGSTOP),
+        ("worker", libc::SIGKILL),
         ("worker", libc::SIGSTOP),
         ("launcher", libc::SIGKILL),
         ("learner timeout", 0),
@@ -541,6 +566,7 @@ fn chaos_in_training_every_fault_is_noticed_named_and_leaves_nothing() {
         let (learner, run) = learner_of(&out);
         runs.push(run.clone());
         let what = format!("run {i}: {role} signal {sig}");
+        let shard = draw(2);
         let at = if sig == 0 {
             Instant::now()
         } else {
@@ -551,7 +577,6 @@ fn chaos_in_training_every_fault_is_noticed_named_and_leaves_nothing() {
                 std::thread::sleep(Duration::from_millis(10));
             }
             std::thread::sleep(Duration::from_millis(draw(1000)));
-            let shard = draw(2);
             let pid = match role {
                 "learner" => learner,
                 "launcher" => child.id() as i32,
@@ -580,15 +605,27 @@ fn chaos_in_training_every_fault_is_noticed_named_and_leaves_nothing() {
             ("learner", _) => {
                 err.contains(&format!("the learner (pid {learner}) has been stopped"))
             }
+            ("daemon", libc::SIGKILL) => {
+                err.contains("env-daemon (pid") && err.contains("signal 9")
+            }
             ("daemon", _) => err.contains("has not beaten"),
+            ("worker", libc::SIGKILL) => {
+                err.contains("shard") && err.contains("signal 9") || err.contains("died")
+            }
             ("worker", _) => err.contains("the agent of shard"),
             _ => err.contains(&format!(
                 "the learner (pid {learner}) printed no progress for 1 s"
             )),
         };
         assert!(named, "{what}: the error names it: {err}");
-        // The bound (2 s stall, 5 s heartbeat), the launcher's grace, slack.
-        assert!(took < Duration::from_secs(12), "{what}: took {took:?}");
+        // A death is noticed at once (the run ends within 2 s); a hang
+        // after its bound (2 s stall, 5 s heartbeat) and the launcher's grace.
+        let bound = if sig == libc::SIGKILL { 2 } else { 12 };
+        assert!(took < Duration::from_secs(bound), "{what}: took {took:?}");
+        eprintln!(
+            "{what}: named, stopped and gone in {:.2} s",
+            took.as_secs_f64()
+        );
         assert_none_left(&run, Duration::from_secs(1), &what);
     }
     // The next run's start removes whatever the dead left.
