@@ -111,6 +111,8 @@ pub fn resume_point(out: &Path, launch: &Launch) -> Result<u64, String> {
 pub enum LearnerLine {
     Progress(serde_json::Value),
     Result(serde_json::Value),
+    /// A sign of life between progress lines (learner::alive).
+    Alive,
 }
 
 fn spawn(cmd: &mut Command, name: &str) -> Result<Child, String> {
@@ -210,7 +212,9 @@ pub fn run(
                 .lines()
                 .map_while(Result::ok)
             {
-                let parsed = if let Some(j) = line.strip_prefix("progress ") {
+                let parsed = if line == "alive" {
+                    Ok(LearnerLine::Alive)
+                } else if let Some(j) = line.strip_prefix("progress ") {
                     serde_json::from_str(j).map(LearnerLine::Progress)
                 } else if let Some(j) = line.strip_prefix("result ") {
                     serde_json::from_str(j).map(LearnerLine::Result)
@@ -258,6 +262,7 @@ fn supervise(
             match line {
                 LearnerLine::Progress(p) => on_progress(&p),
                 LearnerLine::Result(r) => result = Some(r),
+                LearnerLine::Alive => {}
             }
         }
         if INTERRUPTED.load(Ordering::SeqCst) {
@@ -271,6 +276,7 @@ fn supervise(
                 match rx.recv_timeout(Duration::from_millis(100)) {
                     Ok(LearnerLine::Result(r)) => result = Some(r),
                     Ok(LearnerLine::Progress(p)) => on_progress(&p),
+                    Ok(LearnerLine::Alive) => {}
                     Err(mpsc::RecvTimeoutError::Disconnected) => break,
                     Err(mpsc::RecvTimeoutError::Timeout) => {}
                 }
@@ -316,10 +322,13 @@ fn supervise(
 }
 
 /// The launcher's look at a living learner: one stopped (SIGSTOP, a
-/// debugger) for the stall bound, or printing no progress line for the
+/// debugger) for the stall bound, or printing no line (progress, or the
+/// `alive` it prints at least once a second while it works) for the
 /// learner timeout, is hung. The daemon waits for the learner as long as it
 /// lives (its update and evaluations take what they take), so without this
-/// a hung learner would hold the run for ever.
+/// a hung learner would hold the run for ever. A look long after the one
+/// before (the launcher itself was stopped, Ctrl-Z with its children)
+/// starts both clocks again.
 pub(crate) struct LearnerWatch {
     stall: Duration,
     timeout: Duration,
@@ -345,10 +354,15 @@ impl LearnerWatch {
 
     /// Looks (every 100 ms) at the learner `pid`.
     fn check(&mut self, pid: u32) -> Result<(), String> {
-        if self.last_look.elapsed() < Duration::from_millis(100) {
+        let gap = self.last_look.elapsed();
+        if gap < Duration::from_millis(100) {
             return Ok(());
         }
         self.last_look = Instant::now();
+        if gap > Duration::from_secs(1) {
+            self.last_progress = Instant::now();
+            self.stopped_since = None;
+        }
         if shm_schemas::transport::process_stopped(pid) {
             let since = *self.stopped_since.get_or_insert_with(Instant::now);
             if since.elapsed() >= self.stall {
@@ -363,7 +377,7 @@ impl LearnerWatch {
         let quiet = self.last_progress.elapsed();
         if quiet >= self.timeout {
             return Err(format!(
-                "the learner (pid {pid}) printed no progress for {:.0} s (--learner-timeout-s): hung; the run was stopped",
+                "the learner (pid {pid}) showed no sign of life for {:.0} s (--learner-timeout-s): hung; the run was stopped",
                 quiet.as_secs_f64()
             ));
         }

@@ -882,6 +882,18 @@ fn spawn_rollout(
         .unwrap()
 }
 
+/// Kills every process whose command line holds `needle` when dropped: a
+/// failing test leaves no run behind (a stopped one holds pipes open).
+struct KillOnDrop(String);
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        for pid in pids_with(&self.0) {
+            unsafe { libc::kill(pid, libc::SIGKILL) };
+        }
+    }
+}
+
 /// Waits until the run's metadata is out (its hello subscriber exists by then).
 fn await_meta(run: &str) -> iceoryx2::node::Node<shm_schemas::transport::Ipc> {
     let node = shm_schemas::transport::node(&format!("skyfleet/{run}/rogue")).unwrap();
@@ -1166,7 +1178,8 @@ fn every_agent_leaves_a_daemon_that_stopped_beating() {
             .stderr(Stdio::null())
             .spawn()
             .unwrap();
-        drop(await_meta(&run));
+        let guard = KillOnDrop(format!("--run-id {run} "));
+        let node = await_meta(&run);
         let agent = Command::new(&cmd[0])
             .args(&cmd[1..])
             .args(["--run-id", &run, "--shard", "0"])
@@ -1174,15 +1187,17 @@ fn every_agent_leaves_a_daemon_that_stopped_beating() {
             .stderr(Stdio::piped())
             .spawn()
             .unwrap();
-        runs.push((*name, run, daemon, agent));
+        // The agent has the metadata (its ports follow it), so it plays.
+        drop(await_agent_ports(&node, &run, 0));
+        runs.push((*name, run, daemon, agent, guard));
     }
-    std::thread::sleep(Duration::from_millis(1500));
-    for (_, _, daemon, _) in &runs {
+    std::thread::sleep(Duration::from_millis(500));
+    for (_, _, daemon, _, _) in &runs {
         unsafe { libc::kill(daemon.id() as i32, libc::SIGSTOP) };
     }
     let stopped_at = Instant::now();
     let mut played = Vec::new();
-    for (name, run, mut daemon, mut agent) in runs {
+    for (name, run, mut daemon, mut agent, _guard) in runs {
         // An agent that would wait for ever is killed, and the test fails.
         while agent.try_wait().unwrap().is_none() && stopped_at.elapsed() < Duration::from_secs(15)
         {
@@ -1242,6 +1257,7 @@ fn chaos_every_fault_is_noticed_named_and_leaves_nothing() {
             100_000,
             &["--action-timeout-ms", "200", "--stall-timeout-ms", "1000"],
         );
+        let _guard = KillOnDrop(format!("--run-id {run} "));
         let after = Duration::from_millis(200 + draw(1000));
         let shard = draw(2) as u32;
         let target = match role {
@@ -1474,13 +1490,19 @@ fn samples_sent_before_the_publisher_ended_are_all_read_after() {
             |_: &iceoryx2::port::BackpressureInfo| iceoryx2::port::BackpressureAction::Retry;
         let publisher = transport::stream_publisher(&stream, 8, on_full).unwrap();
         use iceoryx2::service::port_factory::PortFactory as _;
-        while stream.dynamic_config().number_of_subscribers() == 0 {
+        // A reader that never comes (the parent failed) ends this, too.
+        let t0 = Instant::now();
+        let wait = |what: &str| {
+            assert!(t0.elapsed() < Duration::from_secs(20), "{what}");
             std::thread::sleep(Duration::from_millis(5));
+        };
+        while stream.dynamic_config().number_of_subscribers() == 0 {
+            wait("no reader");
         }
         for i in 0..SENT {
             if i == SENT / 2 {
                 while !go_on.exists() {
-                    std::thread::sleep(Duration::from_millis(5));
+                    wait("the first half was not read");
                 }
             }
             transport::send_words(&publisher, &[i, i * i]).unwrap();

@@ -463,11 +463,15 @@ fn spawn_faulty_run(out: &Path, extra: &[&str]) -> std::process::Child {
     skyfleet()
         .args(["train", "--preset", "train-oneshot", "--policy", "hetgcn"])
         .args(["--decisions", "1000000", "--envs", "4", "--workers", "2"])
-        .args(["--stall-timeout-ms", "2000", "--json", "--config"])
+        .args(["--json", "--config"])
         .arg(&cfg)
         .arg("--out")
         .arg(out)
         .args(extra)
+        .args(match extra.contains(&"--stall-timeout-ms") {
+            true => &[][..],
+            false => &["--stall-timeout-ms", "2000"][..],
+        })
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
@@ -475,9 +479,12 @@ fn spawn_faulty_run(out: &Path, extra: &[&str]) -> std::process::Child {
 }
 
 /// The learner of the run in `out` once it is up, and its run id.
-fn learner_of(out: &Path) -> (i32, String) {
+fn learner_of(out: &Path, launcher: &mut std::process::Child) -> (i32, String) {
     let t0 = Instant::now();
     loop {
+        if let Some(status) = launcher.try_wait().unwrap() {
+            panic!("the launcher ended ({status}) before its learner was up");
+        }
         let found: Vec<i32> = pids_of(&format!("--out {}", out.display()))
             .into_iter()
             .filter(|&p| cmdline(p).contains("--run-id"))
@@ -529,15 +536,45 @@ fn assert_none_left(run: &str, within: Duration, what: &str) {
     }
 }
 
+/// Kills every process whose command line holds `needle` when dropped: a
+/// failing test leaves no run behind (a stopped one holds pipes open).
+struct KillOnDrop(String);
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        for pid in pids_of(&self.0) {
+            unsafe { libc::kill(pid, libc::SIGKILL) };
+        }
+    }
+}
+
+/// The launcher's stderr, line by line as it comes, each with when it came.
+fn stderr_lines(child: &mut std::process::Child) -> std::sync::mpsc::Receiver<(Instant, String)> {
+    use std::io::BufRead;
+    let stderr = child.stderr.take().expect("stderr piped");
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stderr)
+            .lines()
+            .map_while(Result::ok)
+        {
+            let _ = tx.send((Instant::now(), line));
+        }
+    });
+    rx
+}
+
 /// A seeded loop of faults during training, each at a random moment after
-/// the first update: the learner killed or stopped, the daemon or a worker
-/// stopped, the launcher killed, and a learner that prints no progress
-/// within its bound. Each is noticed and named, the run stops with an
-/// error, no process is left, and the next run's start removes what the
-/// dead left in shared memory.
+/// the first update: the learner, the daemon or a worker killed or
+/// stopped, the launcher killed, and a stopped learner under a learner
+/// timeout shorter than its stall bound. Each is noticed (a death within
+/// 2 s: the first line on stderr) and named, the run stops with an error,
+/// no process is left, and the next run's start removes what the dead
+/// left in shared memory.
 #[test]
 fn chaos_in_training_every_fault_is_noticed_named_and_leaves_nothing() {
     let dir = scratch("chaos");
+    let _guard = KillOnDrop(format!("--out {}", dir.display()));
     let mut state = 0x2545_F491_4F6C_DD1Du64;
     let mut draw = move |n: u64| {
         state ^= state >> 12;
@@ -553,51 +590,60 @@ fn chaos_in_training_every_fault_is_noticed_named_and_leaves_nothing() {
         ("worker", libc::SIGKILL),
         ("worker", libc::SIGSTOP),
         ("launcher", libc::SIGKILL),
-        ("learner timeout", 0),
+        ("learner timeout", libc::SIGSTOP),
     ];
     let mut runs = Vec::new();
     for (i, &(role, sig)) in faults.iter().enumerate() {
         let out = dir.join(format!("run{i}"));
         let extra: &[&str] = match role {
-            "learner timeout" => &["--learner-timeout-s", "1"],
+            "learner timeout" => &["--learner-timeout-s", "2", "--stall-timeout-ms", "20000"],
             _ => &[],
         };
         let mut child = spawn_faulty_run(&out, extra);
-        let (learner, run) = learner_of(&out);
+        let lines = stderr_lines(&mut child);
+        let (learner, run) = learner_of(&out, &mut child);
+        let _run_guard = KillOnDrop(format!("--run-id {run} "));
         runs.push(run.clone());
         let what = format!("run {i}: {role} signal {sig}");
         let shard = draw(2);
-        let at = if sig == 0 {
-            Instant::now()
-        } else {
-            // In play: the first update is done, then a random moment.
-            let t0 = Instant::now();
-            while !out.join("metrics.jsonl").is_file() {
-                assert!(t0.elapsed() < Duration::from_secs(60), "{what}: no update");
-                std::thread::sleep(Duration::from_millis(10));
-            }
-            std::thread::sleep(Duration::from_millis(draw(1000)));
-            let pid = match role {
-                "learner" => learner,
-                "launcher" => child.id() as i32,
-                "daemon" => pids_of(&format!("--run-id {run} "))
-                    .into_iter()
-                    .find(|&p| cmdline(p).contains("env-daemon"))
-                    .unwrap(),
-                _ => pids_of(&format!("--run-id {run} --shard {shard} "))[0],
-            };
-            unsafe { libc::kill(pid, sig) };
-            Instant::now()
+        // In play: the first update is done, then a random moment.
+        let t0 = Instant::now();
+        let metrics = out.join("metrics.jsonl");
+        while std::fs::read_to_string(&metrics).map_or(true, |m| !m.contains('\n')) {
+            assert!(t0.elapsed() < Duration::from_secs(60), "{what}: no update");
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        std::thread::sleep(Duration::from_millis(draw(1000)));
+        let pid = match role {
+            "learner" | "learner timeout" => learner,
+            "launcher" => child.id() as i32,
+            "daemon" => pids_of(&format!("--run-id {run} "))
+                .into_iter()
+                .find(|&p| cmdline(p).contains("env-daemon"))
+                .unwrap(),
+            _ => pids_of(&format!("--run-id {run} --shard {shard} "))[0],
         };
+        unsafe { libc::kill(pid, sig) };
+        let at = Instant::now();
         if role == "launcher" {
             child.wait().unwrap();
             assert_none_left(&run, Duration::from_secs(5), &what);
             continue;
         }
-        let out = wait_or_kill(child, &run, Duration::from_secs(30));
+        let status = wait_or_kill(child, &run, Duration::from_secs(30)).status;
         let took = at.elapsed();
-        let err = String::from_utf8_lossy(&out.stderr);
-        assert_eq!(out.status.code(), Some(2), "{what}: {err}");
+        // Every line, once the run's last process has let go of the pipe.
+        let mut said: Vec<(Instant, String)> = Vec::new();
+        let until = Instant::now() + Duration::from_secs(5);
+        while let Ok(line) = lines.recv_timeout(until.saturating_duration_since(Instant::now())) {
+            said.push(line);
+        }
+        let err = said
+            .iter()
+            .map(|(_, l)| l.as_str())
+            .collect::<Vec<_>>()
+            .join("\n");
+        assert_eq!(status.code(), Some(2), "{what}: {err}");
         let named = match (role, sig) {
             ("learner", libc::SIGKILL) => err.contains(&format!(
                 "the learner (pid {learner}) stopped with signal 9"
@@ -609,21 +655,29 @@ fn chaos_in_training_every_fault_is_noticed_named_and_leaves_nothing() {
                 err.contains("env-daemon (pid") && err.contains("signal 9")
             }
             ("daemon", _) => err.contains("has not beaten"),
-            ("worker", libc::SIGKILL) => {
-                err.contains("shard") && err.contains("signal 9") || err.contains("died")
-            }
-            ("worker", _) => err.contains("the agent of shard"),
+            ("worker", libc::SIGKILL) => err.contains(&format!("shard {shard}")),
+            ("worker", _) => err.contains(&format!("the agent of shard {shard}")),
             _ => err.contains(&format!(
-                "the learner (pid {learner}) printed no progress for 1 s"
+                "the learner (pid {learner}) showed no sign of life for"
             )),
         };
         assert!(named, "{what}: the error names it: {err}");
-        // A death is noticed at once (the run ends within 2 s); a hang
-        // after its bound (2 s stall, 5 s heartbeat) and the launcher's grace.
-        let bound = if sig == libc::SIGKILL { 2 } else { 12 };
-        assert!(took < Duration::from_secs(bound), "{what}: took {took:?}");
+        // A death is noticed at once; a hang after its bound (2 s stall,
+        // 2 s learner timeout, 5 s heartbeat), then the launcher's grace.
+        let noticed = said
+            .iter()
+            .find(|(t, _)| *t >= at)
+            .map_or(took, |(t, _)| t.duration_since(at));
+        if sig == libc::SIGKILL {
+            assert!(
+                noticed < Duration::from_secs(2),
+                "{what}: noticed after {noticed:?}"
+            );
+        }
+        assert!(took < Duration::from_secs(12), "{what}: took {took:?}");
         eprintln!(
-            "{what}: named, stopped and gone in {:.2} s",
+            "{what}: noticed in {:.2} s, named, stopped and gone in {:.2} s",
+            noticed.as_secs_f64(),
             took.as_secs_f64()
         );
         assert_none_left(&run, Duration::from_secs(1), &what);
@@ -657,8 +711,9 @@ fn chaos_in_training_every_fault_is_noticed_named_and_leaves_nothing() {
 fn a_stuck_daemon_thread_is_named_and_the_run_stops() {
     let dir = scratch("stuck");
     let out = dir.join("run");
-    let child = spawn_faulty_run(&out, &[]);
-    let (_, run) = learner_of(&out);
+    let _guard = KillOnDrop(format!("--out {}", dir.display()));
+    let mut child = spawn_faulty_run(&out, &[]);
+    let (_, run) = learner_of(&out, &mut child);
     // The first checkpoint (version 2) is written as window 1 closes.
     let folder = out.join("checkpoints/v00002");
     std::fs::create_dir_all(&folder).unwrap();

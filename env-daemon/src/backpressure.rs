@@ -84,6 +84,10 @@ impl Readers {
     /// Learns the roles of `service`'s subscribers (at the go, and when a
     /// training window opens: by then every legitimate reader has joined).
     pub fn learn(&self, service: &WordsService) {
+        if let Some((pulses, thread)) = &self.thread {
+            // A node listing a stream: many of them on a thread with many shards.
+            pulses.beat(*thread, Activity::Playing);
+        }
         let learner = shm_schemas::run::learner_node(&self.run_id);
         let found = transport::subscribers_of(service);
         let mut s = self.lock();

@@ -10,9 +10,11 @@
 pub mod backpressure;
 pub mod checkpoint;
 mod error;
+pub mod pulse;
 pub mod shard;
 
 pub use error::DaemonError;
+pub use pulse::{Activity, PulseWatch, Pulses};
 use shm_schemas::run::{self, Hello, RunMeta};
 use shm_schemas::transport::{self, Liveness};
 use shm_schemas::{LAYOUT_HASH, ObsLayout, SCHEMA_VERSION};
@@ -152,90 +154,12 @@ pub struct SharedRun {
     pub pulses: Arc<Pulses>,
 }
 
-/// What a daemon thread was doing when it last showed life.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-#[repr(u8)]
-pub enum Activity {
-    Playing = 0,
-    /// Inside a send, waiting for a reader's full buffer.
-    Sending = 1,
-    WritingCheckpoint = 2,
-    WritingState = 3,
-    Done = 4,
-}
-
-impl std::fmt::Display for Activity {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            Activity::Playing => "playing",
-            Activity::Sending => "sending to a reader",
-            Activity::WritingCheckpoint => "writing a world's checkpoint",
-            Activity::WritingState => "writing a world's state",
-            Activity::Done => "done",
-        })
-    }
-}
-
-/// Each daemon thread's last sign of life: its loop, or a bounded wait
-/// inside a send. The heartbeat comes from the conductor, so a thread that
-/// stopped (a write that never returns, a deadlock) would go unnoticed
-/// behind it; the conductor reads these instead and names the thread.
-pub struct Pulses {
-    epoch: Instant,
-    /// Per thread: (milliseconds since `epoch`) << 8 | activity.
-    last: Vec<AtomicU64>,
-}
-
-impl Default for Pulses {
-    fn default() -> Self {
-        Pulses::new(0)
-    }
-}
-
-impl Pulses {
-    pub fn new(threads: usize) -> Pulses {
-        Pulses {
-            epoch: Instant::now(),
-            last: (0..threads).map(|_| AtomicU64::new(0)).collect(),
-        }
-    }
-
-    /// Thread `thread` is alive, doing `what`.
-    pub fn beat(&self, thread: usize, what: Activity) {
-        let ms = self.epoch.elapsed().as_millis() as u64;
-        if let Some(p) = self.last.get(thread) {
-            p.store(ms << 8 | what as u64, Ordering::Relaxed);
-        }
-    }
-
-    /// The thread silent the longest, if one (not done) has been for `bound`.
-    pub fn stuck(&self, bound: Duration) -> Option<(usize, Activity, Duration)> {
-        let now = self.epoch.elapsed().as_millis() as u64;
-        let acts = [
-            Activity::Playing,
-            Activity::Sending,
-            Activity::WritingCheckpoint,
-            Activity::WritingState,
-            Activity::Done,
-        ];
-        self.last
-            .iter()
-            .enumerate()
-            .map(|(t, p)| {
-                let v = p.load(Ordering::Relaxed);
-                let what = acts[((v & 0xff) as usize).min(4)];
-                (t, what, Duration::from_millis(now.saturating_sub(v >> 8)))
-            })
-            .filter(|&(_, what, quiet)| what != Activity::Done && quiet >= bound)
-            .max_by_key(|&(_, _, quiet)| quiet)
-    }
-}
-
 /// No training window has opened yet.
 pub const NO_WINDOW: u64 = u64::MAX;
 
-/// A daemon thread silent this long is stuck: its loop passes every 20 ms,
-/// and its waits inside sends show life as they go.
+/// A daemon thread silent this long is stuck: it beats once a world in
+/// every pass of its loop (which waits 20 ms at most for actions), and
+/// its waits inside sends and its file writes beat as they go.
 pub const THREAD_STUCK: Duration = Duration::from_millis(run::DAEMON_SILENCE_MS);
 
 impl SharedRun {
@@ -360,10 +284,8 @@ pub fn run(plan: &RunPlan, mut progress: impl FnMut(u64)) -> Result<RunResult, D
                 let shared = &shared;
                 // A failure is reported through `shared` at once, so the others stop.
                 scope.spawn(move || {
-                    let played = shard::run_thread(plan, shared, t as usize, shards)
-                        .map_err(|e| shared.abort(e));
-                    shared.pulses.beat(t as usize, Activity::Done);
-                    played
+                    let _done = pulse::DoneOnDrop(&shared.pulses, t as usize);
+                    shard::run_thread(plan, shared, t as usize, shards).map_err(|e| shared.abort(e))
                 })
             })
             .collect();
@@ -376,20 +298,25 @@ pub fn run(plan: &RunPlan, mut progress: impl FnMut(u64)) -> Result<RunResult, D
             &mut hellos,
             &mut progress,
         );
+        // The threads end on the stop; one that does not while it shows no
+        // life never will (a write that hangs), and the scope would wait
+        // for it for ever: the daemon says why and exits, and the next run
+        // removes what it leaves. One already found stuck gets no more time.
+        let patience = match &conducted {
+            Err(DaemonError::ThreadStuck { .. }) => Duration::from_millis(500),
+            _ => THREAD_STUCK,
+        };
         if let Err(e) = conducted {
             shared.abort(e);
         }
-        // A thread that does not end soon after the stop never will (a
-        // write that hangs): the scope would wait for it for ever, so the
-        // daemon says why and exits; the next run removes what it leaves.
-        let t0 = Instant::now();
-        while handles.iter().any(|h| !h.is_finished()) && t0.elapsed() < THREAD_STUCK {
+        let mut watch = PulseWatch::new(&shared.pulses);
+        while handles.iter().any(|h| !h.is_finished()) {
+            if watch.stuck(&shared.pulses, patience).is_some() {
+                let why = shared.take_reason().unwrap_or(DaemonError::ThreadsHung);
+                eprintln!("env-daemon: {why}");
+                std::process::exit(1);
+            }
             std::thread::sleep(Duration::from_millis(5));
-        }
-        if handles.iter().any(|h| !h.is_finished()) {
-            let why = shared.take_reason().unwrap_or(DaemonError::ThreadsHung);
-            eprintln!("env-daemon: {why}");
-            std::process::exit(1);
         }
         let mut results = vec![shard::ThreadResult {
             rejections: hellos,
@@ -514,6 +441,21 @@ fn conduct(
         None => None,
     };
     let t0 = Instant::now();
+    let mut pulses = PulseWatch::new(&shared.pulses);
+    let stuck = |pulses: &mut PulseWatch| -> Result<(), DaemonError> {
+        match pulses.stuck(&shared.pulses, THREAD_STUCK) {
+            Some((thread, doing, silent)) => {
+                let shards = (0..plan.shards).filter(|s| s % threads as u32 == thread as u32);
+                Err(DaemonError::ThreadStuck {
+                    thread,
+                    shards: shards.map(|s| s.to_string()).collect::<Vec<_>>().join(", "),
+                    doing,
+                    silent,
+                })
+            }
+            None => Ok(()),
+        }
+    };
     while shared
         .services_ready
         .load(std::sync::atomic::Ordering::SeqCst)
@@ -522,6 +464,7 @@ fn conduct(
         if shared.aborted() {
             return Ok(());
         }
+        stuck(&mut pulses)?;
         beat()?;
         wait("while creating services")?;
     }
@@ -555,6 +498,7 @@ fn conduct(
         let _ =
             iceoryx2::port::update_connections::UpdateConnections::update_connections(&meta_pub);
         greeter.read(&hellos)?;
+        stuck(&mut pulses)?;
         beat()?;
         wait("during the handshake")?;
     }
@@ -609,15 +553,7 @@ fn conduct(
         }
         if last_check.elapsed() >= Duration::from_millis(200) {
             last_check = Instant::now();
-            if let Some((thread, doing, silent)) = shared.pulses.stuck(THREAD_STUCK) {
-                let shards = (0..plan.shards).filter(|s| s % threads as u32 == thread as u32);
-                return Err(DaemonError::ThreadStuck {
-                    thread,
-                    shards: shards.map(|s| s.to_string()).collect::<Vec<_>>().join(", "),
-                    doing,
-                    silent,
-                });
-            }
+            stuck(&mut pulses)?;
             for (s, state) in transport::liveness(&watched).into_iter().enumerate() {
                 unseen[s] = if state == Liveness::Alive || (s < agents && shared.is_stopped(s)) {
                     0

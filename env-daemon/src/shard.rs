@@ -13,7 +13,7 @@ use shm_schemas::training::{EPISODE_END_WORDS, EpisodeEnd};
 use shm_schemas::transport::{
     self, EventListener, EventNotifier, ShardSizes, WordsPublisher, WordsService, WordsSubscriber,
 };
-use shm_schemas::{ActionRecord, FLAG_BOUNDARY, ObsLayout, ObsWriter};
+use shm_schemas::{ActionRecord, FLAG_BOUNDARY, ObsHeader, ObsLayout, ObsWriter};
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 use world::observation::ObsScratch;
@@ -142,6 +142,7 @@ pub fn run_thread(
     // The services must outlive the ports made from them.
     let mut services = Vec::new();
     for &shard in &shards {
+        alive(Activity::Playing);
         let worlds: Vec<u32> = (0..plan.worlds)
             .filter(|w| w % plan.shards == shard)
             .collect();
@@ -295,6 +296,7 @@ pub fn run_thread(
             let mut pending = 0usize;
             let was_waiting = p.awaits_answers();
             for slot in &mut p.slots {
+                alive(Activity::Playing);
                 let why = |e: DaemonError| explain(&p.readers, &p.streams, p.shard, e);
                 if slot.ready {
                     slot.ready = false;
@@ -421,6 +423,7 @@ pub fn run_thread(
             }
             let mut timed_out = false;
             for slot in &mut p.slots {
+                alive(Activity::Playing);
                 if slot.episode.is_none() || slot.ready || slot.unsent {
                     continue;
                 }
@@ -680,21 +683,12 @@ fn offer(
             w as u32
         }
     };
-    for i in 0..slot.outstanding.len() {
-        let v = slot.outstanding[i].vehicle;
-        let sample = obs
-            .loan_slice_uninit(plan.layout.words())
-            .map_err(transport::ctx("loaning an observation"))?;
-        let mut sample = sample.write_from_fn(|_| 0u64);
-        let bytes: &mut [u8] = bytemuck::cast_slice_mut(sample.payload_mut());
-        let mut writer = ObsWriter::new(&plan.layout, bytes)?;
-        slot.world.observe(v, &mut writer, scratch);
-        let (header, _) = writer.sections();
-        header.policy_version = version;
-        sample
-            .send()
-            .map_err(transport::ctx("sending an observation"))?;
-        slot.outstanding[i].decision = slot.world.vehicles()[v as usize].decisions;
+    for o in slot.outstanding.iter_mut() {
+        let kind = ("loaning an observation", "sending an observation");
+        send_observation(plan, &mut slot.world, o.vehicle, obs, scratch, kind, |h| {
+            h.policy_version = version
+        })?;
+        o.decision = slot.world.vehicles()[o.vehicle as usize].decisions;
     }
     slot.answered = 0;
     slot.sent_at = Instant::now();
@@ -721,6 +715,7 @@ fn offer_batch(
     let mut sample = sample.write_from_fn(|_| 0u64);
     let mut blocks = sample.payload_mut().chunks_exact_mut(words);
     for slot in slots.iter_mut().filter(|s| s.unsent) {
+        alive(Activity::Playing);
         if let Some(dir) = &plan.snapshot_dir {
             alive(Activity::WritingState);
             write_state(dir, slot)?;
@@ -729,8 +724,8 @@ fn offer_batch(
             let block = blocks
                 .next()
                 .expect("the batch holds every pending decider");
-            let mut writer = ObsWriter::new(&plan.layout, bytemuck::cast_slice_mut(block))?;
-            slot.world.observe(o.vehicle, &mut writer, scratch);
+            let block = bytemuck::cast_slice_mut(block);
+            write_observation(plan, &mut slot.world, o.vehicle, block, scratch, |_| {})?;
             o.decision = slot.world.vehicles()[o.vehicle as usize].decisions;
         }
         slot.answered = 0;
@@ -764,21 +759,61 @@ fn send_boundary(
     scratch: &mut ObsScratch,
 ) -> Result<(), DaemonError> {
     for v in 0..slot.world.vehicles().len() {
-        let sample = boundary
-            .loan_slice_uninit(plan.layout.words())
-            .map_err(transport::ctx("loaning a boundary observation"))?;
-        let mut sample = sample.write_from_fn(|_| 0u64);
-        let bytes: &mut [u8] = bytemuck::cast_slice_mut(sample.payload_mut());
-        let mut writer = ObsWriter::new(&plan.layout, bytes)?;
-        slot.world.observe(v as VehicleId, &mut writer, scratch);
-        let (header, _) = writer.sections();
-        header.flags |= FLAG_BOUNDARY;
-        header.prev_reward = slot.world.reward_to_come(v) as f32;
-        header.policy_version = window as u32;
-        sample
-            .send()
-            .map_err(transport::ctx("sending a boundary observation"))?;
+        let to_come = slot.world.reward_to_come(v) as f32;
+        let kind = (
+            "loaning a boundary observation",
+            "sending a boundary observation",
+        );
+        send_observation(
+            plan,
+            &mut slot.world,
+            v as VehicleId,
+            boundary,
+            scratch,
+            kind,
+            |h| {
+                h.flags |= FLAG_BOUNDARY;
+                h.prev_reward = to_come;
+                h.policy_version = window as u32;
+            },
+        )?;
     }
+    Ok(())
+}
+
+/// `vehicle`'s observation written into `block`, its header then stamped.
+fn write_observation(
+    plan: &RunPlan,
+    world: &mut World,
+    vehicle: VehicleId,
+    block: &mut [u8],
+    scratch: &mut ObsScratch,
+    stamp: impl FnOnce(&mut ObsHeader),
+) -> Result<(), DaemonError> {
+    let mut writer = ObsWriter::new(&plan.layout, block)?;
+    world.observe(vehicle, &mut writer, scratch);
+    stamp(writer.sections().0);
+    Ok(())
+}
+
+/// `vehicle`'s observation as one sample of `publisher`; `kind` names the
+/// loan and the send in an error.
+fn send_observation(
+    plan: &RunPlan,
+    world: &mut World,
+    vehicle: VehicleId,
+    publisher: &WordsPublisher,
+    scratch: &mut ObsScratch,
+    kind: (&'static str, &'static str),
+    stamp: impl FnOnce(&mut ObsHeader),
+) -> Result<(), DaemonError> {
+    let sample = publisher
+        .loan_slice_uninit(plan.layout.words())
+        .map_err(transport::ctx(kind.0))?;
+    let mut sample = sample.write_from_fn(|_| 0u64);
+    let block = bytemuck::cast_slice_mut(sample.payload_mut());
+    write_observation(plan, world, vehicle, block, scratch, stamp)?;
+    sample.send().map_err(transport::ctx(kind.1))?;
     Ok(())
 }
 

@@ -7,6 +7,7 @@
 //! collect ([`source`]) -> join and advantages ([`buffer`], [`gae`]) ->
 //! epochs of minibatches ([`ppo`], [`loss`]) -> publish ([`source::Source::publish`]).
 
+pub mod alive;
 pub mod buffer;
 pub mod checkpoint;
 pub mod config;

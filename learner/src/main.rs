@@ -128,6 +128,7 @@ struct Outcome {
 
 fn main() -> ExitCode {
     let args = Args::parse();
+    learner::alive::enable();
     match train(&args) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -153,7 +154,7 @@ fn eval(
         arch.name(),
         episodes,
         EVAL_SEED,
-        |_| {},
+        |_| learner::alive::beat(),
     ))
 }
 
@@ -427,6 +428,7 @@ fn train(args: &Args) -> Result<(), String> {
                 wall_s: t0.elapsed().as_secs_f64(),
             };
             let progress = serde_json::to_value(&state).expect("progress serialises");
+            learner::alive::beat();
             learner::checkpoint::save(&checkpoints, &ppo, progress)?;
         }
         println!("progress {line}");

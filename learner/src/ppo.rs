@@ -197,6 +197,7 @@ impl Ppo {
                 order.swap(i, (k % (i as u64 + 1)) as usize);
             }
             for mb in order.chunks(c.minibatch) {
+                crate::alive::beat();
                 let mut adv: Vec<f32> = mb.iter().map(|&i| samples[i].advantage).collect();
                 if c.advantage_norm {
                     normalize_advantages(&mut adv);

@@ -216,6 +216,7 @@ impl Source {
         let mut data = WindowData::default();
         let mut last_look = Instant::now();
         loop {
+            crate::alive::beat();
             // Late subscribers (the daemon, the agents) get the current
             // version from history once the publisher looks for them.
             let _ = iceoryx2::port::update_connections::UpdateConnections::update_connections(

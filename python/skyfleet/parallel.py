@@ -46,6 +46,7 @@ class SkyfleetParallelEnv(ParallelEnv):
         if render_mode not in (None, "svg"):
             raise ValueError(f"render_mode = {render_mode!r}: allowed None or 'svg'")
         self.render_mode = render_mode
+        self._renderer = None
         self.every_vehicle = every_vehicle
         self.copy = copy
         self._world = dict(preset=preset, config=config, episodes=episodes, daemon=daemon, spin_us=spin_us, render=render_mode == "svg", **run_options)
@@ -237,14 +238,41 @@ class SkyfleetParallelEnv(ParallelEnv):
         if not os.path.exists(state):
             raise SkyfleetError("render() before reset(): the world has no state yet")
         out = os.path.join(self._run.tmp, "frame.svg")
-        cmd = [find_binary("skyfleet"), "snapshot", "--state", state, *self._run.config_args, "--out", out]
-        done = subprocess.run(cmd, capture_output=True, text=True)
-        if done.returncode != 0:
-            raise SkyfleetError(f"skyfleet snapshot failed: {done.stderr.strip()}")
+        # One drawing process for every frame (`skyfleet snapshot --serve`).
+        if self._renderer is None or self._renderer.poll() is not None:
+            cmd = [find_binary("skyfleet"), "snapshot", "--serve", *self._run.config_args]
+            self._renderer = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            self._renderer.stdin.write(f"{state}\t{out}\n")
+            self._renderer.stdin.flush()
+            answer = self._renderer.stdout.readline().strip()
+        except (BrokenPipeError, OSError):
+            answer = ""
+        if not answer.startswith("ok "):
+            why = answer[len("error "):] if answer.startswith("error ") else self._stop_renderer()
+            raise SkyfleetError(f"skyfleet snapshot failed: {why}")
         with open(out) as f:
             return f.read()
 
+    def _stop_renderer(self):
+        """Ends the drawing process; returns what it said on stderr."""
+        r, self._renderer = getattr(self, "_renderer", None), None
+        if r is None:
+            return ""
+        if r.poll() is None:
+            r.stdin.close()
+            try:
+                r.wait(3)
+            except subprocess.TimeoutExpired:
+                r.kill()
+                r.wait()
+        err = r.stderr.read().strip()
+        r.stdout.close()
+        r.stderr.close()
+        return err or f"it exited with status {r.returncode}"
+
     def close(self):
+        self._stop_renderer()
         if "_run" not in self.__dict__:
             return  # __init__ failed before there was a run
         # The env's own views first: a view keeps its sample, and with it

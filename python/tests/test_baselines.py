@@ -2,10 +2,13 @@
 `skyfleet eval --policy greedy`: the daemon's report is eval's, and the
 rewards the env pays add up to each episode's fleet reward."""
 
+import time
+
 import numpy as np
 import pytest
 
 import skyfleet
+import skyfleet._run
 from conftest import figures
 
 
@@ -40,4 +43,33 @@ def test_greedy_through_vector_env_is_evals_greedy(preset, episodes, worlds, sha
     assert len(ends) == episodes * venv.n_vehicles
     assert sorted(set(ends["episode"].tolist())) == list(range(episodes))
     assert figures(venv.result["report"]) == figures(eval_report(preset, "greedy", episodes, 5))
+    venv.close()
+
+
+def test_episode_ends_are_read_after_the_daemon_has_gone(monkeypatch, eval_report):
+    """A reader slower than the daemon's exit: every read waits 50 ms, so
+    the last episodes' ends (sent just before STOP) are read after the
+    daemon's process has ended, and none is lost."""
+    exited_at_read = []
+    receive = skyfleet._run.Run.receive
+
+    def slow_receive(run):
+        time.sleep(0.05)
+        exited_at_read.append(run.proc.poll() is not None)
+        return receive(run)
+
+    monkeypatch.setattr(skyfleet._run.Run, "receive", slow_receive)
+    episodes, worlds = 4, 2
+    venv = skyfleet.vector_env(num_worlds=worlds, preset="train-oneshot", seed=5, episodes=episodes)
+    batch = venv.reset()
+    ends = []
+    while not batch.finished:
+        ends.append(batch.ended.copy())
+        batch = venv.step(skyfleet.greedy_batch(batch.obs))
+    ends.append(batch.ended)
+    ends = np.concatenate(ends)
+    assert exited_at_read[-1], "the daemon had not ended before the last read"
+    assert len(ends) == episodes * venv.n_vehicles
+    assert sorted(set(ends["episode"].tolist())) == list(range(episodes))
+    assert figures(venv.result["report"]) == figures(eval_report("train-oneshot", "greedy", episodes, 5))
     venv.close()

@@ -80,8 +80,17 @@ def test_the_same_seed_gives_the_same_episodes():
 
 def test_render_draws_the_world_as_svg():
     env = skyfleet.parallel_env(preset="train-oneshot", seed=0, render_mode="svg")
-    env.reset()
+    obs, _ = env.reset()
     svg = env.render()
     assert svg.lstrip().startswith("<svg") or svg.lstrip().startswith("<?xml")
     assert "episode 0" in svg
+    # Every frame is drawn by the one `skyfleet snapshot --serve` process.
+    drawer = env._renderer.pid
+    frames = [svg]
+    for _ in range(5):
+        obs, *_ = env.step({a: skyfleet.greedy(o) for a, o in obs.items()})
+        frames.append(env.render())
+    assert env._renderer.pid == drawer
+    assert len(set(frames)) > 1, "the world moved between frames"
     env.close()
+    assert env._renderer is None

@@ -27,26 +27,65 @@ pub struct SnapshotArgs {
     pub state: Option<PathBuf>,
     #[arg(long, default_value = "world.svg")]
     pub out: PathBuf,
+    /// Draw many saved states with one process: read `STATE<TAB>OUT` lines
+    /// on stdin, answer each with `ok OUT` or `error WHY` on stdout (the
+    /// Python env's `render()`, which would otherwise start a process a frame).
+    #[arg(long, conflicts_with_all = ["state", "episode", "time"])]
+    pub serve: bool,
+}
+
+/// A saved world state (`env-daemon --snapshot-dir`'s world-W.json), drawn.
+fn draw_state(
+    cfg: &world::Config,
+    path: &std::path::Path,
+    out: &std::path::Path,
+) -> Result<(), String> {
+    let text =
+        std::fs::read_to_string(path).map_err(|e| format!("reading {}: {e}", path.display()))?;
+    let snap: world::world::WorldSnapshot = serde_json::from_str(&text)
+        .map_err(|e| format!("{} is not a world state: {e}", path.display()))?;
+    let w =
+        world::World::restore(cfg.clone(), snap).map_err(|e| format!("{}: {e}", path.display()))?;
+    let s = w.stats();
+    let title = format!(
+        "episode {} t = {}  requests {}  delivered {}  fleet reward {:.1}",
+        w.episode(),
+        w.time(),
+        s.requests,
+        s.delivered,
+        s.fleet_reward
+    );
+    render::frame(&w, &title, out).map(|_| ())
+}
+
+/// `--serve`: one request a line until stdin ends; a bad request is
+/// answered with its error and the next one is read.
+fn serve(cfg: &world::Config) -> Result<(), String> {
+    use std::io::{BufRead, Write};
+    let mut stdout = std::io::stdout().lock();
+    for line in std::io::stdin().lock().lines() {
+        let line = line.map_err(|e| format!("reading stdin: {e}"))?;
+        let answer = match line.split_once('\t') {
+            Some((state, out)) => match draw_state(cfg, state.as_ref(), out.as_ref()) {
+                Ok(()) => format!("ok {out}"),
+                Err(e) => format!("error {}", e.replace('\n', " ")),
+            },
+            None => "error a request is STATE<TAB>OUT".to_string(),
+        };
+        writeln!(stdout, "{answer}")
+            .and_then(|_| stdout.flush())
+            .map_err(|e| format!("writing stdout: {e}"))?;
+    }
+    Ok(())
 }
 
 pub fn run(args: &SnapshotArgs) -> Result<(), String> {
     let cfg = load(&args.world)?;
+    if args.serve {
+        return serve(&cfg);
+    }
     if let Some(path) = &args.state {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| format!("reading {}: {e}", path.display()))?;
-        let snap: world::world::WorldSnapshot = serde_json::from_str(&text)
-            .map_err(|e| format!("{} is not a world state: {e}", path.display()))?;
-        let w = world::World::restore(cfg, snap).map_err(|e| format!("{}: {e}", path.display()))?;
-        let s = w.stats();
-        let title = format!(
-            "episode {} t = {}  requests {}  delivered {}  fleet reward {:.1}",
-            w.episode(),
-            w.time(),
-            s.requests,
-            s.delivered,
-            s.fleet_reward
-        );
-        render::frame(&w, &title, &args.out)?;
+        draw_state(&cfg, path, &args.out)?;
         println!("wrote {}", args.out.display());
         return Ok(());
     }

@@ -52,9 +52,10 @@ pub struct TrainArgs {
     /// learner stopped (SIGSTOP), for this long is named and the run stops.
     #[arg(long, default_value_t = shm_schemas::run::STALL_TIMEOUT_MS)]
     pub stall_timeout_ms: u64,
-    /// The learner printing no progress line (one an update) for this long
-    /// is hung: the run stops, its last checkpoint kept.
-    #[arg(long, default_value_t = 600)]
+    /// The learner showing no sign of life (it prints one at least once a
+    /// second while it works) for this long is hung: the run stops, its
+    /// last checkpoint kept.
+    #[arg(long, default_value_t = 300)]
     pub learner_timeout_s: u64,
 }
 
