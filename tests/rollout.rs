@@ -1556,3 +1556,60 @@ fn samples_sent_before_the_publisher_ended_are_all_read_after() {
     drop(stream);
     assert_next_run_cleans("endreadafter", &[&run]);
 }
+
+/// The whole run stopped at once (Ctrl-Z: the launcher, the daemon and its
+/// agents) for longer than any silence bound, then continued: nobody takes
+/// the pause for a hang, and the run ends with eval's figures.
+#[test]
+fn a_run_paused_whole_goes_on_as_if_never_paused() {
+    let run = run_id("paused");
+    let episodes = 300;
+    let child = spawn_rollout(
+        &run,
+        "table1-row2",
+        2,
+        episodes,
+        // No action falls back for want of time during the pause.
+        &[
+            "--action-timeout-ms",
+            "600000",
+            "--stall-timeout-ms",
+            "2400000",
+        ],
+    );
+    let _guard = KillOnDrop(format!("--run-id {run} "));
+    // In play (signal 0 is no signal), then every process of the run at once.
+    signal_in_play(
+        &child,
+        &run,
+        2,
+        Duration::from_millis(300),
+        Target::Launcher,
+        0,
+    );
+    let mut all: Vec<i32> = pids_with(&format!("--run-id {run} "));
+    all.push(child.id() as i32);
+    all.sort();
+    all.dedup();
+    assert_eq!(all.len(), 4, "launcher, daemon, two agents: {all:?}");
+    for &pid in &all {
+        unsafe { libc::kill(pid, libc::SIGSTOP) };
+    }
+    // Past the daemon's heartbeat bound (5 s) and its threads' (5 s).
+    std::thread::sleep(Duration::from_millis(6500));
+    for &pid in &all {
+        unsafe { libc::kill(pid, libc::SIGCONT) };
+    }
+    let out = child.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let got = json_of(&out);
+    assert_eq!(
+        metrics(&got),
+        metrics(&eval("table1-row2", "greedy", episodes, 5))
+    );
+    assert_clean(&run);
+}

@@ -141,8 +141,7 @@ impl WeightsFollower {
             if t0.elapsed() > Duration::from_secs(120) {
                 return Err(format!("policy version {wanted} did not come within 120 s"));
             }
-            node.wait(Duration::from_micros(200))
-                .map_err(|_| "interrupted (SIGINT or SIGTERM)".to_string())?;
+            transport::pause(&node, Duration::from_micros(200))?;
         }
         Ok(())
     }
@@ -224,16 +223,11 @@ pub fn serve(args: &WorkerArgs, tamper: &mut impl Tamper) -> Result<u64, String>
         if args.busy_poll {
             let _ = listener.try_wait(|e| stop |= e.id.as_value() == EVENT_STOP);
         } else {
-            listener
-                .timed_wait(
-                    |e| stop |= e.id.as_value() == EVENT_STOP,
-                    Duration::from_millis(100),
-                )
-                .map_err(transport::ctx("waiting for observations"))?;
+            transport::wait_events(&listener, Duration::from_millis(100), |e| {
+                stop |= e.id.as_value() == EVENT_STOP
+            })?;
         }
-        if node.wait(Duration::ZERO).is_err() {
-            return Err("interrupted (SIGINT or SIGTERM)".into());
-        }
+        transport::pause(&node, Duration::ZERO)?;
         while samples.len() < max_batch {
             match sub
                 .receive()

@@ -427,10 +427,8 @@ fn conduct(
         .map_err(transport::ctx("creating the metadata publisher"))?;
 
     let wait = |what: &'static str| -> Result<(), DaemonError> {
-        match node.wait(Duration::from_millis(5)) {
-            Ok(()) => Ok(()),
-            Err(_) => Err(DaemonError::InterruptedWhile(what)),
-        }
+        transport::pause(node, Duration::from_millis(5))
+            .map_err(|_| DaemonError::InterruptedWhile(what))
     };
     let window_service = match plan.train_batch {
         Some(_) => Some(transport::create_stream(

@@ -395,7 +395,9 @@ pub fn run_thread(
                 tick,
             );
             match outcome {
-                Ok(WaitSetRunResult::TerminationRequest) | Ok(WaitSetRunResult::Interrupt) => {
+                // An interrupt by another signal (a stop and its SIGCONT)
+                // is no stop: SIGINT and SIGTERM are termination requests.
+                Ok(WaitSetRunResult::TerminationRequest) => {
                     shared.abort(DaemonError::Interrupted);
                     break;
                 }

@@ -192,7 +192,7 @@ def main():
     sample.assume_init().send()
 
     heartbeat = open_pubsub(node, f"skyfleet/{run}/heartbeat", ctypes.c_uint64).subscriber_builder().create()
-    quiet_since = None
+    quiet_since, last_look = None, time.monotonic()
     stop = False
     while not stop:
         for event in listener.timed_wait(iox2.Duration.from_millis(100)):
@@ -214,7 +214,9 @@ def main():
                 sample.delete()
                 beat = True
             now = time.monotonic()
-            quiet_since = None if beat else (quiet_since or now)
+            # Silence counts from the first empty look (after any pause of this process).
+            held, last_look = now - last_look > 1.0, now
+            quiet_since = None if beat else (now if held else quiet_since or now)
             if not stop and quiet_since is not None and now - quiet_since > DAEMON_SILENCE_S:
                 print(f"python agent: the daemon has not beaten for {now - quiet_since:.1f} s (hung, stopped or gone); exiting", file=sys.stderr)
                 return 4

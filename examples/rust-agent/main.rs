@@ -63,9 +63,7 @@ fn main() -> Result<(), String> {
     let mut stop = false;
     while !stop {
         let wake = |a: EventActivation| stop |= a.id.as_value() == EVENT_STOP;
-        listener
-            .timed_wait(wake, Duration::from_millis(100))
-            .map_err(e("wait"))?;
+        transport::wait_events(&listener, Duration::from_millis(100), wake)?;
         let mut records = Vec::new();
         while let Some(sample) = sub.receive().map_err(e("obs"))? {
             let obs = ObsReader::new(bytemuck::cast_slice(sample.payload()))

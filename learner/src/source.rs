@@ -250,8 +250,7 @@ impl Source {
                     }
                 }
             }
-            self.node
-                .wait(Duration::from_micros(300))
+            transport::pause(&self.node, Duration::from_micros(300))
                 .map_err(|_| SourceError::Interrupted)?;
         }
     }

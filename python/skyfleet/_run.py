@@ -338,7 +338,10 @@ class Run:
             sample.delete()
             beat = True
         now = time.monotonic()
-        if beat or self._quiet_since is None:
+        # A look long after the last one (this process was held: a long
+        # step, Ctrl-Z of the whole run) starts the clock again.
+        held, self._last_look = now - getattr(self, "_last_look", now) > 1.0, now
+        if beat or held or self._quiet_since is None:
             self._quiet_since = None if beat else now
             return
         quiet = now - self._quiet_since

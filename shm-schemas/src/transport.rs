@@ -155,6 +155,31 @@ fn liveness_once(names: &[String]) -> (Vec<Liveness>, bool) {
     (out, listed.is_ok())
 }
 
+/// Sleeps `d` on `node`; an error only for SIGINT or SIGTERM. A sleep cut
+/// short by any other signal (a stop and its SIGCONT: Ctrl-Z, then `fg`)
+/// is no stop: a real termination request is seen at the next wait.
+pub fn pause(node: &Node<Ipc>, d: std::time::Duration) -> Result<(), TransportError> {
+    match node.wait(d) {
+        Ok(()) | Err(iceoryx2::node::NodeWaitFailure::Interrupt) => Ok(()),
+        Err(iceoryx2::node::NodeWaitFailure::TerminationRequest) => {
+            Err(TransportError::Interrupted)
+        }
+    }
+}
+
+/// Waits up to `d` for `listener`'s events, as [`pause`] does for signals.
+pub fn wait_events(
+    listener: &EventListener,
+    d: std::time::Duration,
+    on_event: impl FnMut(EventActivation),
+) -> Result<(), TransportError> {
+    use iceoryx2::port::listener::ListenerWaitError;
+    match listener.timed_wait(on_event, d) {
+        Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
+        Err(e) => Err(ctx("waiting for events")(e)),
+    }
+}
+
 /// Whether process `pid` is stopped (SIGSTOP, or a debugger's trace stop):
 /// alive to the node list, yet doing nothing.
 pub fn process_stopped(pid: u32) -> bool {
@@ -545,6 +570,7 @@ pub struct Heartbeat {
     _service: WordsService,
     /// The first look that found no new beat (since the last beat seen).
     quiet_since: Option<std::time::Instant>,
+    last_look: std::time::Instant,
 }
 
 impl Heartbeat {
@@ -559,14 +585,20 @@ impl Heartbeat {
             subscriber,
             _service: service,
             quiet_since: None,
+            last_look: std::time::Instant::now(),
         })
     }
 
     /// How long this reader has looked and found no beat. The clock starts
-    /// at the first empty look, not at the last beat: a reader that was
-    /// itself held up (a busy stretch, the machine paused) first looks
-    /// again before it judges.
+    /// at the first empty look, not at the last beat, and a look more than
+    /// a second after the one before starts it again: a reader that was
+    /// itself held up (a busy stretch, the machine paused, the whole run
+    /// stopped with Ctrl-Z) first looks again before it judges.
     pub fn silence(&mut self) -> std::time::Duration {
+        if self.last_look.elapsed() > std::time::Duration::from_secs(1) {
+            self.quiet_since = None;
+        }
+        self.last_look = std::time::Instant::now();
         let mut beat = false;
         while let Ok(Some(_)) = self.subscriber.receive() {
             beat = true;
@@ -675,8 +707,7 @@ pub fn read_meta_while(
                 waited: timeout,
             });
         }
-        node.wait(std::time::Duration::from_millis(5))
-            .map_err(|_| TransportError::Interrupted)?;
+        pause(node, std::time::Duration::from_millis(5))?;
     }
 }
 
