@@ -141,7 +141,7 @@ impl WeightsFollower {
             if t0.elapsed() > Duration::from_secs(120) {
                 return Err(format!("policy version {wanted} did not come within 120 s"));
             }
-            transport::pause(&node, Duration::from_micros(200))?;
+            transport::pause(node, Duration::from_micros(200))?;
         }
         Ok(())
     }
