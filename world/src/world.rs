@@ -514,7 +514,12 @@ impl World {
         if s.decisions != decisions || s.empty_decisions > s.decisions || s.end_time != end {
             return fail("its counts of decisions do not balance".into());
         }
-        let near = |a: f64, b: f64| (a - b).abs() <= 1e-6 * (1.0 + a.abs().max(b.abs()));
+        // The same rewards summed in two orders: apart by rounding only,
+        // which grows with the number of terms (a total near zero after
+        // large partial sums included).
+        let terms = 1.0 + s.decisions as f64;
+        let near =
+            |a: f64, b: f64| (a - b).abs() <= 1e-9 * terms * (1.0 + a.abs().max(b.abs())) + 1e-6;
         if !near(s.fleet_reward, reward) || (0..3).any(|c| !near(s.reward_by_class[c], by_class[c]))
         {
             return fail("the fleet reward is not the sum of the vehicles' rewards".into());

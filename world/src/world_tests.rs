@@ -592,19 +592,70 @@ fn play_on(w: &mut World, steps: usize) {
     }
 }
 
+/// Every kind of decision a run can make, by turns: a POSG depot, a
+/// planner's take of a queued request, a planner's wait, and none at all
+/// (the decider waits for the next event).
+fn mixed_decisions(w: &World) -> Vec<(VehicleId, Decision)> {
+    let t = w.time();
+    let n = w.depots().len() as u32;
+    let mut taken = Vec::new();
+    let mut out = Vec::new();
+    for &v in w.deciders() {
+        let cap = w.vehicles()[v as usize].capacity;
+        match (v + t) % 4 {
+            0 => out.push((v, Decision::Depot(((v * 7 + t) % n) as NodeId))),
+            1 => {
+                let fits = w.depots().iter().enumerate().find_map(|(d, dep)| {
+                    dep.queue
+                        .iter()
+                        .find(|r| r.size <= cap && !taken.contains(&r.id))
+                        .map(|r| (d as NodeId, r.id))
+                });
+                match fits {
+                    Some((depot, request)) => {
+                        taken.push(request);
+                        out.push((v, Decision::Take { depot, request }));
+                    }
+                    None => out.push((v, Decision::Depot((v % n) as NodeId))),
+                }
+            }
+            2 => out.push((v, Decision::Wait)),
+            _ => {}
+        }
+    }
+    out
+}
+
 #[test]
 fn every_state_of_play_keeps_the_invariants_a_restore_checks() {
-    for preset in ["train-oneshot", "table1-row2", "table1-row6"] {
-        let c = Config::preset(preset).unwrap();
+    // And a world whose vehicles reach T decisions well before the horizon.
+    let mut few = Config::preset("table1-row2").unwrap();
+    few.episode.max_decisions = 3;
+    let worlds = ["train-oneshot", "table1-row2", "table1-row6"]
+        .map(|p| (p, Config::preset(p).unwrap()))
+        .into_iter()
+        .chain([("table1-row2, T = 3", few)]);
+    for (name, c) in worlds {
         let mut w = World::new(c.clone());
         w.check_state().unwrap();
-        for episode in 0..3 {
+        for episode in 0..4 {
             w.reset(11, episode, 0);
-            while !w.is_done() {
-                w.check_state().unwrap_or_else(|e| panic!("{preset}: {e}"));
-                play_on(&mut w, 1);
-                w.check_state().unwrap_or_else(|e| panic!("{preset}: {e}"));
+            while w.next_deciders().is_some() {
+                w.check_state().unwrap_or_else(|e| panic!("{name}: {e}"));
+                // Episodes 0 and 2: POSG depots only; 1 and 3: every kind.
+                let decisions = if episode % 2 == 0 {
+                    let (t, n) = (w.time(), w.depots().len() as u32);
+                    w.deciders()
+                        .iter()
+                        .map(|&v| (v, Decision::Depot(((v * 7 + t) % n) as NodeId)))
+                        .collect()
+                } else {
+                    mixed_decisions(&w)
+                };
+                w.apply(&decisions).unwrap();
+                w.check_state().unwrap_or_else(|e| panic!("{name}: {e}"));
             }
+            w.check_state().unwrap_or_else(|e| panic!("{name}: {e}"));
         }
     }
 }
