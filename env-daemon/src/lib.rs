@@ -9,6 +9,7 @@
 
 pub mod backpressure;
 pub mod checkpoint;
+pub mod episodes;
 mod error;
 pub mod pulse;
 pub mod shard;
@@ -23,7 +24,7 @@ use std::sync::{Arc, Mutex};
 
 use std::time::{Duration, Instant};
 use world::observation::layout_for;
-use world::{Config, EpisodeStats, EvalReport};
+use world::{Config, EvalReport};
 
 /// Everything fixed about a run before it starts.
 #[derive(Clone, Debug)]
@@ -121,7 +122,8 @@ impl RunPlan {
 /// State the daemon's threads share.
 #[derive(Default)]
 pub struct SharedRun {
-    pub next_episode: AtomicU64,
+    /// The episodes in play, and the report of those ended.
+    episodes: Mutex<episodes::Episodes>,
     pub episodes_done: AtomicU64,
     pub services_ready: AtomicUsize,
     pub go: AtomicBool,
@@ -200,6 +202,9 @@ impl SharedRun {
         let pids = self.agent_pids.lock().expect("no thread panics holding it");
         pids.get(shard as usize).copied().unwrap_or(0)
     }
+    pub fn episodes(&self) -> std::sync::MutexGuard<'_, episodes::Episodes> {
+        self.episodes.lock().expect("no thread panics holding it")
+    }
     pub fn take_reason(&self) -> Option<DaemonError> {
         self.reason
             .lock()
@@ -273,9 +278,7 @@ pub fn run(plan: &RunPlan, mut progress: impl FnMut(u64)) -> Result<RunResult, D
     }
     let threads = plan.threads.clamp(1, plan.shards);
     let shared = SharedRun::new(threads as usize);
-    shared
-        .next_episode
-        .store(plan.first_episode, Ordering::SeqCst);
+    *shared.episodes() = episodes::Episodes::new(plan.first_episode);
     shared.threads.store(threads as usize, Ordering::SeqCst);
     let outcome = std::thread::scope(|scope| -> Result<Vec<shard::ThreadResult>, DaemonError> {
         let handles: Vec<_> = (0..threads)
@@ -348,7 +351,6 @@ pub fn run(plan: &RunPlan, mut progress: impl FnMut(u64)) -> Result<RunResult, D
         .expect("no thread panics holding it")
         .unwrap_or_else(Instant::now);
     let seconds = started.elapsed().as_secs_f64();
-    let mut episodes: Vec<(u64, EpisodeStats)> = Vec::new();
     let mut rejected = Rejections::default();
     let round_trips = outcome.iter().map(|r| r.round_trips).sum();
     let published = outcome.iter().map(|r| r.published).sum();
@@ -358,7 +360,6 @@ pub fn run(plan: &RunPlan, mut progress: impl FnMut(u64)) -> Result<RunResult, D
         .as_ref()
         .map(|_| world::replay::Replay::new(&plan.config, plan.seed, &plan.policy_name));
     for r in outcome {
-        episodes.extend(r.episodes);
         rejected.add(&r.rejections);
         if let Some(replay) = &mut replay {
             replay.episodes.extend(r.records);
@@ -369,10 +370,11 @@ pub fn run(plan: &RunPlan, mut progress: impl FnMut(u64)) -> Result<RunResult, D
         replay.write(path).map_err(DaemonError::Replay)?;
     }
     // Metrics over episodes in index order: the same sums, whoever played them.
-    episodes.sort_by_key(|(e, _)| *e);
-    let stats: Vec<EpisodeStats> = episodes.into_iter().map(|(_, s)| s).collect();
+    let episodes = std::mem::take(&mut *shared.episodes());
     Ok(RunResult {
-        report: EvalReport::from_episodes(&plan.policy_name, plan.seed, &stats, seconds),
+        report: episodes
+            .finish()
+            .finish(&plan.policy_name, plan.seed, seconds),
         rejected,
         shards: plan.shards,
         worlds: plan.worlds,

@@ -16,10 +16,10 @@ use shm_schemas::transport::{
 use shm_schemas::{ActionRecord, FLAG_BOUNDARY, ObsHeader, ObsLayout, ObsWriter};
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
+use world::World;
 use world::observation::ObsScratch;
 use world::replay::{EpisodeRecord, Recorder};
 use world::world::{Decision, NodeId, VehicleId};
-use world::{EpisodeStats, World};
 
 /// An observation sent and not yet answered.
 struct Outstanding {
@@ -111,7 +111,6 @@ fn explain(readers: &Readers, streams: &[WordsService], shard: u32, e: DaemonErr
 /// What a thread hands back: finished episodes, and what it refused.
 #[derive(Default)]
 pub struct ThreadResult {
-    pub episodes: Vec<(u64, EpisodeStats)>,
     pub rejections: Rejections,
     /// Observation batches answered (one per world per active timestep).
     pub round_trips: u64,
@@ -236,6 +235,13 @@ pub fn run_thread(
         );
         services.push((actions, obs_ready, actions_ready));
         ports.push(p);
+    }
+    // Training: each world's episode in play (its next, or the resumed one)
+    // is known before any world plays, so none is folded out of order.
+    for slot in ports.iter().flat_map(|p| &p.slots) {
+        if let Some(e) = slot.episode.or(series_next(plan, slot)) {
+            shared.episodes().start(Some(e), u64::MAX);
+        }
     }
     shared.services_ready.fetch_add(1, Ordering::SeqCst);
     while !shared.go.load(Ordering::SeqCst) {
@@ -556,15 +562,10 @@ fn advance(
 ) -> Result<bool, DaemonError> {
     loop {
         if slot.episode.is_none() {
-            // Training gives each world a fixed series of episodes (w, w + N,
-            // ...), so a window's contents do not depend on timing.
-            let next = match plan.train_batch {
-                Some(_) => slot.id as u64 + plan.worlds as u64 * slot.played,
-                None => shared.next_episode.fetch_add(1, Ordering::SeqCst),
-            };
-            if next >= plan.first_episode.saturating_add(plan.episodes) {
+            let end = plan.first_episode.saturating_add(plan.episodes);
+            let Some(next) = shared.episodes().start(series_next(plan, slot), end) else {
                 return Ok(false);
-            }
+            };
             slot.played += 1;
             slot.world.reset(plan.seed, next, slot.id);
             slot.episode = Some(next);
@@ -593,7 +594,10 @@ fn advance(
                 if !balanced(&slot.world) {
                     result.unbalanced += 1;
                 }
-                result.episodes.push((episode, slot.world.stats().clone()));
+                let then = series_next(plan, slot);
+                shared
+                    .episodes()
+                    .end(episode, slot.world.stats().clone(), then);
                 if let Some(r) = &mut slot.recorder {
                     r.finish(slot.world.stats());
                     result.records.append(&mut r.done);
@@ -602,6 +606,13 @@ fn advance(
             }
         }
     }
+}
+
+/// Training gives each world a fixed series of episodes (w, w + N, ...),
+/// so a window's contents do not depend on timing: the world's next one.
+fn series_next(plan: &RunPlan, slot: &Slot) -> Option<u64> {
+    plan.train_batch
+        .map(|_| slot.id as u64 + plan.worlds as u64 * slot.played)
 }
 
 /// Whether an ended episode's books balance: every request delivered,

@@ -188,42 +188,99 @@ pub struct EvalReport {
     pub seed: u64,
 }
 
+/// Welford's running mean and variance (population), fed in episode order.
+#[derive(Clone, Copy, Debug, Default)]
+struct Running {
+    n: u64,
+    mean: f64,
+    m2: f64,
+}
+
+impl Running {
+    fn add(&mut self, x: f64) {
+        self.n += 1;
+        let d = x - self.mean;
+        self.mean += d / self.n as f64;
+        self.m2 += d * (x - self.mean);
+    }
+    fn get(&self) -> MeanStd {
+        if self.n == 0 {
+            return MeanStd::default();
+        }
+        MeanStd {
+            mean: self.mean,
+            std: (self.m2 / self.n as f64).max(0.0).sqrt(),
+        }
+    }
+}
+
+/// An [`EvalReport`] built one episode at a time, holding no episode: a run
+/// of any length takes the same memory. Fed in episode order, it gives the
+/// same figures whoever played the episodes.
+#[derive(Clone, Debug, Default)]
+pub struct ReportBuilder {
+    episodes: u64,
+    decisions: u64,
+    arrivals_by_size: [u64; 3],
+    drawn_by_size: [u64; 3],
+    dropped: u64,
+    delivered: u64,
+    requests: Running,
+    fulfilment: Running,
+    fleet_reward: Running,
+    by_class: [Running; 3],
+}
+
+impl ReportBuilder {
+    pub fn add(&mut self, s: &EpisodeStats) {
+        self.episodes += 1;
+        self.decisions += s.decisions;
+        for i in 0..3 {
+            self.arrivals_by_size[i] += s.arrivals_by_size[i];
+            self.drawn_by_size[i] += s.drawn_by_size[i];
+            self.by_class[i].add(s.reward_by_class[i]);
+        }
+        self.dropped += s.dropped;
+        self.delivered += s.delivered;
+        self.requests.add(s.requests as f64);
+        self.fulfilment.add(s.fulfilment_pct());
+        self.fleet_reward.add(s.fleet_reward);
+    }
+
+    pub fn finish(&self, policy: &str, seed: u64, seconds: f64) -> EvalReport {
+        EvalReport {
+            policy: policy.to_string(),
+            episodes: self.episodes,
+            decisions: self.decisions,
+            decisions_per_s: if seconds > 0.0 {
+                self.decisions as f64 / seconds
+            } else {
+                0.0
+            },
+            requests: self.requests.get(),
+            fulfilment_pct: self.fulfilment.get(),
+            fleet_reward: self.fleet_reward.get(),
+            reward_by_class: self.by_class.map(|r| r.get()),
+            arrivals_by_size: self.arrivals_by_size,
+            arrivals_drawn_by_size: self.drawn_by_size,
+            dropped_requests: self.dropped,
+            delivered: self.delivered,
+            seed,
+        }
+    }
+}
+
 impl EvalReport {
+    /// The report of `stats`, in their order.
     pub fn from_episodes(
         policy: &str,
         seed: u64,
         stats: &[EpisodeStats],
         seconds: f64,
     ) -> EvalReport {
-        let decisions: u64 = stats.iter().map(|s| s.decisions).sum();
-        let sum3 = |f: fn(&EpisodeStats) -> [u64; 3]| {
-            stats.iter().fold([0u64; 3], |acc, s| {
-                let x = f(s);
-                [acc[0] + x[0], acc[1] + x[1], acc[2] + x[2]]
-            })
-        };
-        let arrivals_by_size = sum3(|s| s.arrivals_by_size);
-        let arrivals_drawn_by_size = sum3(|s| s.drawn_by_size);
-        EvalReport {
-            policy: policy.to_string(),
-            episodes: stats.len() as u64,
-            decisions,
-            decisions_per_s: if seconds > 0.0 {
-                decisions as f64 / seconds
-            } else {
-                0.0
-            },
-            requests: MeanStd::of(stats.iter().map(|s| s.requests as f64)),
-            fulfilment_pct: MeanStd::of(stats.iter().map(|s| s.fulfilment_pct())),
-            fleet_reward: MeanStd::of(stats.iter().map(|s| s.fleet_reward)),
-            reward_by_class: [0, 1, 2]
-                .map(|c| MeanStd::of(stats.iter().map(|s| s.reward_by_class[c]))),
-            arrivals_by_size,
-            arrivals_drawn_by_size,
-            dropped_requests: stats.iter().map(|s| s.dropped).sum(),
-            delivered: stats.iter().map(|s| s.delivered).sum(),
-            seed,
-        }
+        let mut b = ReportBuilder::default();
+        stats.iter().for_each(|s| b.add(s));
+        b.finish(policy, seed, seconds)
     }
 
     /// Percent of entered requests of each size.
@@ -313,13 +370,13 @@ pub fn evaluate_recording(
     let mut runner = Runner::new(cfg, seed);
     runner.recorder = replay.is_some().then(Recorder::default);
     let start = std::time::Instant::now();
-    let mut stats = Vec::with_capacity(episodes as usize);
+    let mut report = ReportBuilder::default();
     for e in 0..episodes {
-        stats.push(runner.play(controller, e));
+        report.add(&runner.play(controller, e));
         progress(e + 1);
     }
     if let (Some(replay), Some(r)) = (replay, runner.recorder.take()) {
         replay.episodes.extend(r.done);
     }
-    EvalReport::from_episodes(name, seed, &stats, start.elapsed().as_secs_f64())
+    report.finish(name, seed, start.elapsed().as_secs_f64())
 }
