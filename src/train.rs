@@ -34,7 +34,8 @@ pub struct Training {
     /// An agent or the learner stopped (SIGSTOP) or silent this long is
     /// hung (the daemon's `--stall-timeout-ms`).
     pub stall_timeout: Duration,
-    /// The learner printing no progress line for this long is hung.
+    /// The learner printing no line (progress, or its `alive`) for this
+    /// long is hung.
     pub learner_timeout: Duration,
 }
 
@@ -359,7 +360,7 @@ impl LearnerWatch {
             return Ok(());
         }
         self.last_look = Instant::now();
-        if gap > Duration::from_secs(1) {
+        if gap > Duration::from_millis(shm_schemas::run::WATCHER_HELD_MS) {
             self.last_progress = Instant::now();
             self.stopped_since = None;
         }

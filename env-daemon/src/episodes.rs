@@ -64,7 +64,7 @@ impl Episodes {
     }
 
     /// The report of every ended episode, in episode order.
-    pub fn finish(mut self) -> ReportBuilder {
+    pub fn into_report(mut self) -> ReportBuilder {
         for s in std::mem::take(&mut self.ended).into_values() {
             self.report.add(&s);
         }
@@ -110,7 +110,7 @@ mod tests {
             most_held = most_held.max(eps.held());
         }
         assert!(most_held <= 10, "held {most_held}");
-        let got = eps.finish().finish("p", 1, 1.0);
+        let got = eps.into_report().finish("p", 1, 1.0);
         assert_eq!(got, want);
     }
 }

@@ -373,7 +373,7 @@ pub fn run(plan: &RunPlan, mut progress: impl FnMut(u64)) -> Result<RunResult, D
     let episodes = std::mem::take(&mut *shared.episodes());
     Ok(RunResult {
         report: episodes
-            .finish()
+            .into_report()
             .finish(&plan.policy_name, plan.seed, seconds),
         rejected,
         shards: plan.shards,

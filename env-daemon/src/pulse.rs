@@ -86,7 +86,7 @@ pub struct PulseWatch {
 }
 
 /// Looks further apart than this mean the watcher itself was held.
-const HELD: Duration = Duration::from_secs(1);
+const HELD: Duration = Duration::from_millis(shm_schemas::run::WATCHER_HELD_MS);
 
 impl PulseWatch {
     pub fn new(pulses: &Pulses) -> PulseWatch {

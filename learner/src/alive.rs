@@ -11,7 +11,8 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Instant;
 
 static ON: AtomicBool = AtomicBool::new(false);
-static LAST_MS: AtomicU64 = AtomicU64::new(0);
+/// Milliseconds since `EPOCH` before which no line is due.
+static DUE_MS: AtomicU64 = AtomicU64::new(0);
 static EPOCH: OnceLock<Instant> = OnceLock::new();
 
 /// Turns the `alive` lines on (the learner binary, once).
@@ -25,11 +26,11 @@ pub fn beat() {
     if !ON.load(Ordering::Relaxed) {
         return;
     }
-    let ms = EPOCH.get_or_init(Instant::now).elapsed().as_millis() as u64 + 1000;
-    let last = LAST_MS.load(Ordering::Relaxed);
-    if ms >= last + 1000
-        && LAST_MS
-            .compare_exchange(last, ms, Ordering::Relaxed, Ordering::Relaxed)
+    let ms = EPOCH.get_or_init(Instant::now).elapsed().as_millis() as u64;
+    let due = DUE_MS.load(Ordering::Relaxed);
+    if ms >= due
+        && DUE_MS
+            .compare_exchange(due, ms + 1000, Ordering::Relaxed, Ordering::Relaxed)
             .is_ok()
     {
         let mut out = std::io::stdout().lock();

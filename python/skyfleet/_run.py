@@ -340,7 +340,7 @@ class Run:
         now = time.monotonic()
         # A look long after the last one (this process was held: a long
         # step, Ctrl-Z of the whole run) starts the clock again.
-        held, self._last_look = now - getattr(self, "_last_look", now) > 1.0, now
+        held, self._last_look = now - getattr(self, "_last_look", now) > wire.WATCHER_HELD_S, now
         if beat or held or self._quiet_since is None:
             self._quiet_since = None if beat else now
             return

@@ -10,6 +10,8 @@ import numpy as np
 SCHEMA_VERSION = 3
 # shm_schemas::run::DAEMON_SILENCE_MS: a daemon silent this long is hung or stopped.
 DAEMON_SILENCE_S = 5.0
+# shm_schemas::run::WATCHER_HELD_MS: looks further apart mean this process was held.
+WATCHER_HELD_S = 1.0
 LAYOUT_HASH = 0x6DC423C5B8A4F124
 EVENT_OBS_READY = 1
 EVENT_STOP = 2

@@ -32,6 +32,12 @@ pub const HEARTBEAT_MS: u64 = 200;
 /// A daemon alive in the node list that has not beaten for this long is
 /// hung or stopped (SIGSTOP): its agents and launcher stop.
 pub const DAEMON_SILENCE_MS: u64 = 5_000;
+/// A watcher whose own looks come further apart than this was itself held
+/// (a long step, the machine paused, the whole run stopped with Ctrl-Z):
+/// its silence clocks start again rather than count the pause. Every
+/// watcher of signs of life follows it (heartbeat readers, the daemon's
+/// thread watch, the launcher's learner watch).
+pub const WATCHER_HELD_MS: u64 = 1_000;
 
 /// The environment variable through which a launcher hands the daemon and
 /// each agent it starts the run's secret; an agent's hello carries it, and

@@ -595,7 +595,7 @@ impl Heartbeat {
     /// itself held up (a busy stretch, the machine paused, the whole run
     /// stopped with Ctrl-Z) first looks again before it judges.
     pub fn silence(&mut self) -> std::time::Duration {
-        if self.last_look.elapsed() > std::time::Duration::from_secs(1) {
+        if self.last_look.elapsed() > std::time::Duration::from_millis(run::WATCHER_HELD_MS) {
             self.quiet_since = None;
         }
         self.last_look = std::time::Instant::now();
