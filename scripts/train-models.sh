@@ -1,15 +1,16 @@
 #!/usr/bin/env bash
 # Trains the shipped networks with SPEC's full schedule (train-oneshot,
 # 300,000 decisions), three seeds each (`--seed S --init-seed S`), then
-# evaluates every final model and the baselines on train-oneshot and
-# table1-row2 (20 episodes, seed 9000001) and draws the curves of seed 0.
+# evaluates every final model (sampling, as trained, and `--actions mode`)
+# and the baselines on train-oneshot and table1-row2 (20 episodes, seed
+# 9000001) and draws the curves of seed 0.
 # Each run lands in runs/models/NET-sS/; a finished run is not redone, an
 # interrupted one is resumed. NETS and SEEDS override the sets. The figures
 # of docs/RESULTS.md and models/README.md come from runs/models/summary.md.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 # RUNS lists NET:SEED pairs, in the order they are trained.
-RUNS="${RUNS:-$(for s in 0 1 2; do for n in hetgat hetgcn hetgat-encdec-masked-dself hetgat-encdec-dself; do printf '%s:%s ' "$n" "$s"; done; done)}"
+RUNS="${RUNS:-$(for s in 0 1 2; do for n in hetgat hetgcn hetgat-encdec-masked-dself hetgat-encdec-dself hetgat-encdec-masked hetgat-encdec; do printf '%s:%s ' "$n" "$s"; done; done)}"
 PRESETS="train-oneshot table1-row2"
 cargo build --release --workspace
 bin="${CARGO_TARGET_DIR:-target}/release/skyfleet"
@@ -33,7 +34,10 @@ for pair in $RUNS; do
     "$bin" train --policy "$net" --seed "$seed" --init-seed "$seed" --out "$run" "${resume[@]}" --json > "$run.train.json"
     echo "$net seed $seed: $(( $(date +%s) - start )) s wall" | tee -a "$out/walls.txt"
   fi
-  for p in $PRESETS; do evaluate "$net-s$seed" "$p" --policy "$net" --weights "$run/final.bpk"; done
+  for p in $PRESETS; do
+    evaluate "$net-s$seed" "$p" --policy "$net" --weights "$run/final.bpk"
+    evaluate "$net-s$seed-mode" "$p" --policy "$net" --weights "$run/final.bpk" --actions mode
+  done
 done
 # The curves: each network's lowest-seeded run.
 curves=()
@@ -55,12 +59,15 @@ for b in ["random", "greedy", "odla"]:
     print(f"| {b} | - | " + " | ".join(f"{reward(b, p):.1f} | {100 * reward(b, p) / reward('odla', p):.0f} %" for p in presets) + " |")
 nets = sorted({os.path.basename(d).rsplit("-s", 1)[0] for d in glob.glob(f"{out}/*-s[0-9]") if os.path.isdir(d)})
 for net in nets:
-    seeds = sorted(int(d.rsplit("-s", 1)[1]) for d in glob.glob(f"{out}/{net}-s[0-9]") if os.path.exists(f"{out}/eval-{net}-s{d.rsplit('-s', 1)[1]}-{presets[0]}.json"))
+  for rule, tail in [("", ""), (" (mode)", "-mode")]:
+    seeds = sorted(int(d.rsplit("-s", 1)[1]) for d in glob.glob(f"{out}/{net}-s[0-9]") if os.path.exists(f"{out}/eval-{net}-s{d.rsplit('-s', 1)[1]}{tail}-{presets[0]}.json"))
+    if not seeds:
+        continue
     cells = []
     for p in presets:
-        xs = [reward(f"{net}-s{s}", p) for s in seeds]
+        xs = [reward(f"{net}-s{s}{tail}", p) for s in seeds]
         sd = statistics.stdev(xs) if len(xs) > 1 else 0.0
         m = statistics.mean(xs)
         cells.append(f"{m:.1f} +- {sd:.1f} ({', '.join(f'{x:.1f}' for x in xs)}) | {100 * m / reward('odla', p):.0f} %")
-    print(f"| {net} | {','.join(map(str, seeds))} | " + " | ".join(cells) + " |")
+    print(f"| {net}{rule} | {','.join(map(str, seeds))} | " + " | ".join(cells) + " |")
 PY

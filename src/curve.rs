@@ -29,11 +29,17 @@ pub fn read_metrics(path: &Path) -> Result<Curve, String> {
         .collect()
 }
 
-const COLOURS: [RGBColor; 4] = [
+/// One colour a series, for the curves and the reproduce figures.
+pub const COLOURS: [RGBColor; 9] = [
     RGBColor(31, 119, 180),
     RGBColor(255, 127, 14),
     RGBColor(44, 160, 44),
     RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(80, 80, 80),
+    RGBColor(23, 190, 207),
+    RGBColor(188, 189, 34),
 ];
 
 /// The plots' text face: plotters draws bitmap text with ab_glyph from a

@@ -15,9 +15,11 @@ use world::{Config, EvalReport};
 /// Evaluation episodes' seed, as models/README.md's figures.
 pub const SEED: u64 = 9_000_001;
 
-/// The learned policies with their shipped files. The Enc-Dec ones are the
-/// `-dself` variants: SPEC's Enc-Dec cannot learn (docs/RESULTS.md).
-const LEARNED: [(Architecture, &str, &str); 4] = [
+/// The learned policies with their shipped files. The first is Table I's:
+/// the masked `-dself` variant, the best Enc-Dec skyfleet trains; SPEC's
+/// own Enc-Dec, which stays uniform until rounding tells its depots apart
+/// (docs/RESULTS.md), stands beside the variants in every figure.
+const LEARNED: [(Architecture, &str, &str); 6] = [
     (
         Architecture::EncDecMaskedSelf,
         "hetgat-encdec-masked-dself.bpk",
@@ -30,7 +32,15 @@ const LEARNED: [(Architecture, &str, &str); 4] = [
     ),
     (Architecture::HetGat, "hetgat.bpk", "HetGAT"),
     (Architecture::HetGcn, "hetgcn.bpk", "HetGCN"),
+    (
+        Architecture::EncDecMasked,
+        "hetgat-encdec-masked.bpk",
+        SPEC_MASKED,
+    ),
+    (Architecture::EncDec, "hetgat-encdec.bpk", "Enc-Dec (SPEC)"),
 ];
+/// SPEC's masked Enc-Dec, whose fleet reward Table I shows beside the variant's.
+const SPEC_MASKED: &str = "Enc-Dec masked (SPEC)";
 const BASELINES: [(PolicyName, &str); 3] = [
     (PolicyName::Random, "random"),
     (PolicyName::Greedy, "greedy"),
@@ -202,7 +212,8 @@ fn plan(o: &Options) -> Result<(Vec<Figure>, Vec<Job>), String> {
         });
         figures.len() - 1
     };
-    // Table I: the masked Enc-Dec on the six rows, the baselines beside it.
+    // Table I: the masked Enc-Dec on the six rows, SPEC's and the baselines
+    // beside it.
     let t1 = figure(
         "table1",
         "Table I: generalisation to other fleets and worlds",
@@ -211,7 +222,11 @@ fn plan(o: &Options) -> Result<(Vec<Figure>, Vec<Job>), String> {
     );
     for row in 1..=6 {
         let name = format!("table1-row{row}");
-        for who in std::iter::once(&nets[0]).chain(&everyone[nets.len()..]) {
+        let spec = nets.iter().find(|w| w.label == SPEC_MASKED);
+        for who in std::iter::once(&nets[0])
+            .chain(spec)
+            .chain(&everyone[nets.len()..])
+        {
             jobs.push(Job {
                 figure: t1,
                 who: who.clone(),
@@ -444,8 +459,10 @@ fn write_report(o: &Options, figures: &[Figure]) -> Result<PathBuf, String> {
          `figures.json`, each generated world in `configs/`. `Enc-Dec masked` \
          and `Enc-Dec` are the HetGAT Enc-Dec with and without the rebalancing \
          mask, as their `-dself` variants (`hetgat-encdec-masked-dself`, \
-         `hetgat-encdec-dself`: SPEC's Enc-Dec cannot learn, docs/RESULTS.md). \
-         Random, greedy and ODLA stand beside every learned policy.\n",
+         `hetgat-encdec-dself`); `(SPEC)` marks the Enc-Dec exactly as SPEC \
+         builds it, which plays as random until rounding tells its depots \
+         apart (docs/RESULTS.md). Random, greedy and ODLA stand beside every \
+         learned policy.\n",
         o.out.display(),
         if o.quick { " --quick" } else { "" },
         o.models.display(),
@@ -494,14 +511,14 @@ fn table1(md: &mut String, f: &Figure) {
     let _ = writeln!(
         md,
         "The masked HetGAT Enc-Dec (`hetgat-encdec-masked-dself`), unchanged \
-         from its one-shot training, on every row (each cell: skyfleet / paper), with the baselines' fleet \
-         reward beside it.\n"
+         from its one-shot training, on every row (each cell: skyfleet / paper), with the fleet \
+         reward of SPEC's masked Enc-Dec (`hetgat-encdec-masked`) and of the baselines beside it.\n"
     );
     let _ = writeln!(
         md,
-        "| row | requests | fulfilment % | fleet reward | reward V1 | reward V2 | reward V3 | random | greedy | ODLA |"
+        "| row | requests | fulfilment % | fleet reward | reward V1 | reward V2 | reward V3 | SPEC's masked | random | greedy | ODLA |"
     );
-    let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|---|---|");
     for row in 1..=6 {
         let at = |label: &str| {
             f.points
@@ -525,7 +542,7 @@ fn table1(md: &mut String, f: &Figure) {
         for (c, (pm, ps)) in cells.iter().zip(paper) {
             let _ = write!(line, " {} / {pm:.1} ± {ps:.1} |", ms(c));
         }
-        for b in ["random", "greedy", "ODLA"] {
+        for b in [SPEC_MASKED, "random", "greedy", "ODLA"] {
             let _ = write!(
                 line,
                 " {} |",
@@ -561,16 +578,6 @@ fn points_table(md: &mut String, f: &Figure) {
     }
     let _ = writeln!(md);
 }
-
-const COLOURS: [RGBColor; 7] = [
-    RGBColor(31, 119, 180),
-    RGBColor(255, 127, 14),
-    RGBColor(44, 160, 44),
-    RGBColor(214, 39, 40),
-    RGBColor(148, 103, 189),
-    RGBColor(140, 86, 75),
-    RGBColor(80, 80, 80),
-];
 
 /// Reads one metric of a report.
 type Metric = fn(&EvalReport) -> &world::MeanStd;
@@ -637,7 +644,7 @@ fn plot(path: &Path, f: &Figure) -> Result<(), String> {
         }
         mesh.draw().map_err(|e| err(&e))?;
         for (k, s) in series.iter().enumerate() {
-            let colour = COLOURS[k % COLOURS.len()];
+            let colour = crate::curve::COLOURS[k % crate::curve::COLOURS.len()];
             let pts: Vec<(f64, f64, f64)> = f
                 .points
                 .iter()

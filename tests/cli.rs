@@ -364,6 +364,23 @@ fn network_policies_with_weights_and_devices() {
         "tpu",
     ]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("unknown device"));
+    // `--actions mode`: the report says so, the play is another than the
+    // sampled one, and a baseline (no distribution) refuses it.
+    let hetgat = ["--policy", "hetgat", "--init-seed", "7"];
+    let mode = with(&[&hetgat[..], &["--actions", "mode"][..]].concat());
+    assert_eq!(mode["policy"], "hetgat (mode)");
+    let sampled = with(&hetgat);
+    assert_eq!(sampled["policy"], "hetgat");
+    assert_ne!(mode["fleet_reward"], sampled["fleet_reward"]);
+    let mut a = base.to_vec();
+    a.extend_from_slice(&["--policy", "greedy", "--actions", "mode"]);
+    let out = skyfleet(&a);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("--actions mode") && err.contains("greedy"),
+        "{err}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -524,7 +541,7 @@ fn reproduce_quick_writes_the_report_and_every_figure() {
             .find(|l| l.starts_with(&format!("| {row} |")))
             .unwrap_or_else(|| panic!("Table I row {row}"));
         assert!(line.contains(&format!(" / {paper_reward} ±")), "{line}");
-        assert_eq!(line.matches('|').count(), 11, "every column: {line}");
+        assert_eq!(line.matches('|').count(), 12, "every column: {line}");
     }
     let figures: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("figures.json")).unwrap()).unwrap();
@@ -559,6 +576,8 @@ fn reproduce_quick_writes_the_report_and_every_figure() {
             "Enc-Dec",
             "HetGAT",
             "HetGCN",
+            "Enc-Dec masked (SPEC)",
+            "Enc-Dec (SPEC)",
             "random",
             "greedy",
             "ODLA",

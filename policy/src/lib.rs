@@ -42,11 +42,24 @@ pub fn device(name: &str) -> Result<Device, String> {
     }
 }
 
-/// A network acting as a POSG policy, sampling with the keyed draw of each decision.
+/// How a network turns its distribution over depots into a decision.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum ActionRule {
+    /// A draw from the distribution, with the decision's keyed draw (PPO's
+    /// behaviour policy; what training and every shipped figure use).
+    #[default]
+    Sample,
+    /// The most probable depot (the first of equals): the policy's mode.
+    Mode,
+}
+
+/// A network acting as a POSG policy: it samples with the keyed draw of
+/// each decision, or plays its mode.
 pub struct NetPolicy {
     pub net: PolicyNet,
     pub device: Device,
     name: &'static str,
+    rule: ActionRule,
 }
 
 /// Why a weights file cannot be used.
@@ -72,7 +85,13 @@ impl NetPolicy {
             net,
             device,
             name: arch.name(),
+            rule: ActionRule::Sample,
         })
+    }
+
+    /// The same network deciding by `rule`.
+    pub fn deciding_by(self, rule: ActionRule) -> NetPolicy {
+        NetPolicy { rule, ..self }
     }
 }
 
@@ -152,6 +171,18 @@ pub fn seal_legacy_weights(net: PolicyNet, path: &Path) -> Result<PolicyNet, Wei
     Ok(net)
 }
 
+/// The index of the largest log-probability (the first of equals); a masked
+/// entry (-inf) is chosen only if every entry is.
+pub fn mode(log_probs: &[f32]) -> usize {
+    let mut best = 0;
+    for (i, &l) in log_probs.iter().enumerate() {
+        if l > log_probs[best] {
+            best = i;
+        }
+    }
+    best
+}
+
 /// Inverse-CDF sampling from `probs` with the uniform `u` in [0, 1); zero
 /// entries are never chosen.
 pub fn sample(probs: &[f32], u: f64) -> usize {
@@ -189,8 +220,13 @@ impl Policy for NetPolicy {
         }
         let outputs = forward_observations(&self.net, obs, &self.device);
         for ((row, value), &draw) in outputs.iter().flat_map(BatchOutput::rows).zip(draws) {
-            let probs: Vec<f32> = row.iter().map(|l| l.exp()).collect();
-            let depot = sample(&probs, keyed::uniform(draw));
+            let depot = match self.rule {
+                ActionRule::Sample => {
+                    let probs: Vec<f32> = row.iter().map(|l| l.exp()).collect();
+                    sample(&probs, keyed::uniform(draw))
+                }
+                ActionRule::Mode => mode(row),
+            };
             out.push(ActionChoice {
                 depot: depot as u16,
                 log_prob: row[depot],

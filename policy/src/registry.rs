@@ -2,7 +2,7 @@
 //! baselines, then the networks of [`Architecture`]. Adding a network is a
 //! line there; every binary's parsing and help follow from this one list.
 
-use crate::{Architecture, NetPolicy, device};
+use crate::{ActionRule, Architecture, NetPolicy, device};
 use clap::builder::PossibleValue;
 use std::path::{Path, PathBuf};
 use std::sync::LazyLock;
@@ -105,17 +105,52 @@ pub struct NetArgs {
     /// Seed of a network's random initialisation (without --weights).
     #[arg(long, default_value_t = 0)]
     pub init_seed: u64,
+    /// How a network decides: sample (a draw from its distribution, as in
+    /// training) | mode (its most probable depot).
+    #[arg(long, value_enum, default_value_t = ActionRule::Sample)]
+    pub actions: ActionRule,
 }
 
 impl NetArgs {
     /// The controller for `name`: ODLA, a baseline, or a network.
     pub fn controller(&self, name: PolicyName) -> Result<world::Controller, String> {
-        name.controller(self.weights.as_deref(), &self.device, self.init_seed)
+        match name {
+            PolicyName::Odla => {
+                self.only_networks(name)?;
+                world::Controller::baseline("odla")
+            }
+            other => self.posg(other).map(world::Controller::Posg),
+        }
     }
 
     /// The policy `name` as an agent plays it.
     pub fn posg(&self, name: PolicyName) -> Result<Box<dyn Policy>, String> {
-        name.posg(self.weights.as_deref(), &self.device, self.init_seed)
+        match name {
+            PolicyName::Net(arch) => Ok(Box::new(self.network(arch)?)),
+            other => {
+                self.only_networks(other)?;
+                other.posg(None, &self.device, self.init_seed)
+            }
+        }
+    }
+
+    /// How reports name what played: the policy, and " (mode)" when a
+    /// network played its mode.
+    pub fn label(&self, name: PolicyName) -> String {
+        match self.actions {
+            ActionRule::Sample => name.name().to_string(),
+            ActionRule::Mode => format!("{} (mode)", name.name()),
+        }
+    }
+
+    /// A baseline has no distribution to take the mode of: refused, not ignored.
+    fn only_networks(&self, name: PolicyName) -> Result<(), String> {
+        if self.actions == ActionRule::Sample {
+            return Ok(());
+        }
+        Err(format!(
+            "--actions mode applies to a network policy; {name} decides by its own rule"
+        ))
     }
 
     /// The network `arch` itself (its weights can be swapped later).
@@ -126,6 +161,7 @@ impl NetArgs {
             device(&self.device)?,
             self.init_seed,
         )
+        .map(|n| n.deciding_by(self.actions))
         .map_err(|e| e.to_string())
     }
 
@@ -137,6 +173,9 @@ impl NetArgs {
         }
         args.extend(["--device".to_string(), self.device.clone()]);
         args.extend(["--init-seed".to_string(), self.init_seed.to_string()]);
+        if self.actions == ActionRule::Mode {
+            args.extend(["--actions".to_string(), "mode".to_string()]);
+        }
         args
     }
 }

@@ -3,7 +3,7 @@
 
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::{Device, Tensor};
-use policy::{Architecture, GraphBatch, NetPolicy, PolicyNet};
+use policy::{ActionRule, Architecture, BatchOutput, GraphBatch, NetPolicy, PolicyNet};
 use shm_schemas::{Edge, ObsBuffer, ObsReader};
 use world::Config;
 use world::observation::{ObsScratch, layout_for};
@@ -64,6 +64,42 @@ fn all_archs() -> [Architecture; 4] {
         Architecture::HetGat,
         Architecture::HetGcn,
     ]
+}
+
+/// `ActionRule::Mode` plays the most probable depot (the first of equals,
+/// never a masked one) and records its log-probability, whatever the draw;
+/// sampling from the same network leaves the mode.
+#[test]
+fn the_mode_rule_plays_the_most_probable_depot() {
+    use world::Policy;
+    let dev = Device::flex();
+    let bufs = observations("table1-row2", 40, |_| {});
+    let obs = readers(&bufs);
+    for arch in all_archs() {
+        let seeded = || NetPolicy::new(arch, None, dev.clone(), 3).unwrap();
+        let mut by_mode = seeded().deciding_by(ActionRule::Mode);
+        let mut by_draw = seeded();
+        let out = policy::forward_observations(&by_mode.net, &obs, &dev);
+        let rows: Vec<(&[f32], f32)> = out.iter().flat_map(BatchOutput::rows).collect();
+        let draws: Vec<u64> = (0..obs.len() as u64).map(|i| i * 7919).collect();
+        let (mut modes, mut drawn, mut again) = (Vec::new(), Vec::new(), Vec::new());
+        by_mode.act_batch(&obs, &draws, &mut modes);
+        by_draw.act_batch(&obs, &draws, &mut drawn);
+        let other: Vec<u64> = draws.iter().map(|d| d ^ 0xdead_beef).collect();
+        by_mode.act_batch(&obs, &other, &mut again);
+        let mut left_the_mode = 0;
+        for ((row, _), ((m, d), a)) in rows.iter().zip(modes.iter().zip(&drawn).zip(&again)) {
+            let best = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let first = row.iter().position(|&l| l == best).unwrap();
+            assert_eq!(m.depot as usize, first, "{arch:?}");
+            assert_eq!(m.log_prob, best);
+            assert!(best.is_finite());
+            assert_eq!(a.depot, m.depot, "another draw, the same mode");
+            assert!(row[d.depot as usize].is_finite(), "a masked depot drawn");
+            left_the_mode += usize::from(d.depot != m.depot);
+        }
+        assert!(left_the_mode > 0, "{arch:?}: sampling never left the mode");
+    }
 }
 
 #[test]

@@ -30,17 +30,18 @@ pub fn run(args: &EvalArgs) -> Result<(), String> {
     let cfg = load(&args.world)?;
     let bar = progress_bar(args.episodes, "episodes", args.json);
     let mut controller = args.net.controller(args.policy)?;
+    let label = args.net.label(args.policy);
     if let Some(path) = &args.record {
         world::replay::Replay::check_target(path)?;
     }
     let mut replay = args
         .record
         .as_ref()
-        .map(|_| world::replay::Replay::new(&cfg, args.seed, args.policy.name()));
+        .map(|_| world::replay::Replay::new(&cfg, args.seed, &label));
     let report = world::evaluate_recording(
         &cfg,
         &mut controller,
-        args.policy.name(),
+        &label,
         args.episodes,
         args.seed,
         replay.as_mut(),
