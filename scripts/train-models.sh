@@ -5,7 +5,7 @@
 # and the baselines on train-oneshot and table1-row2 (20 episodes, seed
 # 9000001) and draws the curves of seed 0.
 # Each run lands in runs/models/NET-sS/; a finished run is not redone, an
-# interrupted one is resumed. NETS and SEEDS override the sets. The figures
+# interrupted one is resumed. RUNS overrides the set. The figures
 # of docs/RESULTS.md and models/README.md come from runs/models/summary.md.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -59,15 +59,15 @@ for b in ["random", "greedy", "odla"]:
     print(f"| {b} | - | " + " | ".join(f"{reward(b, p):.1f} | {100 * reward(b, p) / reward('odla', p):.0f} %" for p in presets) + " |")
 nets = sorted({os.path.basename(d).rsplit("-s", 1)[0] for d in glob.glob(f"{out}/*-s[0-9]") if os.path.isdir(d)})
 for net in nets:
-  for rule, tail in [("", ""), (" (mode)", "-mode")]:
-    seeds = sorted(int(d.rsplit("-s", 1)[1]) for d in glob.glob(f"{out}/{net}-s[0-9]") if os.path.exists(f"{out}/eval-{net}-s{d.rsplit('-s', 1)[1]}{tail}-{presets[0]}.json"))
-    if not seeds:
-        continue
-    cells = []
-    for p in presets:
-        xs = [reward(f"{net}-s{s}{tail}", p) for s in seeds]
-        sd = statistics.stdev(xs) if len(xs) > 1 else 0.0
-        m = statistics.mean(xs)
-        cells.append(f"{m:.1f} +- {sd:.1f} ({', '.join(f'{x:.1f}' for x in xs)}) | {100 * m / reward('odla', p):.0f} %")
-    print(f"| {net}{rule} | {','.join(map(str, seeds))} | " + " | ".join(cells) + " |")
+    for rule, tail in [("", ""), (" (mode)", "-mode")]:
+        seeds = sorted(int(d.rsplit("-s", 1)[1]) for d in glob.glob(f"{out}/{net}-s[0-9]") if os.path.exists(f"{out}/eval-{net}-s{d.rsplit('-s', 1)[1]}{tail}-{presets[0]}.json"))
+        if not seeds:
+            continue
+        cells = []
+        for p in presets:
+            xs = [reward(f"{net}-s{s}{tail}", p) for s in seeds]
+            sd = statistics.stdev(xs) if len(xs) > 1 else 0.0
+            m = statistics.mean(xs)
+            cells.append(f"{m:.1f} +- {sd:.1f} ({', '.join(f'{x:.1f}' for x in xs)}) | {100 * m / reward('odla', p):.0f} %")
+        print(f"| {net}{rule} | {','.join(map(str, seeds))} | " + " | ".join(cells) + " |")
 PY

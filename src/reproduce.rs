@@ -220,9 +220,9 @@ fn plan(o: &Options) -> Result<(Vec<Figure>, Vec<Job>), String> {
         "row",
         true,
     );
+    let spec = nets.iter().find(|w| w.label == SPEC_MASKED);
     for row in 1..=6 {
         let name = format!("table1-row{row}");
-        let spec = nets.iter().find(|w| w.label == SPEC_MASKED);
         for who in std::iter::once(&nets[0])
             .chain(spec)
             .chain(&everyone[nets.len()..])
@@ -371,7 +371,12 @@ fn command(job: &Job, episodes: u64, out: &Path, quick: bool) -> String {
 
 fn evaluate(job: &Job, episodes: u64) -> Result<EvalReport, String> {
     let name = PolicyName::from_name(&job.who.policy).expect("a registered policy");
-    let mut controller = name.controller(job.who.weights.as_deref(), "cpu", 0)?;
+    let mut controller = name.controller(
+        job.who.weights.as_deref(),
+        "cpu",
+        0,
+        policy::ActionRule::Sample,
+    )?;
     Ok(policy::in_small_pool(|| {
         world::evaluate_with(
             &job.config,

@@ -419,7 +419,7 @@ mod tests {
     use super::*;
 
     fn line() -> serde_json::Value {
-        let report = world::EvalReport::from_episodes("greedy", 1, &[], 0.5);
+        let report = world::ReportBuilder::default().finish("greedy", 1, 0.5);
         let r = DaemonResult {
             report,
             rejected: Default::default(),

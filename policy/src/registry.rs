@@ -52,13 +52,16 @@ impl PolicyName {
     }
 
     /// The policy that decides from observations (a network gets `weights`,
-    /// else the seeded initialisation `init_seed`, on `device_name`).
+    /// else the seeded initialisation `init_seed`, on `device_name`, and
+    /// decides by `rule`).
     pub fn posg(
         self,
         weights: Option<&Path>,
         device_name: &str,
         init_seed: u64,
+        rule: ActionRule,
     ) -> Result<Box<dyn Policy>, String> {
+        self.check_rule(rule)?;
         match self {
             PolicyName::Random => Ok(Box::new(world::baselines::RandomPolicy)),
             PolicyName::Greedy => Ok(Box::new(world::baselines::Greedy)),
@@ -71,7 +74,7 @@ impl PolicyName {
                 let dev = device(device_name)?;
                 let net =
                     NetPolicy::new(arch, weights, dev, init_seed).map_err(|e| e.to_string())?;
-                Ok(Box::new(net))
+                Ok(Box::new(net.deciding_by(rule)))
             }
         }
     }
@@ -82,13 +85,25 @@ impl PolicyName {
         weights: Option<&Path>,
         device_name: &str,
         init_seed: u64,
+        rule: ActionRule,
     ) -> Result<world::Controller, String> {
+        self.check_rule(rule)?;
         match self {
             PolicyName::Odla => world::Controller::baseline("odla"),
             other => other
-                .posg(weights, device_name, init_seed)
+                .posg(weights, device_name, init_seed, rule)
                 .map(world::Controller::Posg),
         }
+    }
+
+    /// A baseline has no distribution to take the mode of: refused, not ignored.
+    fn check_rule(self, rule: ActionRule) -> Result<(), String> {
+        if rule == ActionRule::Sample || self.architecture().is_some() {
+            return Ok(());
+        }
+        Err(format!(
+            "--actions mode applies to a network policy; {self} decides by its own rule"
+        ))
     }
 }
 
@@ -114,24 +129,22 @@ pub struct NetArgs {
 impl NetArgs {
     /// The controller for `name`: ODLA, a baseline, or a network.
     pub fn controller(&self, name: PolicyName) -> Result<world::Controller, String> {
-        match name {
-            PolicyName::Odla => {
-                self.only_networks(name)?;
-                world::Controller::baseline("odla")
-            }
-            other => self.posg(other).map(world::Controller::Posg),
-        }
+        name.controller(
+            self.weights.as_deref(),
+            &self.device,
+            self.init_seed,
+            self.actions,
+        )
     }
 
     /// The policy `name` as an agent plays it.
     pub fn posg(&self, name: PolicyName) -> Result<Box<dyn Policy>, String> {
-        match name {
-            PolicyName::Net(arch) => Ok(Box::new(self.network(arch)?)),
-            other => {
-                self.only_networks(other)?;
-                other.posg(None, &self.device, self.init_seed)
-            }
-        }
+        name.posg(
+            self.weights.as_deref(),
+            &self.device,
+            self.init_seed,
+            self.actions,
+        )
     }
 
     /// How reports name what played: the policy, and " (mode)" when a
@@ -141,16 +154,6 @@ impl NetArgs {
             ActionRule::Sample => name.name().to_string(),
             ActionRule::Mode => format!("{} (mode)", name.name()),
         }
-    }
-
-    /// A baseline has no distribution to take the mode of: refused, not ignored.
-    fn only_networks(&self, name: PolicyName) -> Result<(), String> {
-        if self.actions == ActionRule::Sample {
-            return Ok(());
-        }
-        Err(format!(
-            "--actions mode applies to a network policy; {name} decides by its own rule"
-        ))
     }
 
     /// The network `arch` itself (its weights can be swapped later).
@@ -224,6 +227,10 @@ mod tests {
         assert_eq!(PolicyName::all().len(), 3 + Architecture::ALL.len());
         assert!(PolicyName::from_str("hetgat-encdec-masked-dself", false).is_ok());
         assert!(PolicyName::from_str("nope", false).is_err());
-        assert!(PolicyName::Odla.posg(None, "cpu", 0).is_err());
+        assert!(
+            PolicyName::Odla
+                .posg(None, "cpu", 0, ActionRule::Sample)
+                .is_err()
+        );
     }
 }

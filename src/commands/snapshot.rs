@@ -89,7 +89,9 @@ pub fn run(args: &SnapshotArgs) -> Result<(), String> {
         println!("wrote {}", args.out.display());
         return Ok(());
     }
-    let mut controller = args.policy.controller(None, "cpu", 0)?;
+    let mut controller = args
+        .policy
+        .controller(None, "cpu", 0, policy::ActionRule::Sample)?;
     let mut runner = world::Runner::new(&cfg, args.seed);
     if !runner.play_until(&mut controller, args.episode, args.time) {
         return Err(format!(

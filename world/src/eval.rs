@@ -146,22 +146,6 @@ pub struct MeanStd {
     pub std: f64,
 }
 
-impl MeanStd {
-    pub fn of(xs: impl IntoIterator<Item = f64>) -> MeanStd {
-        let xs: Vec<f64> = xs.into_iter().collect();
-        if xs.is_empty() {
-            return MeanStd::default();
-        }
-        let n = xs.len() as f64;
-        let mean = xs.iter().sum::<f64>() / n;
-        let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n;
-        MeanStd {
-            mean,
-            std: var.sqrt(),
-        }
-    }
-}
-
 impl std::fmt::Display for MeanStd {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(f, "{:.1} +- {:.1}", self.mean, self.std)
@@ -271,18 +255,6 @@ impl ReportBuilder {
 }
 
 impl EvalReport {
-    /// The report of `stats`, in their order.
-    pub fn from_episodes(
-        policy: &str,
-        seed: u64,
-        stats: &[EpisodeStats],
-        seconds: f64,
-    ) -> EvalReport {
-        let mut b = ReportBuilder::default();
-        stats.iter().for_each(|s| b.add(s));
-        b.finish(policy, seed, seconds)
-    }
-
     /// Percent of entered requests of each size.
     pub fn arrival_split_pct(&self) -> [f64; 3] {
         let total: u64 = self.arrivals_by_size.iter().sum();
