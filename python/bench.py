@@ -34,8 +34,8 @@ def parallel_rate(preset, seconds, spin_us, busy_poll):
     return rate
 
 
-def vector_rate(preset, worlds, seconds, spin_us, busy_poll):
-    venv = skyfleet.vector_env(num_worlds=worlds, preset=preset, seed=0, spin_us=spin_us, busy_poll=busy_poll)
+def vector_rate(preset, worlds, seconds, spin_us, busy_poll, pipeline=False):
+    venv = skyfleet.vector_env(num_worlds=worlds, preset=preset, seed=0, spin_us=spin_us, busy_poll=busy_poll, pipeline=pipeline)
     rng = np.random.default_rng(0)
     b = venv.reset()
     n, t0 = 0, time.perf_counter()
@@ -63,6 +63,9 @@ def main():
     rows = {"preset": args.preset, "spin_us": args.spin_us, "busy_poll": args.busy_poll, "in_process": rust.get("decisions_per_s", rust)}
     rows["parallel_env"] = parallel_rate(args.preset, args.seconds, args.spin_us, args.busy_poll)
     rows["vector_env"] = {w: vector_rate(args.preset, w, args.seconds, args.spin_us, args.busy_poll) for w in args.worlds}
+    rows["vector_env_pipelined"] = {
+        w: vector_rate(args.preset, w, args.seconds, args.spin_us, args.busy_poll, pipeline=True) for w in args.worlds if w >= 2
+    }
     print(json.dumps(rows, indent=1))
 
 

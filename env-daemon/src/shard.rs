@@ -236,11 +236,11 @@ pub fn run_thread(
         services.push((actions, obs_ready, actions_ready));
         ports.push(p);
     }
-    // Training: each world's episode in play (its next, or the resumed one)
-    // is known before any world plays, so none is folded out of order.
+    // Fixed series: each world's episode in play (its next, or the resumed
+    // one) is known before any world plays, so none is folded out of order.
     for slot in ports.iter().flat_map(|p| &p.slots) {
         if let Some(e) = slot.episode.or(series_next(plan, slot)) {
-            shared.episodes().start(Some(e), u64::MAX);
+            shared.episodes().start(Some(e), episodes_end(plan));
         }
     }
     shared.services_ready.fetch_add(1, Ordering::SeqCst);
@@ -562,7 +562,7 @@ fn advance(
 ) -> Result<bool, DaemonError> {
     loop {
         if slot.episode.is_none() {
-            let end = plan.first_episode.saturating_add(plan.episodes);
+            let end = episodes_end(plan);
             let Some(next) = shared.episodes().start(series_next(plan, slot), end) else {
                 return Ok(false);
             };
@@ -594,7 +594,7 @@ fn advance(
                 if !balanced(&slot.world) {
                     result.unbalanced += 1;
                 }
-                let then = series_next(plan, slot);
+                let then = series_next(plan, slot).filter(|&e| e < episodes_end(plan));
                 shared
                     .episodes()
                     .end(episode, slot.world.stats().clone(), then);
@@ -608,11 +608,20 @@ fn advance(
     }
 }
 
-/// Training gives each world a fixed series of episodes (w, w + N, ...),
-/// so a window's contents do not depend on timing: the world's next one.
+/// Training and batched runs give each world a fixed series of episodes
+/// (first + w, first + w + N, ...), so what a world plays, and a window's
+/// contents, do not depend on how its threads are timed: the world's next
+/// one. Rollouts hand the next episode to whichever world asks.
 fn series_next(plan: &RunPlan, slot: &Slot) -> Option<u64> {
-    plan.train_batch
-        .map(|_| slot.id as u64 + plan.worlds as u64 * slot.played)
+    (plan.train_batch.is_some() || plan.batched).then(|| {
+        plan.first_episode
+            .saturating_add(slot.id as u64 + plan.worlds as u64 * slot.played)
+    })
+}
+
+/// One past the run's last episode.
+fn episodes_end(plan: &RunPlan) -> u64 {
+    plan.first_episode.saturating_add(plan.episodes)
 }
 
 /// Whether an ended episode's books balance: every request delivered,

@@ -37,7 +37,8 @@ def policy(theta, feats, mask):
 
 
 theta = np.zeros(5)
-venv = skyfleet.vector_env(num_worlds=WORLDS, preset="train-oneshot", seed=0)
+# pipeline=True: the daemon steps one shard of worlds while this loop answers the other.
+venv = skyfleet.vector_env(num_worlds=WORLDS, preset="train-oneshot", seed=0, pipeline=True)
 batch = venv.reset()
 waiting = {}  # (world, vehicle) -> (features, mask, action) of its last decision
 for update in range(UPDATES):

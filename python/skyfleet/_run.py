@@ -271,17 +271,20 @@ class Run:
 
     # -- playing ------------------------------------------------------------
 
-    def receive(self):
+    def receive(self, shard=None):
         """The next observation batch (a record array, in place on shared
         memory where one sample came) and the episode ends sent before it;
-        None once every episode is played."""
+        None once every episode is played. With `shard`, that shard's next
+        batch alone (None once it has stopped); the others keep stepping."""
+        expect = self._expect if shard is None else [self._shards[shard]]
         samples = []
-        for shard in self._expect:
-            samples += self._wait(shard)
+        for sh in expect:
+            samples += self._wait(sh)
         ends = self._ends()
         if not samples:
-            if all(sh.stopped for sh in self._expect):
-                self._finish()
+            if all(sh.stopped for sh in expect):
+                if shard is None or all(sh.stopped for sh in self._shards):
+                    self._finish()
                 return None, ends
             raise DaemonError("env-daemon answered a step with no observations")
         if len(samples) == 1:

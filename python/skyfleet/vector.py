@@ -1,11 +1,13 @@
 """`vector_env`: every ready decision of N worlds in one call, as padded
 batch arrays, one action array back (the batched form EnvPool offers)."""
 
+import collections
+
 import numpy as np
 
 from . import _wire as wire
 from ._run import Run
-from .errors import ActionError, SkyfleetError
+from .errors import ActionError, ConfigError, SkyfleetError
 
 OBS_FIELDS = [name for name, _, _ in wire.sections(1, 1, 1)] + [
     "n_vehicles", "n_depots", "n_payloads", "n_communicates", "n_visits", "n_has", "n_assigned_to", "n_depends",
@@ -57,17 +59,31 @@ class VectorEnv:
     daemon is the bottleneck, at the price of one copy a step (the two
     shards' samples are joined), so the batch is then not in place.
 
+    `pipeline=True` (two shards unless `shards=` says more) overlaps the
+    daemon's work with this process's, as EnvPool's async mode does: a
+    batch then holds one shard's ready decisions (its worlds are those
+    with `world % shards` equal to the shard), the shards take turns, and
+    while this process chooses one shard's actions the daemon steps the
+    others on its own threads. Each batch is in place, and every world
+    plays the same episodes as without it.
+
     `reset()` returns the first batch; `step(actions)` takes one depot id a
     row of the last batch and returns the next batch. Worlds go on to
-    their next episode by themselves (episode i's seed derives from
-    (seed, i) alone). Once `episodes` are played the batch that comes back
+    their next episode by themselves: world w plays episodes w, w + N,
+    w + 2N, ... (episode i's seed derives from (seed, i) alone), so each
+    world's rows are the same whatever `shards` or `pipeline`. Once `episodes` are played the batch that comes back
     has no rows and `finished` set, its `ended` the last episodes' ends, and
     `result` holds the daemon's report (the figures of `skyfleet eval`).
     """
 
-    def __init__(self, num_worlds=1, *, preset=None, config=None, seed=0, episodes=None, daemon=None, copy=False, spin_us=0, **run_options):
+    def __init__(self, num_worlds=1, *, preset=None, config=None, seed=0, episodes=None, daemon=None, copy=False, spin_us=0, pipeline=False, **run_options):
         self.num_worlds, self.preset, self.config, self.seed, self.episodes = num_worlds, preset, config, seed, episodes
         self.copy = copy
+        self.pipeline = bool(pipeline)
+        if self.pipeline:
+            shards = run_options.setdefault("shards", 2)
+            if not isinstance(shards, int) or isinstance(shards, bool) or shards < 2:
+                raise ConfigError(f"shards = {shards!r} with pipeline=True: allowed integers >= 2 (the shards take turns)")
         self._options = dict(daemon=daemon, spin_us=spin_us, **run_options)
         self._run = None
         self._batch = None
@@ -83,6 +99,9 @@ class VectorEnv:
         self.n_depots = self.meta["n_depots"]
         self.n_vehicles = self.meta["n_vehicles"]
         self._fresh = True
+        # Pipelined: the shards in the order they are answered; the head is
+        # the one whose batch is out (or next to come).
+        self._turns = collections.deque(range(self._run.shards)) if self.pipeline else None
 
     @property
     def result(self):
@@ -98,7 +117,16 @@ class VectorEnv:
         return self._next()
 
     def _next(self):
-        records, ended = self._run.receive()
+        if self._turns is None:
+            records, ended = self._run.receive()
+        else:
+            records, ends = None, []
+            while records is None and self._turns:
+                records, got = self._run.receive(self._turns[0])
+                ends.append(got)
+                if records is None:
+                    self._turns.popleft()  # this shard has played its part
+            ended = np.concatenate(ends)
         if records is None:
             self._batch = None
             return Batch(np.empty(0, dtype=self._run.dtype), ended, finished=True)
@@ -136,6 +164,8 @@ class VectorEnv:
             rec["value"] = value
         self._batch = None
         self._run.send(rec)
+        if self._turns is not None:
+            self._turns.rotate(-1)  # this shard steps while the next is answered
         return self._next()
 
     def close(self):

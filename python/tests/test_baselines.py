@@ -28,14 +28,19 @@ def test_greedy_through_parallel_env_is_evals_greedy(preset, episodes, eval_repo
     env.close()
 
 
-@pytest.mark.parametrize("shards", [1, 2])
+@pytest.mark.parametrize("shards,pipeline", [(1, False), (2, False), (2, True)])
 @pytest.mark.parametrize("preset,episodes,worlds", [("train-oneshot", 24, 5), ("table1-row2", 3, 2)])
-def test_greedy_through_vector_env_is_evals_greedy(preset, episodes, worlds, shards, eval_report):
-    venv = skyfleet.vector_env(num_worlds=worlds, preset=preset, seed=5, episodes=episodes, shards=shards)
+def test_greedy_through_vector_env_is_evals_greedy(preset, episodes, worlds, shards, pipeline, eval_report):
+    venv = skyfleet.vector_env(num_worlds=worlds, preset=preset, seed=5, episodes=episodes, shards=shards, pipeline=pipeline)
     batch = venv.reset()
-    ends = []
+    ends, turns = [], []
     while not batch.finished:
         assert set(batch.world.tolist()) <= set(range(worlds))
+        if pipeline:
+            # One shard's worlds a batch, the shards taking turns.
+            of = set((batch.world % shards).tolist())
+            assert len(of) == 1
+            turns.append(of.pop())
         ends.append(batch.ended.copy())
         batch = venv.step(skyfleet.greedy_batch(batch.obs))
     ends.append(batch.ended)
@@ -43,7 +48,41 @@ def test_greedy_through_vector_env_is_evals_greedy(preset, episodes, worlds, sha
     assert len(ends) == episodes * venv.n_vehicles
     assert sorted(set(ends["episode"].tolist())) == list(range(episodes))
     assert figures(venv.result["report"]) == figures(eval_report(preset, "greedy", episodes, 5))
+    if pipeline:
+        both = turns[: 2 * min(turns.count(0), turns.count(1))]
+        assert both and both == [0, 1] * (len(both) // 2)
     venv.close()
+
+
+def test_each_worlds_rows_are_the_same_whatever_the_shards_or_pipeline():
+    """World w plays episodes w, w + N, ... on any number of daemon threads:
+    its rows, the rewards they are paid and its episode ends come in the
+    same order, only batched differently (an end may come with another
+    shard's batch)."""
+
+    def rows_of_each_world(**kw):
+        venv = skyfleet.vector_env(num_worlds=5, preset="train-oneshot", seed=3, episodes=17, **kw)
+        rows, ends = {}, {}
+        batch = venv.reset()
+        while True:
+            for end in batch.ended:
+                ends.setdefault(int(end["world"]), []).append((int(end["episode"]), int(end["vehicle"]), float(end["final_reward"])))
+            if batch.finished:
+                break
+            actions = skyfleet.greedy_batch(batch.obs)
+            for i, w in enumerate(batch.world.tolist()):
+                rows.setdefault(w, []).append(
+                    (int(batch.episode[i]), int(batch.vehicle[i]), int(batch.decision[i]), int(batch.time[i]), float(batch.reward[i]), int(actions[i]))
+                )
+            batch = venv.step(actions)
+        venv.close()
+        return rows, ends
+
+    one = rows_of_each_world(shards=1)
+    assert sorted(one[0]) == sorted(one[1]) == list(range(5))
+    assert sorted({r[0] for r in one[0][2]}) == [2, 7, 12]
+    for kw in (dict(shards=2), dict(pipeline=True), dict(shards=3, pipeline=True)):
+        assert rows_of_each_world(**kw) == one, kw
 
 
 def test_episode_ends_are_read_after_the_daemon_has_gone(monkeypatch, eval_report):

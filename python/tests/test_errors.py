@@ -25,6 +25,10 @@ def test_bad_arguments_name_the_argument():
         skyfleet.vector_env(num_worlds=0, preset="train-oneshot")
     with pytest.raises(skyfleet.ConfigError, match="episodes"):
         skyfleet.parallel_env(preset="train-oneshot", episodes=0)
+    with pytest.raises(skyfleet.ConfigError, match="shards = 1 with pipeline=True"):
+        skyfleet.vector_env(num_worlds=4, preset="train-oneshot", pipeline=True, shards=1)
+    with pytest.raises(skyfleet.ConfigError, match="shards = 3 is out of range: allowed 1..=2"):
+        skyfleet.vector_env(num_worlds=2, preset="train-oneshot", pipeline=True, shards=3)
     with pytest.raises(ValueError, match="render_mode"):
         skyfleet.parallel_env(preset="train-oneshot", render_mode="human")
 
