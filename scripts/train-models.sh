@@ -56,7 +56,7 @@ def reward(name, preset):
 print("| policy | seeds | " + " | ".join(f"{p} fleet reward (mean +- std over seeds) | % of ODLA" for p in presets) + " |")
 print("|---|---|" + "---|---|" * len(presets))
 for b in ["random", "greedy", "odla"]:
-    print(f"| {b} | - | " + " | ".join(f"{reward(b, p):.1f} | {100 * reward(b, p) / reward('odla', p):.0f} %" for p in presets) + " |")
+    print(f"| {b} | - | " + " | ".join(f"{reward(b, p):.1f} | {100 * reward(b, p) / reward('odla', p):.1f} %" for p in presets) + " |")
 nets = sorted({os.path.basename(d).rsplit("-s", 1)[0] for d in glob.glob(f"{out}/*-s[0-9]") if os.path.isdir(d)})
 for net in nets:
     for rule, tail in [("", ""), (" (mode)", "-mode")]:
@@ -68,6 +68,6 @@ for net in nets:
             xs = [reward(f"{net}-s{s}{tail}", p) for s in seeds]
             sd = statistics.stdev(xs) if len(xs) > 1 else 0.0
             m = statistics.mean(xs)
-            cells.append(f"{m:.1f} +- {sd:.1f} ({', '.join(f'{x:.1f}' for x in xs)}) | {100 * m / reward('odla', p):.0f} %")
+            cells.append(f"{m:.1f} +- {sd:.1f} ({', '.join(f'{x:.1f}' for x in xs)}) | {100 * m / reward('odla', p):.1f} %")
         print(f"| {net}{rule} | {','.join(map(str, seeds))} | " + " | ".join(cells) + " |")
 PY

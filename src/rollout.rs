@@ -20,7 +20,11 @@ pub struct Rollout {
     pub workers: u32,
     pub envs: u32,
     pub threads: u32,
+    /// What each agent-worker plays (`--policy`).
     pub policy: String,
+    /// How the report (and a recording) names what played: the policy,
+    /// "NET (mode)" for a network's mode, "agent" for a plugged-in one.
+    pub label: String,
     pub episodes: u64,
     pub seed: u64,
     pub agent_cmd: Option<String>,
@@ -213,7 +217,7 @@ pub fn run(r: &Rollout, bar: &ProgressBar) -> Result<DaemonResult, RolloutError>
             "--episodes",
             &r.episodes.to_string(),
         ])
-        .args(["--seed", &r.seed.to_string(), "--policy-name", &r.policy])
+        .args(["--seed", &r.seed.to_string(), "--policy-name", &r.label])
         .args(["--action-timeout-ms", &r.action_timeout_ms.to_string()])
         .args(&r.daemon_args)
         .env(shm_schemas::run::RUN_TOKEN_ENV, &token)

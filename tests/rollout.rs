@@ -852,6 +852,29 @@ fn a_network_policy_plays_the_same_over_shared_memory() {
         .output()
         .unwrap();
     assert_eq!(metrics(&got), metrics(&json_of(&out)));
+    assert_eq!(got["policy"], "hetgat-encdec-masked");
+    assert_clean(&run);
+    // A network's mode over shared memory is eval's mode, and says so.
+    let run = run_id("mode");
+    let mode = ["--init-seed", "3", "--actions", "mode"];
+    let got = json_of(&rollout(&run, "train-oneshot", "hetgat", 2, 3, 3, 4, &mode));
+    let out = skyfleet()
+        .args([
+            "eval",
+            "--preset",
+            "train-oneshot",
+            "--policy",
+            "hetgat",
+            "--json",
+        ])
+        .args(["--episodes", "3", "--seed", "4"])
+        .args(mode)
+        .output()
+        .unwrap();
+    let eval = json_of(&out);
+    assert_eq!(metrics(&got), metrics(&eval));
+    assert_eq!(got["policy"], "hetgat (mode)");
+    assert_eq!(eval["policy"], "hetgat (mode)");
     assert_clean(&run);
 }
 

@@ -98,6 +98,7 @@ fn bench_rollouts(args: &BenchArgs, base: f64) -> Result<serde_json::Value, Stri
             envs,
             threads,
             policy: "random".into(),
+            label: "random".into(),
             episodes,
             seed: args.seed,
             agent_cmd: None,

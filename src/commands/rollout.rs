@@ -78,6 +78,10 @@ pub fn run(args: &RolloutArgs) -> Result<(), String> {
             Some(_) => "agent".to_string(),
             None => args.policy.name().to_string(),
         },
+        label: match &args.agent_cmd {
+            Some(_) => "agent".to_string(),
+            None => args.net.label(args.policy),
+        },
         episodes: args.episodes,
         seed: args.seed,
         agent_cmd: args.agent_cmd.clone(),
