@@ -313,7 +313,7 @@ fn supervise(
     bar: &ProgressBar,
     run_id: &str,
 ) -> Result<DaemonResult, RolloutError> {
-    let mut watch = DaemonWatch::new(run_id)?;
+    let mut watch = HeartbeatWatch::new(run_id)?;
     let mut result = None;
     let take = |line: String, result: &mut Option<DaemonResult>| -> Result<(), RolloutError> {
         if let Some(n) = line.strip_prefix("progress ") {
@@ -370,9 +370,10 @@ fn supervise(
     }
 }
 
-/// The launcher's look at a running daemon's heartbeat: a daemon that is
+/// The launcher's look at a running daemon's heartbeat (the agents' own
+/// watch is `transport::DaemonWatch`): a daemon that is
 /// alive but silent (hung, or stopped with SIGSTOP) stops the run.
-pub(crate) struct DaemonWatch {
+pub(crate) struct HeartbeatWatch {
     run_id: String,
     node: transport::IpcNode,
     heartbeat: Option<transport::Heartbeat>,
@@ -380,9 +381,9 @@ pub(crate) struct DaemonWatch {
     last_look: Instant,
 }
 
-impl DaemonWatch {
-    pub(crate) fn new(run_id: &str) -> Result<DaemonWatch, RolloutError> {
-        Ok(DaemonWatch {
+impl HeartbeatWatch {
+    pub(crate) fn new(run_id: &str) -> Result<HeartbeatWatch, RolloutError> {
+        Ok(HeartbeatWatch {
             run_id: run_id.to_string(),
             node: transport::node(&format!("skyfleet/{run_id}/launcher"))?,
             heartbeat: None,

@@ -3,7 +3,7 @@
 //! progress, and leaves no process and no shared memory behind.
 
 use crate::rollout::{
-    DaemonWatch, INTERRUPTED, binary, describe, end_run, first_failed, fresh_run_id,
+    HeartbeatWatch, INTERRUPTED, binary, describe, end_run, first_failed, fresh_run_id,
 };
 use indicatif::ProgressBar;
 use serde::{Deserialize, Serialize};
@@ -255,7 +255,7 @@ fn supervise(
     mut learner_watch: LearnerWatch,
 ) -> Result<serde_json::Value, String> {
     let learner = children.len() - 1;
-    let mut watch = DaemonWatch::new(run_id)?;
+    let mut watch = HeartbeatWatch::new(run_id)?;
     let mut result = None;
     loop {
         while let Ok(line) = rx.try_recv() {

@@ -591,7 +591,7 @@ fn advance(
                     send_episode_end(&slot.world, episode, slot.id, o)?;
                     shared.window_episodes.fetch_add(1, Ordering::SeqCst);
                 }
-                if !balanced(&slot.world) {
+                if slot.world.check_state().is_err() {
                     result.unbalanced += 1;
                 }
                 let then = series_next(plan, slot).filter(|&e| e < episodes_end(plan));
@@ -622,15 +622,6 @@ fn series_next(plan: &RunPlan, slot: &Slot) -> Option<u64> {
 /// One past the run's last episode.
 fn episodes_end(plan: &RunPlan) -> u64 {
     plan.first_episode.saturating_add(plan.episodes)
-}
-
-/// Whether an ended episode's books balance: every request delivered,
-/// queued or on board, and the fleet's reward its vehicles' sum.
-fn balanced(world: &World) -> bool {
-    let s = world.stats();
-    let paid: f64 = world.vehicles().iter().map(|v| v.reward).sum();
-    s.requests == s.delivered + world.queued() + world.in_flight()
-        && (paid - s.fleet_reward).abs() <= 1e-6 * s.fleet_reward.abs().max(1.0)
 }
 
 /// Every vehicle's close of an episode, one sample.

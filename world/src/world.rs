@@ -401,7 +401,8 @@ impl World {
     /// with a valid checksum and an impossible state (crafted, or written by
     /// a buggy build) is refused rather than played, and nothing a world
     /// does later (an index, a subtraction, a Poisson draw) can fail on it.
-    fn check_state(&self) -> Result<(), String> {
+    /// The daemon also asks it of every ended episode (its books balance).
+    pub fn check_state(&self) -> Result<(), String> {
         let cfg = &self.cfg;
         let n_nodes = self.nodes.len();
         let (t, horizon) = (self.t, cfg.episode.horizon);
