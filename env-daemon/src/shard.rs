@@ -251,6 +251,17 @@ pub fn run_thread(
         alive(Activity::Playing);
         std::thread::sleep(Duration::from_millis(2));
     }
+    // A batched agent (subscribed before its hello, so before the go) is
+    // sent one empty `outcomes` sample first: a reader maps a stream's
+    // memory at its first sample, and one whose first end came just before
+    // the daemon exited could no longer map it and lost that end.
+    if plan.batched {
+        for p in &ports {
+            if let Some(o) = &p.outcomes {
+                transport::send_words(o, &[])?;
+            }
+        }
+    }
 
     let waitset = WaitSetBuilder::new()
         .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)

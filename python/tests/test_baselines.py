@@ -85,20 +85,22 @@ def test_each_worlds_rows_are_the_same_whatever_the_shards_or_pipeline():
         assert rows_of_each_world(**kw) == one, kw
 
 
-def test_episode_ends_are_read_after_the_daemon_has_gone(monkeypatch, eval_report):
+@pytest.mark.parametrize("episodes,worlds", [(4, 2), (2, 4)])
+def test_episode_ends_are_read_after_the_daemon_has_gone(monkeypatch, eval_report, episodes, worlds):
     """A reader slower than the daemon's exit: every read waits 50 ms, so
     the last episodes' ends (sent just before STOP) are read after the
-    daemon's process has ended, and none is lost."""
+    daemon's process has ended, and none is lost. With 2 episodes on 4
+    worlds both ends are the first the stream carries (the daemon's empty
+    first sample is what lets the reader map the stream in time)."""
     exited_at_read = []
     receive = skyfleet._run.Run.receive
 
-    def slow_receive(run):
+    def slow_receive(run, *args):
         time.sleep(0.05)
         exited_at_read.append(run.proc.poll() is not None)
-        return receive(run)
+        return receive(run, *args)
 
     monkeypatch.setattr(skyfleet._run.Run, "receive", slow_receive)
-    episodes, worlds = 4, 2
     venv = skyfleet.vector_env(num_worlds=worlds, preset="train-oneshot", seed=5, episodes=episodes)
     batch = venv.reset()
     ends = []
