@@ -150,6 +150,27 @@ fn one_and_three_workers_match_in_process_eval() {
     }
 }
 
+/// More agents than iceoryx2's default of 20 nodes a service: every
+/// run-wide service (meta, heartbeat, hello, weights) admits them all.
+#[test]
+fn twenty_four_workers_match_in_process_eval() {
+    let expected = metrics(&eval("train-oneshot", "greedy", 48, 8));
+    let run = run_id("w24");
+    let got = json_of(&rollout(
+        &run,
+        "train-oneshot",
+        "greedy",
+        24,
+        24,
+        48,
+        8,
+        &[],
+    ));
+    assert_eq!(metrics(&got), expected);
+    assert_eq!(got["workers"], 24);
+    assert_clean(&run);
+}
+
 /// A rollout over shared memory records the very episodes eval records
 /// (decisions and outcomes; only the world slot that played each differs),
 /// and a recorded episode is drawn as a frame with every element of the world.

@@ -140,30 +140,53 @@ class Run:
     ):
         if preset is not None and config is not None:
             raise ConfigError("give preset= or config=, not both")
+        if preset is not None and (not isinstance(preset, str) or not preset):
+            raise ConfigError(f"preset = {preset!r}: give a preset's name (skyfleet show-config lists them)")
+
+        def integer(value):
+            return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
         for name, value, low in (("num_worlds", worlds, 1), ("seed", seed, 0), ("first_episode", first_episode, 0)):
-            if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < low:
+            if not integer(value) or value < low:
                 raise ConfigError(f"{name} = {value!r} is out of range: allowed integers >= {low}")
-        if not isinstance(shards, int) or not 1 <= shards <= min(worlds, 256):
+        if not integer(shards) or not 1 <= shards <= min(worlds, 256):
             raise ConfigError(f"shards = {shards!r} is out of range: allowed 1..={min(worlds, 256)} (at most one a world)")
-        self.shards = shards
+        self.shards = int(shards)
         if worlds > 65536:
             raise ConfigError(f"num_worlds = {worlds} is out of range: allowed 1..=65536")
         if seed >= 1 << 64:
             raise ConfigError(f"seed = {seed} is out of range: allowed 0..2**64")
-        if episodes is not None and (not isinstance(episodes, (int, np.integer)) or episodes < 1):
-            raise ConfigError(f"episodes = {episodes!r} is out of range: allowed integers >= 1, or None (no end)")
+        last = (1 << 64) - 1
+        if first_episode >= last:
+            raise ConfigError(f"first_episode = {first_episode} is out of range: allowed 0..2**64-1")
+        if episodes is not None and (not integer(episodes) or not 1 <= episodes <= last - first_episode):
+            raise ConfigError(
+                f"episodes = {episodes!r} is out of range: allowed integers 1..={last - first_episode}, or None (no end)"
+            )
         self.daemon_timeout_s = daemon_timeout_s
         self.spin_s = spin_us / 1e6
         self.run_id = f"py{os.getpid()}-{next(_runs)}-{os.urandom(3).hex()}"
-        self.tmp = tempfile.mkdtemp(prefix="skyfleet-py-")
         self.daemon_path = find_binary("env-daemon", daemon)
+        # Everything that can be refused is refused before anything is made.
+        config_text = None
+        if isinstance(config, dict):
+            config_text = config_toml(config)
+        elif config is not None and not os.path.isfile(config):
+            raise ConfigError(f"config file {config} does not exist")
+        self.tmp = tempfile.mkdtemp(prefix="skyfleet-py-")
+        try:
+            self._launch(config, config_text, preset, worlds, seed, episodes, first_episode, render, hello_timeout_s, busy_poll)
+        except BaseException:
+            self.close()
+            raise
+
+    def _launch(self, config, config_text, preset, worlds, seed, episodes, first_episode, render, hello_timeout_s, busy_poll):
+        """Starts the daemon and joins its run (self.tmp exists; close() on failure removes it)."""
         if config is not None:
             path = config
-            if isinstance(config, dict):
+            if config_text is not None:
                 path = os.path.join(self.tmp, "config.toml")
-                Path(path).write_text(config_toml(config))
-            elif not os.path.isfile(config):
-                raise ConfigError(f"config file {config} does not exist")
+                Path(path).write_text(config_text)
             self.config_args = ["--config", str(path)]
         else:
             self.config_args = ["--preset", preset or "table1-row2"]
@@ -176,7 +199,7 @@ class Run:
             os.mkdir(self.snapshot_dir)
             args += ["--snapshot-dir", self.snapshot_dir]
         args += [
-            "--envs", str(worlds), "--workers", str(shards), "--threads", str(shards), "--seed", str(seed),
+            "--envs", str(worlds), "--workers", str(self.shards), "--threads", str(self.shards), "--seed", str(seed),
             "--episodes", str(episodes if episodes is not None else (1 << 64) - 1 - first_episode),
             "--first-episode", str(first_episode),
             "--policy-name", "python", "--action-timeout-ms", str(_NEVER_MS),
@@ -199,11 +222,7 @@ class Run:
         self._finalizer = weakref.finalize(self, _end, self.proc, (self.err,), self.tmp)
         self.finished = False
         self.result = None
-        try:
-            self._join()
-        except BaseException:
-            self.close()
-            raise
+        self._join()
 
     # -- joining ------------------------------------------------------------
 
@@ -213,7 +232,14 @@ class Run:
         self.err.seek(0)
         words = self.err.read().decode(errors="replace").strip()
         lines = [l.removeprefix("env-daemon: ") for l in words.splitlines() if l.strip()]
-        why = lines[-1] if lines else f"exit status {code}"
+        if code < 0:
+            # Killed: whatever it said before (a notice) is not why.
+            try:
+                why = f"killed by {signal.Signals(-code).name}"
+            except ValueError:
+                why = f"killed by signal {-code}"
+        else:
+            why = lines[-1] if lines else f"exit status {code}"
         kind = ConfigError if code == 2 else DaemonError
         return kind(f"env-daemon {doing}: {why}")
 
@@ -289,6 +315,8 @@ class Run:
             raise DaemonError("env-daemon answered a step with no observations")
         if len(samples) == 1:
             batch = np.frombuffer(_payload(samples[0]), dtype=self.dtype)
+            # The daemon's memory is mapped read-only here: a write would crash.
+            batch.flags.writeable = False
         else:
             batch = np.concatenate([np.frombuffer(_payload(s), dtype=self.dtype) for s in samples])
             for s in samples:
@@ -306,7 +334,8 @@ class Run:
                 raise SkyfleetError(
                     f"cannot take another observation batch ({e}): more than 8 steps' "
                     f"observations are still referenced; copy what you keep (np.copy), "
-                    f"or make the env with copy=True"
+                    f"or make the env with copy=True; this step's answer is lost, so reset() "
+                    f"the env before playing on"
                 ) from None
             if got is not None:
                 samples.append(got)
@@ -393,7 +422,10 @@ class Run:
 
     def close(self):
         """Ends the daemon, drops every port and removes what is left."""
-        self._finalizer()
+        if "_finalizer" in self.__dict__:
+            self._finalizer()
+        elif "tmp" in self.__dict__:
+            shutil.rmtree(self.tmp, ignore_errors=True)  # refused before the daemon started
         for shard in self.__dict__.pop("_shards", []):
             shard.close()
         self._expect = []

@@ -54,6 +54,18 @@ def test_greedy_through_vector_env_is_evals_greedy(preset, episodes, worlds, sha
     venv.close()
 
 
+@pytest.mark.parametrize("pipeline", [False, True])
+def test_more_shards_than_iceoryx2s_default_node_count(pipeline, eval_report):
+    """24 shards, each with its own agent node: past iceoryx2's default of
+    20 nodes a service, which the run's services raise."""
+    venv = skyfleet.vector_env(num_worlds=24, preset="train-oneshot", seed=5, episodes=30, shards=24, pipeline=pipeline)
+    batch = venv.reset()
+    while not batch.finished:
+        batch = venv.step(skyfleet.greedy_batch(batch.obs))
+    assert figures(venv.result["report"]) == figures(eval_report("train-oneshot", "greedy", 30, 5))
+    venv.close()
+
+
 def test_each_worlds_rows_are_the_same_whatever_the_shards_or_pipeline():
     """World w plays episodes w, w + N, ... on any number of daemon threads:
     its rows, the rewards they are paid and its episode ends come in the

@@ -2,6 +2,7 @@
 
 import os
 import signal
+import tempfile
 import time
 
 import numpy as np
@@ -29,6 +30,14 @@ def test_bad_arguments_name_the_argument():
         skyfleet.vector_env(num_worlds=4, preset="train-oneshot", pipeline=True, shards=1)
     with pytest.raises(skyfleet.ConfigError, match="shards = 3 is out of range: allowed 1..=2"):
         skyfleet.vector_env(num_worlds=2, preset="train-oneshot", pipeline=True, shards=3)
+    with pytest.raises(skyfleet.ConfigError, match="shards = True is out of range"):
+        skyfleet.vector_env(num_worlds=2, preset="train-oneshot", shards=True)
+    with pytest.raises(skyfleet.ConfigError, match="episodes = True is out of range"):
+        skyfleet.vector_env(num_worlds=2, preset="train-oneshot", episodes=True)
+    with pytest.raises(skyfleet.ConfigError, match="episodes = 18446744073709551616 is out of range"):
+        skyfleet.vector_env(num_worlds=2, preset="train-oneshot", episodes=2**64)
+    with pytest.raises(skyfleet.ConfigError, match="preset = ''"):
+        skyfleet.vector_env(num_worlds=2, preset="")
     with pytest.raises(ValueError, match="render_mode"):
         skyfleet.parallel_env(preset="train-oneshot", render_mode="human")
 
@@ -75,7 +84,8 @@ def test_a_killed_daemon_is_an_error_not_a_hang():
     obs, _ = env.reset()
     os.kill(env._run.proc.pid, signal.SIGKILL)
     t0 = time.monotonic()
-    with pytest.raises(skyfleet.DaemonError, match="env-daemon"):
+    # The reason is the signal, not whatever the daemon said before it.
+    with pytest.raises(skyfleet.DaemonError, match="env-daemon stopped: killed by SIGKILL"):
         for _ in range(1000):
             obs, *_ = env.step({a: skyfleet.greedy(o) for a, o in obs.items()})
     assert time.monotonic() - t0 < 5
@@ -95,3 +105,40 @@ def test_a_stopped_daemon_is_an_error_not_a_hang():
     finally:
         os.kill(venv._run.proc.pid, signal.SIGCONT)
         venv.close()
+
+
+def test_numpy_integers_are_arguments_and_refusals_leave_no_folder(monkeypatch, tmp_path):
+    venv = skyfleet.vector_env(num_worlds=np.int64(2), preset="train-oneshot", shards=np.int64(2), episodes=np.int64(2))
+    b = venv.reset()
+    while not b.finished:
+        b = venv.step(skyfleet.greedy_batch(b.obs))
+    venv.close()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    with pytest.raises(skyfleet.ConfigError, match="does not exist"):
+        skyfleet.vector_env(num_worlds=2, config="/nonexistent.toml")
+    with pytest.raises(skyfleet.ConfigError):
+        skyfleet.vector_env(num_worlds=2, config={"world": {"depots": object()}})
+    with pytest.raises(skyfleet.ConfigError, match="depots"):
+        skyfleet.vector_env(num_worlds=2, config={"world": {"depots": 0}})  # refused by the daemon
+    monkeypatch.setenv("SKYFLEET_BIN_DIR", "/nonexistent")
+    monkeypatch.setenv("PATH", "/nonexistent")
+    with pytest.raises(skyfleet.SkyfleetError, match="cannot find env-daemon"):
+        skyfleet.vector_env(num_worlds=2, preset="train-oneshot")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_observations_are_read_only_views():
+    """The daemon's memory is mapped read-only: a write is refused by numpy
+    (it would crash the process), and a copy is writable."""
+    venv = skyfleet.vector_env(num_worlds=2, preset="train-oneshot", seed=0, pipeline=True)
+    b = venv.reset()
+    with pytest.raises(ValueError, match="read-only"):
+        b.obs["vehicle_features"] *= 2.0
+    mine = b.copy()
+    mine.obs["vehicle_features"] *= 2.0
+    venv.close()
+    env = skyfleet.parallel_env(preset="train-oneshot", seed=0)
+    obs, _ = env.reset()
+    with pytest.raises(ValueError, match="read-only"):
+        next(iter(obs.values()))["depot_features"][0] = 1.0
+    env.close()

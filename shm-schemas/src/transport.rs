@@ -287,6 +287,11 @@ pub struct ShardSizes {
     pub max_outstanding: usize,
 }
 
+/// Nodes a run-wide service admits beyond its readers or writers: the
+/// daemon, the launcher, the learner, a watcher. iceoryx2 counts every node
+/// that opens a service, and its default (20) would cap a run's agents.
+const OTHER_NODES: usize = 8;
+
 /// What the run's `[u64]` services differ in; each has one publisher.
 struct WordsLimits {
     safe_overflow: bool,
@@ -309,6 +314,7 @@ fn create_words(
         .history_size(l.history)
         .max_publishers(1)
         .max_subscribers(l.subscribers)
+        .max_nodes(l.subscribers + OTHER_NODES)
         .create()
         .map_err(ctx(format!("creating {name}")))
 }
@@ -472,6 +478,7 @@ pub fn create_weights(
         .subscriber_max_borrowed_samples(1)
         .max_publishers(1)
         .max_subscribers(readers + 4)
+        .max_nodes(readers + OTHER_NODES)
         .create()
         .map_err(ctx(format!("creating {name}")))
 }
@@ -542,6 +549,7 @@ pub fn create_meta(
         .subscriber_max_buffer_size(1)
         .max_publishers(1)
         .max_subscribers(agents + 4)
+        .max_nodes(agents + OTHER_NODES)
         .create()
         .map_err(ctx(format!("creating {name}")))
 }
@@ -634,6 +642,7 @@ pub fn create_hello(
         .subscriber_max_buffer_size(agents + 4)
         .max_publishers(agents + 4)
         .max_subscribers(1)
+        .max_nodes(agents + OTHER_NODES)
         .create()
         .map_err(ctx(format!("creating {name}")))
 }
