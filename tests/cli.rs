@@ -183,6 +183,18 @@ fn the_daemon_refuses_a_missing_or_unknown_world() {
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("unknown preset `table9`"), "{err}");
+    // A batched run needs a thread a shard (one owning two would hang).
+    let out = std::process::Command::new(&daemon)
+        .args(["--run-id", &run, "--preset", "train-oneshot", "--batched"])
+        .args(["--workers", "3", "--envs", "3", "--threads", "2"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("--threads = 2 with --batched is out of range: allowed 3"),
+        "{err}"
+    );
     // The launcher checks the stall bound before it starts anything.
     let out = skyfleet(&[
         "rollout",

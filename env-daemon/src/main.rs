@@ -114,6 +114,15 @@ fn main() -> ExitCode {
     plan.token = shm_schemas::run::run_token_from_env();
     plan.busy_poll = a.busy_poll;
     plan.batched = a.batched;
+    if a.batched && plan.threads.min(plan.shards) != plan.shards {
+        // A thread of a batched run owning two shards waits on both while
+        // its agent, answering one, waits for the other: refused, not hung.
+        eprintln!(
+            "env-daemon: --threads = {} with --batched is out of range: allowed {} (one thread a shard)",
+            plan.threads, plan.shards
+        );
+        return ExitCode::from(2);
+    }
     plan.first_episode = a.first_episode;
     plan.snapshot_dir = a.snapshot_dir.clone();
     if let Some(path) = &a.record {
