@@ -53,13 +53,40 @@ pub struct Launch {
 
 const LAUNCH: &str = "launch.json";
 
-/// A fresh run in `out`: an earlier run's checkpoints there are removed, so
-/// a later `--resume` cannot mix two runs.
+/// What a training run writes into its `--out`, besides `checkpoints/` and
+/// TensorBoard's `events.out.tfevents.*`.
+const RUN_FILES: [&str; 11] = [
+    LAUNCH,
+    "train-config.toml",
+    "world.toml",
+    "metrics.csv",
+    "metrics.jsonl",
+    "result.json",
+    "initial.bpk",
+    "best.bpk",
+    "final.bpk",
+    "curve.png",
+    "curve.svg",
+];
+
+/// A fresh run in `out`: what an earlier run wrote there is removed (its
+/// checkpoints, so a later `--resume` cannot mix two runs; its weights,
+/// metrics and event files, so none is taken for this run's). Nothing else
+/// in the folder is touched.
 pub fn fresh_out(out: &Path, launch: &Launch) -> Result<(), String> {
     let checkpoints = out.join("checkpoints");
     if checkpoints.exists() {
         std::fs::remove_dir_all(&checkpoints)
             .map_err(|e| format!("removing {}: {e}", checkpoints.display()))?;
+    }
+    if let Ok(entries) = std::fs::read_dir(out) {
+        for e in entries.flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            if RUN_FILES.contains(&name.as_str()) || name.starts_with("events.out.tfevents.") {
+                std::fs::remove_file(e.path())
+                    .map_err(|err| format!("removing {}: {err}", e.path().display()))?;
+            }
+        }
     }
     std::fs::create_dir_all(out).map_err(|e| format!("creating {}: {e}", out.display()))?;
     std::fs::write(
@@ -67,6 +94,28 @@ pub fn fresh_out(out: &Path, launch: &Launch) -> Result<(), String> {
         serde_json::to_string_pretty(launch).expect("a launch serialises"),
     )
     .map_err(|e| format!("writing {}: {e}", out.join(LAUNCH).display()))
+}
+
+/// Refuses a resume whose settings files would differ from the interrupted
+/// run's: (flag, file in `out`, what this command resolves it to).
+pub fn same_files(out: &Path, files: &[(&str, &str, String)]) -> Result<(), String> {
+    for (flag, name, now) in files {
+        let path = out.join(name);
+        let before = std::fs::read_to_string(&path).map_err(|e| {
+            format!(
+                "--resume: {}: {e}; is {} a training run's folder?",
+                path.display(),
+                out.display()
+            )
+        })?;
+        if &before != now {
+            return Err(format!(
+                "--resume: {flag} differs from the interrupted run's ({}); resume with the same settings",
+                path.display()
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// The newest whole checkpoint of the run in `out` (the learner's state and

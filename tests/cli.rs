@@ -227,6 +227,46 @@ fn the_daemon_refuses_a_missing_or_unknown_world() {
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(err.contains(says), "{err}");
     }
+    // A refused start touches nothing of the run already in --out: its
+    // checkpoints stay for a --resume, and each flag is named.
+    let dir = std::env::temp_dir().join(format!("skyfleet-refuse-{}", std::process::id()));
+    std::fs::create_dir_all(dir.join("checkpoints/v00004")).unwrap();
+    std::fs::write(dir.join("launch.json"), "{}").unwrap();
+    std::fs::write(dir.join("train-config.toml"), "epochs = 3\n").unwrap();
+    let d = dir.to_str().unwrap();
+    for (args, says) in [
+        (
+            &["--envs", "70000"][..],
+            "--envs = 70000 is out of range: allowed 1..=65536",
+        ),
+        (
+            &["--workers", "0", "--envs", "2"][..],
+            "--workers = 0 is out of range: allowed 1..=65536",
+        ),
+        (
+            &["--decisions", "0"][..],
+            "--decisions = 0 is out of range: allowed 1..",
+        ),
+        // Another training config than the interrupted run's, before any
+        // process starts.
+        (
+            &["--resume"][..],
+            "--resume: --config differs from the interrupted run's",
+        ),
+    ] {
+        let mut a = vec!["train", "--out", d];
+        a.extend_from_slice(args);
+        let out = skyfleet(&a);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{err}");
+        assert!(err.contains(says), "{err}");
+        assert!(dir.join("checkpoints/v00004").is_dir(), "{args:?}");
+        assert_eq!(
+            std::fs::read_to_string(dir.join("launch.json")).unwrap(),
+            "{}"
+        );
+    }
+    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]

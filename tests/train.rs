@@ -57,6 +57,12 @@ fn a_short_training_run_learns_and_accounts_for_every_sample() {
     let dir = scratch("learns");
     let cfg = small_config(&dir);
     let out_dir = dir.join("run");
+    // An earlier run's outputs in --out are not taken for this run's; the
+    // user's own files there stay.
+    std::fs::create_dir_all(&out_dir).unwrap();
+    for f in ["events.out.tfevents.1.earlier", "best.bpk", "mine.txt"] {
+        std::fs::write(out_dir.join(f), "earlier").unwrap();
+    }
     let out = skyfleet()
         .args([
             "train",
@@ -85,6 +91,9 @@ fn a_short_training_run_learns_and_accounts_for_every_sample() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "train failed: {err}");
     let r: Value = serde_json::from_slice(&out.stdout).expect("one JSON object");
+    assert!(!out_dir.join("events.out.tfevents.1.earlier").exists());
+    assert_ne!(std::fs::read(out_dir.join("best.bpk")).unwrap(), b"earlier");
+    assert!(out_dir.join("mine.txt").exists());
     // Nothing lost, everything counted: published = used + dropped.
     let dropped = &r["dropped"];
     let dropped_total: u64 = ["no_action", "stale_version", "no_successor", "unreadable"]
@@ -396,6 +405,20 @@ fn a_killed_learner_stops_the_run_and_resume_ends_as_if_uninterrupted() {
     );
     assert_eq!(steps.len(), 8, "{steps:?}");
     assert!(steps.windows(2).all(|w| w[0] < w[1]), "{steps:?}");
+
+    // Resuming the finished run trains nothing more: the same weights,
+    // the same rows, and the daemon stops at once.
+    let again = train(&out_dir, "2").arg("--resume").output().unwrap();
+    assert!(
+        again.status.success(),
+        "{}",
+        String::from_utf8_lossy(&again.stderr)
+    );
+    let r2: Value = serde_json::from_slice(&again.stdout).unwrap();
+    assert_eq!(r2["updates"], r["updates"], "{r2}");
+    assert_eq!(r2["decisions"], r["decisions"], "{r2}");
+    assert!(weights(&out_dir) == uninterrupted, "one update more");
+    assert_eq!(rows(&out_dir), rows(&whole));
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -282,14 +282,22 @@ fn train(args: &Args) -> Result<(), String> {
     if !resumed {
         save(&ppo.net, &args.out.join("initial.bpk"))?;
     }
+    // A run resumed from its last checkpoint has nothing left to train:
+    // its version goes out as the last, and the daemon stops at once.
+    let mut last = ppo.decisions >= args.decisions;
     source.publish(
         arch.index(),
         ppo.version,
-        0,
+        if last { WEIGHTS_LAST } else { 0 },
         &policy::weights::flatten(&ppo.net),
     )?;
+    if last {
+        // Nothing collected, so the daemon may not have read the version yet.
+        source
+            .await_daemon_end(std::time::Duration::from_secs(30))
+            .map_err(|e| e.to_string())?;
+    }
     let mut best: Option<f64> = progress.best;
-    let mut last = false;
     while !last {
         let t = Instant::now();
         let data = match source.collect(ppo.version) {
@@ -431,7 +439,7 @@ fn train(args: &Args) -> Result<(), String> {
             learner::alive::beat();
             learner::checkpoint::save(&checkpoints, &ppo, progress)?;
         }
-        println!("progress {line}");
+        say(&format!("progress {line}"))?;
     }
     let final_path = args.out.join("final.bpk");
     save(&ppo.net, &final_path)?;
@@ -448,6 +456,15 @@ fn train(args: &Args) -> Result<(), String> {
     out.best_eval_fleet_reward = best;
     let text = serde_json::to_string(&out).expect("an outcome serialises");
     std::fs::write(args.out.join("result.json"), &text).map_err(|e| e.to_string())?;
-    println!("result {text}");
+    say(&format!("result {text}"))?;
     Ok(())
+}
+
+/// A line for the launcher; an error, not a panic, once it is gone (its
+/// pipe closed: killed, the learner follows on its own SIGTERM).
+fn say(line: &str) -> Result<(), String> {
+    let mut out = std::io::stdout().lock();
+    writeln!(out, "{line}")
+        .and_then(|_| out.flush())
+        .map_err(|e| format!("the launcher is gone (stdout: {e})"))
 }

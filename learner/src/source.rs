@@ -4,6 +4,7 @@
 //! window's buffer; and it publishes each policy version's weights.
 
 use crate::buffer::WindowData;
+use iceoryx2::port::update_connections::UpdateConnections as _;
 use iceoryx2::prelude::*;
 use shm_schemas::run::{self, RunMeta};
 use shm_schemas::training::{
@@ -243,6 +244,9 @@ impl Source {
             }
             if last_look.elapsed() > Duration::from_millis(250) {
                 last_look = Instant::now();
+                // A reader that subscribed after the publication (history 1)
+                // is handed the version only when the publisher looks.
+                let _ = self.weights.update_connections();
                 if transport::liveness(&self.daemon)[0] != Liveness::Alive {
                     std::thread::sleep(Duration::from_millis(100));
                     if transport::liveness(&self.daemon)[0] != Liveness::Alive {
@@ -253,5 +257,20 @@ impl Source {
             transport::pause(&self.node, Duration::from_micros(300))
                 .map_err(|_| SourceError::Interrupted)?;
         }
+    }
+
+    /// Keeps this learner's services (the last version's weights) until the
+    /// daemon has read them and ended, at most `limit`: a learner that
+    /// leaves at once would be taken for one that died.
+    pub fn await_daemon_end(&self, limit: Duration) -> Result<(), SourceError> {
+        let t0 = Instant::now();
+        while transport::liveness(&self.daemon)[0] == Liveness::Alive && t0.elapsed() < limit {
+            // A subscriber that came after the publication gets the history
+            // (the last version) only when the publisher looks for it.
+            let _ = self.weights.update_connections();
+            transport::pause(&self.node, Duration::from_millis(20))
+                .map_err(|_| SourceError::Interrupted)?;
+        }
+        Ok(())
     }
 }

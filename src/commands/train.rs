@@ -65,7 +65,7 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
         Some(f) => WorldChoice::file(f.clone()),
         None => WorldChoice::preset(&args.preset),
     };
-    load(&world)?;
+    let world_cfg = load(&world)?;
     let world_args = world.as_args();
     policy::device(&args.device)?;
     shm_schemas::run::check_stall_timeout(
@@ -82,12 +82,20 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
         Some(p) => learner::TrainConfig::from_file(p).map_err(|e| e.to_string())?,
         None => learner::TrainConfig::default(),
     };
-    if args.envs < args.workers || args.workers == 0 {
+    if !(1..=65_536).contains(&args.workers) {
+        return Err(format!(
+            "--workers = {} is out of range: allowed 1..=65536",
+            args.workers
+        ));
+    }
+    if !(args.workers..=65_536).contains(&args.envs) {
         return Err(format!(
             "--envs = {} is out of range: allowed {}..=65536 (at least one world per worker)",
-            args.envs,
-            args.workers.max(1)
+            args.envs, args.workers
         ));
+    }
+    if args.decisions == 0 {
+        return Err("--decisions = 0 is out of range: allowed 1..".into());
     }
     let launch = train::Launch {
         policy: args.policy.name().to_string(),
@@ -97,6 +105,14 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
         init_seed: args.init_seed,
     };
     let resume = if args.resume {
+        // The learner checks these too, but only once every process runs.
+        train::same_files(
+            &args.out,
+            &[
+                ("--config", "train-config.toml", config.to_toml()),
+                ("--preset/--world", "world.toml", world_cfg.to_toml()),
+            ],
+        )?;
         Some(train::resume_point(&args.out, &launch)?)
     } else {
         train::fresh_out(&args.out, &launch)?;
@@ -160,14 +176,27 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
             result["decisions_redone"]
         );
     }
+    // Only what this run evaluated and wrote (eval_every = 0 writes no best).
+    let best = result["best_eval_fleet_reward"].as_f64();
+    match best {
+        Some(b) => println!(
+            "last window reward {:.1}; best evaluation {b:.1}",
+            f("last_fleet_reward")
+        ),
+        None => println!(
+            "last window reward {:.1}; no evaluation (eval_every = 0)",
+            f("last_fleet_reward")
+        ),
+    }
+    let checkpoints = if config.checkpoint_every > 0 {
+        ", checkpoints/"
+    } else {
+        ""
+    };
     println!(
-        "last window reward {:.1}; best evaluation {:.1}",
-        f("last_fleet_reward"),
-        f("best_eval_fleet_reward")
-    );
-    println!(
-        "wrote              {} (metrics.csv, metrics.jsonl, curve.png, curve.svg, final.bpk, best.bpk, checkpoints/)",
-        args.out.display()
+        "wrote              {} (metrics.csv, metrics.jsonl, curve.png, curve.svg, final.bpk{}{checkpoints})",
+        args.out.display(),
+        if best.is_some() { ", best.bpk" } else { "" }
     );
     println!(
         "evaluate with      skyfleet eval --preset {} --policy {} --weights {}",
