@@ -96,18 +96,24 @@ pub fn fresh_out(out: &Path, launch: &Launch) -> Result<(), String> {
     .map_err(|e| format!("writing {}: {e}", out.join(LAUNCH).display()))
 }
 
+/// A file of the interrupted run in `out`, for `--resume`: its path and text.
+fn run_file(out: &Path, name: &str) -> Result<(std::path::PathBuf, String), String> {
+    let path = out.join(name);
+    let text = std::fs::read_to_string(&path).map_err(|e| {
+        format!(
+            "--resume: {}: {e}; is {} a training run's folder?",
+            path.display(),
+            out.display()
+        )
+    })?;
+    Ok((path, text))
+}
+
 /// Refuses a resume whose settings files would differ from the interrupted
 /// run's: (flag, file in `out`, what this command resolves it to).
 pub fn same_files(out: &Path, files: &[(&str, &str, String)]) -> Result<(), String> {
     for (flag, name, now) in files {
-        let path = out.join(name);
-        let before = std::fs::read_to_string(&path).map_err(|e| {
-            format!(
-                "--resume: {}: {e}; is {} a training run's folder?",
-                path.display(),
-                out.display()
-            )
-        })?;
+        let (path, before) = run_file(out, name)?;
         if &before != now {
             return Err(format!(
                 "--resume: {flag} differs from the interrupted run's ({}); resume with the same settings",
@@ -121,14 +127,7 @@ pub fn same_files(out: &Path, files: &[(&str, &str, String)]) -> Result<(), Stri
 /// The newest whole checkpoint of the run in `out` (the learner's state and
 /// every world's), after checking that `launch` is that run's.
 pub fn resume_point(out: &Path, launch: &Launch) -> Result<u64, String> {
-    let path = out.join(LAUNCH);
-    let text = std::fs::read_to_string(&path).map_err(|e| {
-        format!(
-            "--resume: {}: {e}; is {} a training run's folder?",
-            path.display(),
-            out.display()
-        )
-    })?;
+    let (path, text) = run_file(out, LAUNCH)?;
     let before: Launch = serde_json::from_str(&text)
         .map_err(|e| format!("--resume: {} is not a launch record: {e}", path.display()))?;
     let differs = [
