@@ -114,7 +114,7 @@ fn main() -> ExitCode {
     plan.token = shm_schemas::run::run_token_from_env();
     plan.busy_poll = a.busy_poll;
     plan.batched = a.batched;
-    if a.batched && plan.threads.min(plan.shards) != plan.shards {
+    if a.batched && plan.threads < plan.shards {
         // A thread of a batched run owning two shards waits on both while
         // its agent, answering one, waits for the other: refused, not hung.
         eprintln!(

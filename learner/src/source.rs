@@ -244,9 +244,7 @@ impl Source {
             }
             if last_look.elapsed() > Duration::from_millis(250) {
                 last_look = Instant::now();
-                // A reader that subscribed after the publication (history 1)
-                // is handed the version only when the publisher looks.
-                let _ = self.weights.update_connections();
+                self.offer_history();
                 if transport::liveness(&self.daemon)[0] != Liveness::Alive {
                     std::thread::sleep(Duration::from_millis(100));
                     if transport::liveness(&self.daemon)[0] != Liveness::Alive {
@@ -259,15 +257,19 @@ impl Source {
         }
     }
 
+    /// Hands the last version (history 1) to a reader that subscribed after
+    /// it was published: iceoryx2 does so only when the publisher looks.
+    fn offer_history(&self) {
+        let _ = self.weights.update_connections();
+    }
+
     /// Keeps this learner's services (the last version's weights) until the
     /// daemon has read them and ended, at most `limit`: a learner that
     /// leaves at once would be taken for one that died.
     pub fn await_daemon_end(&self, limit: Duration) -> Result<(), SourceError> {
         let t0 = Instant::now();
         while transport::liveness(&self.daemon)[0] == Liveness::Alive && t0.elapsed() < limit {
-            // A subscriber that came after the publication gets the history
-            // (the last version) only when the publisher looks for it.
-            let _ = self.weights.update_connections();
+            self.offer_history();
             transport::pause(&self.node, Duration::from_millis(20))
                 .map_err(|_| SourceError::Interrupted)?;
         }

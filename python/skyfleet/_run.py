@@ -56,6 +56,11 @@ def find_binary(name, given=None):
     )
 
 
+def is_integer(value):
+    """A Python or numpy integer, not a bool."""
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
 def _toml_value(v):
     if isinstance(v, bool):
         return "true" if v else "false"
@@ -143,13 +148,10 @@ class Run:
         if preset is not None and (not isinstance(preset, str) or not preset):
             raise ConfigError(f"preset = {preset!r}: give a preset's name (skyfleet show-config lists them)")
 
-        def integer(value):
-            return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
-
         for name, value, low in (("num_worlds", worlds, 1), ("seed", seed, 0), ("first_episode", first_episode, 0)):
-            if not integer(value) or value < low:
+            if not is_integer(value) or value < low:
                 raise ConfigError(f"{name} = {value!r} is out of range: allowed integers >= {low}")
-        if not integer(shards) or not 1 <= shards <= min(worlds, 256):
+        if not is_integer(shards) or not 1 <= shards <= min(worlds, 256):
             raise ConfigError(f"shards = {shards!r} is out of range: allowed 1..={min(worlds, 256)} (at most one a world)")
         self.shards = int(shards)
         if worlds > 65536:
@@ -159,7 +161,7 @@ class Run:
         last = (1 << 64) - 1
         if first_episode >= last:
             raise ConfigError(f"first_episode = {first_episode} is out of range: allowed 0..2**64-1")
-        if episodes is not None and (not integer(episodes) or not 1 <= episodes <= last - first_episode):
+        if episodes is not None and (not is_integer(episodes) or not 1 <= episodes <= last - first_episode):
             raise ConfigError(
                 f"episodes = {episodes!r} is out of range: allowed integers 1..={last - first_episode}, or None (no end)"
             )

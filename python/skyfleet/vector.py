@@ -6,7 +6,7 @@ import collections
 import numpy as np
 
 from . import _wire as wire
-from ._run import Run
+from ._run import Run, is_integer
 from .errors import ActionError, ConfigError, SkyfleetError
 
 OBS_FIELDS = [name for name, _, _ in wire.sections(1, 1, 1)] + [
@@ -82,7 +82,7 @@ class VectorEnv:
         self.pipeline = bool(pipeline)
         if self.pipeline:
             shards = run_options.setdefault("shards", 2)
-            if not isinstance(shards, int) or isinstance(shards, bool) or shards < 2:
+            if not is_integer(shards) or shards < 2:
                 raise ConfigError(f"shards = {shards!r} with pipeline=True: allowed integers >= 2 (the shards take turns)")
         self._options = dict(daemon=daemon, spin_us=spin_us, **run_options)
         self._run = None

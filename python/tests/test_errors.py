@@ -113,6 +113,7 @@ def test_numpy_integers_are_arguments_and_refusals_leave_no_folder(monkeypatch, 
     while not b.finished:
         b = venv.step(skyfleet.greedy_batch(b.obs))
     venv.close()
+    skyfleet.vector_env(num_worlds=2, preset="train-oneshot", shards=np.int64(2), pipeline=True).close()
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     with pytest.raises(skyfleet.ConfigError, match="does not exist"):
         skyfleet.vector_env(num_worlds=2, config="/nonexistent.toml")

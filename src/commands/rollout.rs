@@ -68,20 +68,18 @@ pub fn run(args: &RolloutArgs) -> Result<(), String> {
         world::replay::Replay::check_target(path)?;
     }
     let world_args = args.world.as_args();
+    // A plugged-in agent is reported (and recorded) as what it is.
+    let (policy, label) = match &args.agent_cmd {
+        Some(_) => ("agent".to_string(), "agent".to_string()),
+        None => (args.policy.name().to_string(), args.net.label(args.policy)),
+    };
     let plan = rollout::Rollout {
         world_args,
         workers: args.workers,
         envs: args.envs,
         threads: args.threads,
-        // A plugged-in agent is reported (and recorded) as what it is.
-        policy: match &args.agent_cmd {
-            Some(_) => "agent".to_string(),
-            None => args.policy.name().to_string(),
-        },
-        label: match &args.agent_cmd {
-            Some(_) => "agent".to_string(),
-            None => args.net.label(args.policy),
-        },
+        policy,
+        label,
         episodes: args.episodes,
         seed: args.seed,
         agent_cmd: args.agent_cmd.clone(),
