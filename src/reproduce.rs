@@ -16,20 +16,16 @@ use world::{Config, EvalReport};
 pub const SEED: u64 = 9_000_001;
 
 /// The learned policies with their shipped files. The first is Table I's:
-/// the masked `-dself` variant, the best Enc-Dec skyfleet trains; SPEC's
+/// the masked `-ego` variant, the best Enc-Dec skyfleet trains; SPEC's
 /// own Enc-Dec, which stays uniform until rounding tells its depots apart
 /// (docs/RESULTS.md), stands beside the variants in every figure.
 const LEARNED: [(Architecture, &str, &str); 6] = [
     (
-        Architecture::EncDecMaskedSelf,
-        "hetgat-encdec-masked-dself.bpk",
+        Architecture::EncDecMaskedEgo,
+        "hetgat-encdec-masked-ego.bpk",
         "Enc-Dec masked",
     ),
-    (
-        Architecture::EncDecSelf,
-        "hetgat-encdec-dself.bpk",
-        "Enc-Dec",
-    ),
+    (Architecture::EncDecEgo, "hetgat-encdec-ego.bpk", "Enc-Dec"),
     (Architecture::HetGat, "hetgat.bpk", "HetGAT"),
     (Architecture::HetGcn, "hetgcn.bpk", "HetGCN"),
     (
@@ -463,8 +459,9 @@ fn write_report(o: &Options, figures: &[Figure]) -> Result<PathBuf, String> {
          (`skyfleet eval --seed {SEED}`); each point's own command is in \
          `figures.json`, each generated world in `configs/`. `Enc-Dec masked` \
          and `Enc-Dec` are the HetGAT Enc-Dec with and without the rebalancing \
-         mask, as their `-dself` variants (`hetgat-encdec-masked-dself`, \
-         `hetgat-encdec-dself`); `(SPEC)` marks the Enc-Dec exactly as SPEC \
+         mask, as their `-ego` variants (`hetgat-encdec-masked-ego`, \
+         `hetgat-encdec-ego`: self loops, an ego -> depot relation and \
+         ego-relative inputs); `(SPEC)` marks the Enc-Dec exactly as SPEC \
          builds it, which plays as random until rounding tells its depots \
          apart (docs/RESULTS.md). Random, greedy and ODLA stand beside every \
          learned policy.\n",
@@ -515,7 +512,7 @@ fn write_report(o: &Options, figures: &[Figure]) -> Result<PathBuf, String> {
 fn table1(md: &mut String, f: &Figure) {
     let _ = writeln!(
         md,
-        "The masked HetGAT Enc-Dec (`hetgat-encdec-masked-dself`), unchanged \
+        "The masked HetGAT Enc-Dec (`hetgat-encdec-masked-ego`), unchanged \
          from its one-shot training, on every row (each cell: skyfleet / paper), with the fleet \
          reward of SPEC's masked Enc-Dec (`hetgat-encdec-masked`) and of the baselines beside it.\n"
     );

@@ -142,7 +142,9 @@ fn a_bad_config_names_the_field_and_range() {
     let out = skyfleet(&["eval", "--preset", "table1-row1", "--policy", "clever"]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
-        err.contains("invalid value 'clever'") && err.contains("hetgat-encdec-masked-dself"),
+        err.contains("invalid value 'clever'")
+            && err.contains("hetgat-encdec-masked-dself")
+            && err.contains("hetgat-encdec-masked-ego"),
         "the known policies are listed: {err}"
     );
     // A written-out preset is a valid config file.
@@ -671,7 +673,7 @@ fn reproduce_quick_writes_the_report_and_every_figure() {
     ]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
-        !out.status.success() && err.contains("/nonexistent/hetgat-encdec-masked-dself.bpk"),
+        !out.status.success() && err.contains("/nonexistent/hetgat-encdec-masked-ego.bpk"),
         "{err}"
     );
     std::fs::remove_dir_all(&dir).ok();

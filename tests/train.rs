@@ -69,7 +69,7 @@ fn a_short_training_run_learns_and_accounts_for_every_sample() {
             "--preset",
             "train-oneshot",
             "--policy",
-            "hetgat-encdec-masked-dself",
+            "hetgat-encdec-masked-ego",
         ])
         .args([
             "--decisions",
@@ -157,7 +157,7 @@ fn a_short_training_run_learns_and_accounts_for_every_sample() {
     // Learned: the trained policy beats its own initialisation and random
     // on episode seeds it never trained on.
     let f = |p: &Path| p.to_str().unwrap().to_string();
-    let net = "hetgat-encdec-masked-dself";
+    let net = "hetgat-encdec-masked-ego";
     let trained = eval_reward(&["--policy", net, "--weights", &f(&out_dir.join("final.bpk"))]);
     let initial = eval_reward(&[
         "--policy",

@@ -35,6 +35,16 @@ pub const EXTRA_RELATIONS: [(usize, usize); 3] = [
 ];
 pub const EXTRA_SELF_LOOPS: [bool; 3] = [true, true, false];
 
+/// Feature widths per node type (vehicle, depot, payload), as on the wire.
+pub const FEATURES: [usize; 3] = [5, 4, 4];
+
+/// Widths of the ego-relative inputs the `-ego` networks add to each node
+/// type's features ([`GraphBatch::ego_features`]).
+pub const EGO_WIDTHS: [usize; 3] = [5, 4, 5];
+
+/// A request's place in its depot's queue is divided by this (SPEC's p_max).
+const QUEUE_SCALE: f32 = 5.0;
+
 /// Logit added where a dense relation has no edge: far below any real logit,
 /// so those entries weigh exactly 0 after the softmax.
 pub const NO_EDGE: f32 = -1e9;
@@ -104,6 +114,15 @@ pub struct GraphBatch {
     /// each vehicle to itself, each depot to itself, the ego vehicle to
     /// every depot. The depot self loop serves their decoder too.
     pub extra_edges: [Edges; 3],
+    /// What each node is to the ego vehicle (vehicle 0, the one deciding),
+    /// from the features above, in the same normalised units; the `-ego`
+    /// networks read them beside the features. Vehicle: both ends of its
+    /// leg less the ego's position, and its distance. Depot: its offset and
+    /// distance from the ego, and 1 if in D_v. Payload: the distance from
+    /// the ego to its depot, from its depot to its client, 1 if the ego can
+    /// carry it, 1 if it is the one the ego would be assigned there (the
+    /// first in the FIFO queue it can carry), and its place in the queue.
+    pub ego_features: [Tensor<3>; 3],
     /// Per relation of the Enc-Dec decoder graph ([`crate::nets`]): g -> val,
     /// depots -> g, depots -> val, depots -> depots (among present depots).
     pub decoder_edges: [Edges; 4],
@@ -164,11 +183,13 @@ impl GraphBatch {
         let nd = max(&|o| o.header().n_depots as usize);
         let np = max(&|o| o.header().n_payloads as usize);
         let n = [nv, nd, np];
-        let widths = [5, 4, 4];
+        let widths = FEATURES;
         let mut feats: [Vec<f32>; 3] = [0, 1, 2].map(|t| vec![0.0; bsz * n[t] * widths[t]]);
         let mut present: [Vec<f32>; 3] = [0, 1, 2].map(|t| vec![0.0; bsz * n[t]]);
         let mut mask = vec![0.0; bsz * nd];
+        let mut ego_feats: [Vec<f32>; 3] = [0, 1, 2].map(|t| vec![0.0; bsz * n[t] * EGO_WIDTHS[t]]);
         for (b, o) in obs.iter().enumerate() {
+            ego_inputs(o, b, n, &mut ego_feats);
             for (i, f) in o.vehicle_features().iter().enumerate() {
                 feats[VEHICLE][(b * nv + i) * 5..][..5].copy_from_slice(f);
                 present[VEHICLE][b * nv + i] = 1.0;
@@ -279,15 +300,66 @@ impl GraphBatch {
             |v: Vec<f32>, a: usize| Tensor::<2>::from_data(TensorData::new(v, [bsz, a]), device);
         let [fv, fd, fp] = feats;
         let [pv, pd, pp] = present;
+        let [ev, ed, ep] = ego_feats;
         GraphBatch {
             size: bsz,
             nodes: n,
             features: [t3(fv, nv, 5), t3(fd, nd, 4), t3(fp, np, 4)],
             present: [t2(pv, nv), t2(pd, nd), t2(pp, np)],
+            ego_features: [
+                t3(ev, nv, EGO_WIDTHS[VEHICLE]),
+                t3(ed, nd, EGO_WIDTHS[DEPOT]),
+                t3(ep, np, EGO_WIDTHS[PAYLOAD]),
+            ],
             edges,
             extra_edges,
             decoder_edges,
             action_mask: t2(mask, nd),
         }
+    }
+}
+
+/// Graph `b`'s rows of [`GraphBatch::ego_features`], padded to `n` nodes.
+fn ego_inputs(o: &ObsReader<'_>, b: usize, n: [usize; 3], out: &mut [Vec<f32>; 3]) {
+    let vehicles = o.vehicle_features();
+    let depots = o.depot_features();
+    let payloads = o.payload_features();
+    let Some(ego) = vehicles.first() else {
+        return;
+    };
+    // The deciding vehicle is idle: both ends of its leg are where it is.
+    let (ex, ey) = (ego[2], ego[3]);
+    let dist = |x: f32, y: f32| ((x - ex).powi(2) + (y - ey).powi(2)).sqrt();
+    for (i, f) in vehicles.iter().enumerate() {
+        let row = &mut out[VEHICLE][(b * n[VEHICLE] + i) * EGO_WIDTHS[VEHICLE]..];
+        row[..5].copy_from_slice(&[f[0] - ex, f[1] - ey, f[2] - ex, f[3] - ey, dist(f[2], f[3])]);
+    }
+    // P_v is written FIFO within each depot (docs/protocol.md), so the
+    // request the ego would be assigned at a depot is its first there that
+    // the ego can carry.
+    let mut queued = vec![0u16; depots.len()];
+    let mut claimed = vec![false; depots.len()];
+    for e in o.has() {
+        let (p, di) = (payloads[e.src as usize], e.dst as usize);
+        let d = depots[di];
+        let trip = ((p[1] - d[0]).powi(2) + (p[2] - d[1]).powi(2)).sqrt();
+        let carriable = p[3] <= ego[4];
+        let assigned = carriable && !claimed[di];
+        claimed[di] |= carriable;
+        let place = queued[di] as f32 / QUEUE_SCALE;
+        queued[di] += 1;
+        let row = &mut out[PAYLOAD][(b * n[PAYLOAD] + e.src as usize) * EGO_WIDTHS[PAYLOAD]..];
+        row[..5].copy_from_slice(&[
+            dist(d[0], d[1]),
+            trip,
+            carriable as u8 as f32,
+            assigned as u8 as f32,
+            place,
+        ]);
+    }
+    for (i, f) in depots.iter().enumerate() {
+        let row = &mut out[DEPOT][(b * n[DEPOT] + i) * EGO_WIDTHS[DEPOT]..];
+        let in_view = o.depot_in_view()[i] as f32;
+        row[..4].copy_from_slice(&[f[0] - ex, f[1] - ey, dist(f[0], f[1]), in_view]);
     }
 }

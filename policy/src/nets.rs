@@ -1,8 +1,8 @@
 //! The networks of the paper's appendix table, as SPEC fixes them.
 
 use crate::batch::{
-    DEPOT, EXTRA_RELATIONS, EXTRA_SELF_LOOPS, Edges, GraphBatch, PAYLOAD, RELATIONS, SELF_LOOPS,
-    VEHICLE,
+    DEPOT, EGO_WIDTHS, EXTRA_RELATIONS, EXTRA_SELF_LOOPS, Edges, FEATURES, GraphBatch, PAYLOAD,
+    RELATIONS, SELF_LOOPS, VEHICLE,
 };
 use crate::layer::{HetLayer, leaky};
 use burn::module::{Module, Param};
@@ -21,25 +21,33 @@ pub enum Architecture {
     /// ([`crate::batch::EXTRA_RELATIONS`]), not the paper's architecture.
     EncDecSelf,
     EncDecMaskedSelf,
+    /// `-dself` that also reads each node's ego-relative inputs
+    /// ([`GraphBatch::ego_features`]), not the paper's architecture.
+    EncDecEgo,
+    EncDecMaskedEgo,
 }
 
 impl Architecture {
     /// Every network, in wire-index order.
-    pub const ALL: [Architecture; 6] = [
+    pub const ALL: [Architecture; 8] = [
         Architecture::EncDec,
         Architecture::EncDecMasked,
         Architecture::HetGat,
         Architecture::HetGcn,
         Architecture::EncDecSelf,
         Architecture::EncDecMaskedSelf,
+        Architecture::EncDecEgo,
+        Architecture::EncDecMaskedEgo,
     ];
-    pub const NAMES: [&'static str; 6] = [
+    pub const NAMES: [&'static str; 8] = [
         "hetgat-encdec",
         "hetgat-encdec-masked",
         "hetgat",
         "hetgcn",
         "hetgat-encdec-dself",
         "hetgat-encdec-masked-dself",
+        "hetgat-encdec-ego",
+        "hetgat-encdec-masked-ego",
     ];
 
     pub fn from_name(name: &str) -> Option<Architecture> {
@@ -62,7 +70,18 @@ impl Architecture {
     pub fn self_relations(self) -> bool {
         matches!(
             self,
-            Architecture::EncDecSelf | Architecture::EncDecMaskedSelf
+            Architecture::EncDecSelf
+                | Architecture::EncDecMaskedSelf
+                | Architecture::EncDecEgo
+                | Architecture::EncDecMaskedEgo
+        )
+    }
+
+    /// Reads the ego-relative inputs beside the features.
+    pub fn ego_inputs(self) -> bool {
+        matches!(
+            self,
+            Architecture::EncDecEgo | Architecture::EncDecMaskedEgo
         )
     }
 
@@ -77,7 +96,10 @@ impl Architecture {
 
     /// HetGAT and HetGCN are trained (and so act) with the mask, as the paper's baselines.
     pub fn masked(self) -> bool {
-        !matches!(self, Architecture::EncDec | Architecture::EncDecSelf)
+        !matches!(
+            self,
+            Architecture::EncDec | Architecture::EncDecSelf | Architecture::EncDecEgo
+        )
     }
 }
 
@@ -185,8 +207,13 @@ impl PolicyNet {
         let encoder_layer = |i: &[usize], o: &[usize], heads| {
             HetLayer::new(i, o, heads, &relations, &self_loops, attention, device)
         };
+        let inputs = if arch.ego_inputs() {
+            [0, 1, 2].map(|t| FEATURES[t] + EGO_WIDTHS[t])
+        } else {
+            FEATURES
+        };
         let encoder = vec![
-            encoder_layer(&[5, 4, 4], &[32, 32, 32], 8),
+            encoder_layer(&inputs, &[32, 32, 32], 8),
             encoder_layer(&[32, 32, 32], &[32, 32, 32], 8),
             encoder_layer(&[32, 32, 32], &last, 1),
         ];
@@ -257,7 +284,18 @@ impl PolicyNet {
         } else {
             batch.decoder_edges.to_vec()
         };
-        let mut h: Vec<Tensor<3>> = batch.features.to_vec();
+        let mut h: Vec<Tensor<3>> = if self.architecture().ego_inputs() {
+            (0..3)
+                .map(|t| {
+                    Tensor::cat(
+                        vec![batch.features[t].clone(), batch.ego_features[t].clone()],
+                        2,
+                    )
+                })
+                .collect()
+        } else {
+            batch.features.to_vec()
+        };
         for layer in &self.encoder {
             h = layer.forward(&h, &encoder_edges);
         }

@@ -57,7 +57,9 @@ fn probs_of(net: &PolicyNet, obs: &[ObsReader<'_>], dev: &Device) -> (Vec<f32>, 
     (lp.iter().map(|l| l.exp()).collect(), v, nd)
 }
 
-fn all_archs() -> [Architecture; 4] {
+/// SPEC's four networks: what is said of them holds exactly (equivariance
+/// over every node, the recorded outputs).
+fn spec_archs() -> [Architecture; 4] {
     [
         Architecture::EncDec,
         Architecture::EncDecMasked,
@@ -75,7 +77,7 @@ fn the_mode_rule_plays_the_most_probable_depot() {
     let dev = Device::flex();
     let bufs = observations("table1-row2", 40, |_| {});
     let obs = readers(&bufs);
-    for arch in all_archs() {
+    for arch in Architecture::ALL {
         let seeded = || NetPolicy::new(arch, None, dev.clone(), 3).unwrap();
         let mut by_mode = seeded().deciding_by(ActionRule::Mode);
         let mut by_draw = seeded();
@@ -107,7 +109,7 @@ fn probabilities_sum_to_one_and_masked_depots_get_exactly_zero() {
     let dev = Device::flex();
     let bufs = observations("table1-row2", 40, |_| {});
     let obs = readers(&bufs);
-    for arch in all_archs() {
+    for arch in Architecture::ALL {
         let net = PolicyNet::new(arch, &dev);
         let (p, v, nd) = probs_of(&net, &obs, &dev);
         assert_eq!(p.len(), obs.len() * nd);
@@ -177,7 +179,7 @@ fn rotation(n: usize) -> Vec<usize> {
 fn permutation_equivariance() {
     let dev = Device::flex();
     let bufs = observations("table1-row2", 12, |_| {});
-    for arch in all_archs() {
+    for arch in spec_archs() {
         let net = PolicyNet::new(arch, &dev);
         for buf in &bufs {
             let o = buf.reader().unwrap();
@@ -243,7 +245,7 @@ fn padding_never_leaks() {
     let dev = Device::flex();
     let small = observations("table1-row1", 3, |_| {});
     let big = observations("table1-row6", 3, |c| c.observation.k_d = 8);
-    for arch in all_archs() {
+    for arch in Architecture::ALL {
         let net = PolicyNet::new(arch, &dev);
         let alone = readers(&small[..1]);
         let (p1, v1, nd1) = probs_of(&net, &alone, &dev);
@@ -306,8 +308,19 @@ impl ModuleVisitor for GradCheck<'_> {
 ///   feeds the logits of depends (its one incoming relation);
 /// - HetGCN has no attention, and depots are never a source in the encoder:
 ///   depot embeddings before the last layer feed nothing, so the visits and
-///   has projections of the first two layers learn nothing.
+///   has projections of the first two layers learn nothing;
+/// - the `-dself` and `-ego` relations have one incoming edge a node (its
+///   self loop, the ego into each depot): no attention to learn.
 fn expected_without_gradient(arch: Architecture, path: &str) -> bool {
+    let one_edge_added = arch.self_relations()
+        && ([
+            ".relations.5.att_",
+            ".relations.6.att_",
+            ".relations.7.att_",
+        ]
+        .iter()
+        .any(|r| path.starts_with("encoder.") && path.contains(r))
+            || (path.starts_with("decoder.") && path.contains(".relations.4.att_")));
     let gcn_dead = arch == Architecture::HetGcn
         && [
             "encoder.0.relations.1.",
@@ -318,6 +331,7 @@ fn expected_without_gradient(arch: Architecture, path: &str) -> bool {
         .iter()
         .any(|p| path.starts_with(p));
     gcn_dead
+        || one_edge_added
         || path.starts_with("decoder.0.project_dst.2.")
         || path.starts_with("decoder.0.relations.2.att_dst")
         || (path.starts_with("decoder.") && path.contains(".relations.0.att_"))
@@ -330,7 +344,7 @@ fn every_parameter_learns_except_the_ones_spec_names() {
     let dev = Device::flex().autodiff();
     let bufs = observations("table1-row2", 16, |_| {});
     let obs = readers(&bufs);
-    for arch in all_archs() {
+    for arch in Architecture::ALL {
         let net = PolicyNet::new(arch, &dev);
         let batch = GraphBatch::from_observations(&obs, &dev);
         let out = net.forward(&batch);
@@ -519,7 +533,7 @@ fn cpu_and_wgpu_agree() {
     let gpu = policy::device("wgpu").unwrap();
     let bufs = observations("table1-row2", 24, |_| {});
     let obs = readers(&bufs);
-    for arch in all_archs() {
+    for arch in Architecture::ALL {
         let net = PolicyNet::new(arch, &cpu);
         let record = net.clone().into_record();
         let on_gpu = PolicyNet::new(arch, &gpu).load_record(record);
@@ -574,7 +588,7 @@ fn outputs_match_the_recorded_ones() {
     let bufs = observations("table1-row2", 32, |_| {});
     let obs = readers(&bufs);
     let mut lines = Vec::new();
-    for arch in all_archs() {
+    for arch in spec_archs() {
         let net = PolicyNet::new(arch, &dev).map(&mut FixedWeights(0));
         let (p, v, _) = probs_of(&net, &obs, &dev);
         lines.extend(p.iter().chain(&v).map(|x| format!("{} {x}", arch.name())));
@@ -692,7 +706,7 @@ fn the_fused_cpu_layers_match_the_composed_ones() {
     let dev = Device::flex().autodiff();
     let bufs = observations("table1-row2", 40, |_| {});
     let obs = readers(&bufs);
-    for arch in all_archs() {
+    for arch in Architecture::ALL {
         let net = PolicyNet::new(arch, &dev).map(&mut FixedWeights(7));
         let mut outputs = Vec::new();
         let mut grads = Vec::new();
@@ -715,9 +729,16 @@ fn the_fused_cpu_layers_match_the_composed_ones() {
                 &net,
             ));
         }
+        // f32 sums in another order: the `-dself` and `-ego` networks' longer
+        // graphs and scaled cosine score leave a little more rounding.
+        let (out_tol, grad_tol) = if arch.self_relations() {
+            (5e-5, 3e-4)
+        } else {
+            (1e-5, 1e-4)
+        };
         for (i, (a, b)) in outputs[0].iter().zip(&outputs[1]).enumerate() {
             assert!(
-                (a - b).abs() < 1e-5,
+                (a - b).abs() < out_tol,
                 "{arch:?}: output {i}: fused {a}, composed {b}"
             );
         }
@@ -739,7 +760,7 @@ fn the_fused_cpu_layers_match_the_composed_ones() {
             diff.compared
         );
         assert!(
-            diff.worst < 1e-4,
+            diff.worst < grad_tol,
             "{arch:?}: largest relative gradient difference {}",
             diff.worst
         );
@@ -893,9 +914,101 @@ impl ModuleVisitor for Undrawn {
 #[test]
 fn a_new_network_has_drawn_all_its_weights() {
     let dev = Device::flex();
-    for arch in all_archs() {
+    for arch in Architecture::ALL {
         let mut undrawn = Undrawn(0);
         PolicyNet::new(arch, &dev).visit(&mut undrawn);
         assert_eq!(undrawn.0, 0, "{}: parameters left to draw", arch.name());
     }
+}
+
+/// The `-ego` networks' inputs say what the world would do: for every depot
+/// in view, the payload flagged as the ego's is the request the world
+/// assigns when the ego chooses that depot; offsets and distances are the
+/// ego's.
+#[test]
+fn ego_inputs_name_the_request_the_world_would_assign() {
+    let cfg = Config::preset("table1-row2").unwrap();
+    let mut w = World::new(cfg.clone());
+    let mut scratch = ObsScratch::default();
+    let dev = Device::flex();
+    let (mut checked, mut without) = (0, 0);
+    for episode in 0..3 {
+        w.reset(11, episode, 0);
+        while let Some(d) = w.next_deciders() {
+            let deciders = d.to_vec();
+            for &v in &deciders {
+                let mut buf = ObsBuffer::new(layout_for(&cfg));
+                let mut wr = buf.writer();
+                w.observe(v, &mut wr, &mut scratch);
+                let o = buf.reader().unwrap();
+                let batch = GraphBatch::from_observations(&[o], &dev);
+                let rows = |t: usize| -> Vec<f32> {
+                    batch.ego_features[t]
+                        .clone()
+                        .into_data()
+                        .try_to_vec()
+                        .unwrap()
+                };
+                let [ev, ed, ep] = [rows(0), rows(1), rows(2)];
+                let widths = policy::batch::EGO_WIDTHS;
+                let ego = o.vehicle_features()[0];
+                assert!(ev[..widths[0]].iter().all(|&x| x == 0.0), "the ego is at 0");
+                for (d, f) in o.depot_features().iter().enumerate() {
+                    let row = &ed[d * widths[1]..][..widths[1]];
+                    let dist = ((f[0] - ego[2]).powi(2) + (f[1] - ego[3]).powi(2)).sqrt();
+                    assert!((row[2] - dist).abs() < 1e-6);
+                    assert_eq!(row[3], o.depot_in_view()[d] as f32);
+                    if o.depot_in_view()[d] == 0 {
+                        continue;
+                    }
+                    let flagged: Vec<usize> = o
+                        .has()
+                        .iter()
+                        .filter(|e| {
+                            e.dst as usize == d && ep[e.src as usize * widths[2] + 3] == 1.0
+                        })
+                        .map(|e| e.src as usize)
+                        .collect();
+                    // What the world does when the ego chooses d alone.
+                    let mut after = World::restore(cfg.clone(), w.snapshot()).unwrap();
+                    after.apply(&[(v, Decision::Depot(d as u16))]).unwrap();
+                    match &after.vehicles()[v as usize]
+                        .pending
+                        .as_ref()
+                        .unwrap()
+                        .delivers
+                    {
+                        Some(req) => {
+                            assert_eq!(flagged.len(), 1, "one request is the ego's at depot {d}");
+                            assert_eq!(o.payload_ids()[flagged[0]], req.id);
+                            let p = &ep[flagged[0] * widths[2]..][..widths[2]];
+                            assert_eq!(p[2], 1.0, "the ego can carry it");
+                            // Its place: the depot's requests written before it.
+                            let before = o
+                                .has()
+                                .iter()
+                                .filter(|e| e.dst as usize == d && (e.src as usize) < flagged[0])
+                                .count();
+                            assert_eq!(p[4], before as f32 / 5.0);
+                            checked += 1;
+                        }
+                        None => {
+                            assert!(flagged.is_empty(), "depot {d} has nothing for the ego");
+                            without += 1;
+                        }
+                    }
+                }
+            }
+            let t = w.time();
+            let acts: Vec<_> = deciders
+                .iter()
+                .map(|&v| (v, Decision::Depot(((v + t) % cfg.world.depots) as u16)))
+                .collect();
+            w.apply(&acts).unwrap();
+        }
+    }
+    assert!(
+        checked > 100 && without > 100,
+        "{checked} with a request, {without} without"
+    );
 }
