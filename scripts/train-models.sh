@@ -10,7 +10,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 # RUNS lists NET:SEED pairs, in the order they are trained.
-RUNS="${RUNS:-$(for s in 0 1 2; do for n in hetgat hetgcn hetgat-encdec-masked-dself hetgat-encdec-dself hetgat-encdec-masked hetgat-encdec; do printf '%s:%s ' "$n" "$s"; done; done)}"
+RUNS="${RUNS:-$(for s in 0 1 2; do for n in hetgat hetgcn hetgat-encdec-masked-ego hetgat-encdec-ego hetgat-encdec-masked-dself hetgat-encdec-dself hetgat-encdec-masked hetgat-encdec; do printf '%s:%s ' "$n" "$s"; done; done)}"
 PRESETS="train-oneshot table1-row2"
 cargo build --release --workspace
 bin="${CARGO_TARGET_DIR:-target}/release/skyfleet"

@@ -35,9 +35,14 @@ struct Breakdown {
     deliveries: f64,
     payoff: f64,
     approach_cost: f64,
+    /// Stayed at its own depot with nothing for it there (or a planner's Wait).
     waits: f64,
-    /// An empty trip to a depot in view: another vehicle took its request in the same dt.
-    empty_in_view: f64,
+    /// An empty trip to a depot in view the mask allowed: another vehicle
+    /// took its request in the same dt.
+    empty_taken: f64,
+    /// An empty trip to a depot in view with nothing for it (an unmasked
+    /// network's choice, or the mask's fallback).
+    empty_chosen: f64,
     /// An empty trip out of view while a depot in view had a request for it.
     empty_passing_one_in_view: f64,
     /// An empty trip out of view with nothing for it in view.
@@ -46,9 +51,21 @@ struct Breakdown {
     exploring_for_nothing: f64,
     /// ... of which arrived before the episode ended (the penalty paid).
     exploring_paid: f64,
+    /// Every empty trip whose penalty was paid (arrived before the end).
+    penalties_paid: f64,
     /// Summed over the trips for nothing: the chosen depot's distance over
     /// the farthest out-of-view depot's (1: as far as it could go).
     reach_for_nothing: f64,
+}
+
+/// What a decider saw before anyone moved.
+struct Seen {
+    node: u16,
+    in_view: Vec<u8>,
+    mask: Vec<u8>,
+    one_in_view: bool,
+    anywhere: bool,
+    dist: Vec<f64>,
 }
 
 fn main() -> Result<(), String> {
@@ -63,66 +80,89 @@ fn main() -> Result<(), String> {
     for episode in 0..a.episodes {
         runner.world.reset(a.seed, episode, 0);
         let mut exploring_until = Vec::new();
+        let mut paid_at = Vec::new();
         while runner.world.next_deciders().is_some() {
             let deciders = runner.world.deciders().to_vec();
             // What each decider sees before anyone moves.
-            let seen: Vec<(Vec<u8>, bool, bool, Vec<f64>)> = deciders
+            let seen: Vec<Seen> = deciders
                 .iter()
                 .map(|&v| {
                     let mut w = buf.writer();
                     runner.world.observe(v, &mut w, &mut scratch);
                     let o = buf.reader_trusted().expect("the world writes valid blocks");
                     let in_view = o.depot_in_view().to_vec();
-                    let mask = o.action_mask();
+                    let mask = o.action_mask().to_vec();
                     let one_in_view = (0..in_view.len()).any(|d| in_view[d] == 1 && mask[d] == 1);
-                    let cap = runner.world.vehicles()[v as usize].capacity;
+                    let vehicle = &runner.world.vehicles()[v as usize];
                     let anywhere = runner
                         .world
                         .depots()
                         .iter()
-                        .any(|d| d.queue.iter().any(|r| r.size <= cap));
-                    let at =
-                        runner.world.nodes()[runner.world.vehicles()[v as usize].node as usize];
+                        .any(|d| d.queue.iter().any(|r| r.size <= vehicle.capacity));
+                    let at = runner.world.nodes()[vehicle.node as usize];
                     // Depots are the first nodes (their ids index both).
                     let dist = (0..in_view.len())
                         .map(|d| at.dist(runner.world.nodes()[d]))
                         .collect();
-                    (in_view, one_in_view, anywhere, dist)
+                    Seen {
+                        node: vehicle.node,
+                        in_view,
+                        mask,
+                        one_in_view,
+                        anywhere,
+                        dist,
+                    }
                 })
                 .collect();
             runner.decide(&mut controller);
-            for (&v, (in_view, one_in_view, anywhere, dist)) in deciders.iter().zip(&seen) {
+            for (&v, seen) in deciders.iter().zip(&seen) {
                 let vehicle = &runner.world.vehicles()[v as usize];
                 let Some(pending) = &vehicle.pending else {
                     b.waits += 1.0; // a planner's Wait
                     continue;
                 };
-                match &pending.delivers {
-                    Some(req) => {
-                        b.deliveries += 1.0;
-                        b.payoff += req.payoff;
-                        b.approach_cost += req.payoff - pending.reward;
+                if let Some(req) = &pending.delivers {
+                    b.deliveries += 1.0;
+                    b.payoff += req.payoff;
+                    b.approach_cost += req.payoff - pending.reward;
+                    continue;
+                }
+                let depot = vehicle.node as usize;
+                if vehicle.node == seen.node {
+                    b.waits += 1.0;
+                    continue;
+                }
+                paid_at.push(pending.at);
+                if seen.in_view[depot] == 1 {
+                    if seen.mask[depot] == 1 {
+                        b.empty_taken += 1.0;
+                    } else {
+                        b.empty_chosen += 1.0;
                     }
-                    None if pending.reward == 0.0 => b.waits += 1.0,
-                    None if in_view[vehicle.node as usize] == 1 => b.empty_in_view += 1.0,
-                    None if *one_in_view => b.empty_passing_one_in_view += 1.0,
-                    None => {
-                        b.exploring += 1.0;
-                        if !*anywhere {
-                            b.exploring_for_nothing += 1.0;
-                            let farthest = (0..dist.len())
-                                .filter(|&d| in_view[d] == 0)
-                                .map(|d| dist[d])
-                                .fold(0.0, f64::max);
-                            b.reach_for_nothing += dist[vehicle.node as usize] / farthest;
-                        }
-                        exploring_until.push(pending.at);
+                } else if seen.one_in_view {
+                    b.empty_passing_one_in_view += 1.0;
+                } else {
+                    b.exploring += 1.0;
+                    exploring_until.push(pending.at);
+                    if !seen.anywhere {
+                        b.exploring_for_nothing += 1.0;
+                        let farthest = (0..seen.dist.len())
+                            .filter(|&d| seen.in_view[d] == 0)
+                            .map(|d| seen.dist[d])
+                            .fold(0.0, f64::max);
+                        b.reach_for_nothing += seen.dist[depot] / farthest;
                     }
                 }
             }
         }
         let end = runner.world.stats().end_time;
-        b.exploring_paid += exploring_until.iter().filter(|&&at| at <= end).count() as f64;
+        let paid = |ats: &mut Vec<u32>| {
+            let n = ats.iter().filter(|&&at| at <= end).count() as f64;
+            ats.clear();
+            n
+        };
+        b.exploring_paid += paid(&mut exploring_until);
+        b.penalties_paid += paid(&mut paid_at);
         b.fleet_reward += runner.world.stats().fleet_reward;
     }
     let n = a.episodes.max(1) as f64;
@@ -139,8 +179,9 @@ fn main() -> Result<(), String> {
     );
     println!("  waits                   {:.2}", b.waits / n);
     println!(
-        "  empty trips in view     {:.2} (its request taken in the same dt)",
-        b.empty_in_view / n
+        "  empty trips in view     {:.2} its request taken in the same dt, {:.2} to a depot with nothing for it",
+        b.empty_taken / n,
+        b.empty_chosen / n
     );
     println!(
         "  out of view, passing one in view  {:.2}",
@@ -151,6 +192,10 @@ fn main() -> Result<(), String> {
         b.exploring / n,
         b.exploring_for_nothing / n,
         b.exploring_paid / n
+    );
+    println!(
+        "  empty-trip penalties paid (arrived before the end)  {:.2}",
+        b.penalties_paid / n
     );
     println!(
         "  trips for nothing went   {:.2} of the way to the farthest depot out of view",

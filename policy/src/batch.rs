@@ -42,7 +42,9 @@ pub const FEATURES: [usize; 3] = [5, 4, 4];
 /// type's features ([`GraphBatch::ego_features`]).
 pub const EGO_WIDTHS: [usize; 3] = [5, 4, 5];
 
-/// A request's place in its depot's queue is divided by this (SPEC's p_max).
+/// A request's place in its depot's queue is divided by this: SPEC's p_max.
+/// A config with longer queues gives places past 1, beyond what the shipped
+/// models trained on.
 const QUEUE_SCALE: f32 = 5.0;
 
 /// Logit added where a dense relation has no edge: far below any real logit,

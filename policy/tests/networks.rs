@@ -57,8 +57,8 @@ fn probs_of(net: &PolicyNet, obs: &[ObsReader<'_>], dev: &Device) -> (Vec<f32>, 
     (lp.iter().map(|l| l.exp()).collect(), v, nd)
 }
 
-/// SPEC's four networks: what is said of them holds exactly (equivariance
-/// over every node, the recorded outputs).
+/// SPEC's four networks: equivariant over every node (the `-dself` and
+/// `-ego` ones tell the ego, node 0, apart and read the payloads' order).
 fn spec_archs() -> [Architecture; 4] {
     [
         Architecture::EncDec,
@@ -588,7 +588,7 @@ fn outputs_match_the_recorded_ones() {
     let bufs = observations("table1-row2", 32, |_| {});
     let obs = readers(&bufs);
     let mut lines = Vec::new();
-    for arch in spec_archs() {
+    for arch in Architecture::ALL {
         let net = PolicyNet::new(arch, &dev).map(&mut FixedWeights(0));
         let (p, v, _) = probs_of(&net, &obs, &dev);
         lines.extend(p.iter().chain(&v).map(|x| format!("{} {x}", arch.name())));
@@ -924,40 +924,72 @@ fn a_new_network_has_drawn_all_its_weights() {
 /// The `-ego` networks' inputs say what the world would do: for every depot
 /// in view, the payload flagged as the ego's is the request the world
 /// assigns when the ego chooses that depot; offsets and distances are the
-/// ego's.
+/// ego's. Each dt's deciders share one padded batch, as in a worker.
 #[test]
 fn ego_inputs_name_the_request_the_world_would_assign() {
     let cfg = Config::preset("table1-row2").unwrap();
     let mut w = World::new(cfg.clone());
     let mut scratch = ObsScratch::default();
     let dev = Device::flex();
-    let (mut checked, mut without) = (0, 0);
+    let widths = policy::batch::EGO_WIDTHS;
+    let near = |a: f32, b: f32| (a - b).abs() < 1e-6;
+    let (mut checked, mut without, mut shared) = (0, 0, 0);
     for episode in 0..3 {
         w.reset(11, episode, 0);
         while let Some(d) = w.next_deciders() {
             let deciders = d.to_vec();
-            for &v in &deciders {
-                let mut buf = ObsBuffer::new(layout_for(&cfg));
-                let mut wr = buf.writer();
-                w.observe(v, &mut wr, &mut scratch);
-                let o = buf.reader().unwrap();
-                let batch = GraphBatch::from_observations(&[o], &dev);
-                let rows = |t: usize| -> Vec<f32> {
-                    batch.ego_features[t]
-                        .clone()
-                        .into_data()
-                        .try_to_vec()
-                        .unwrap()
-                };
-                let [ev, ed, ep] = [rows(0), rows(1), rows(2)];
-                let widths = policy::batch::EGO_WIDTHS;
+            let bufs: Vec<ObsBuffer> = deciders
+                .iter()
+                .map(|&v| {
+                    let mut buf = ObsBuffer::new(layout_for(&cfg));
+                    let mut wr = buf.writer();
+                    w.observe(v, &mut wr, &mut scratch);
+                    buf
+                })
+                .collect();
+            let obs = readers(&bufs);
+            shared += (obs.len() > 1) as usize;
+            let batch = GraphBatch::from_observations(&obs, &dev);
+            let rows = |t: usize| -> Vec<f32> {
+                batch.ego_features[t]
+                    .clone()
+                    .into_data()
+                    .try_to_vec()
+                    .unwrap()
+            };
+            let [ev, ed, ep] = [rows(0), rows(1), rows(2)];
+            let [nv, nd, np] = batch.nodes;
+            for (b, (o, &v)) in obs.iter().zip(&deciders).enumerate() {
                 let ego = o.vehicle_features()[0];
-                assert!(ev[..widths[0]].iter().all(|&x| x == 0.0), "the ego is at 0");
+                let dist = |x: f32, y: f32| ((x - ego[2]).powi(2) + (y - ego[3]).powi(2)).sqrt();
+                for (i, f) in o.vehicle_features().iter().enumerate() {
+                    let row = &ev[(b * nv + i) * widths[0]..][..widths[0]];
+                    let want = [f[0] - ego[2], f[1] - ego[3], f[2] - ego[2], f[3] - ego[3]];
+                    assert!(
+                        row[..4].iter().zip(want).all(|(&a, b)| near(a, b)),
+                        "vehicle {i}: {row:?}"
+                    );
+                    assert!(near(row[4], dist(f[2], f[3])));
+                }
+                let depot_rows = &ed[b * nd * widths[1]..][..nd * widths[1]];
                 for (d, f) in o.depot_features().iter().enumerate() {
-                    let row = &ed[d * widths[1]..][..widths[1]];
-                    let dist = ((f[0] - ego[2]).powi(2) + (f[1] - ego[3]).powi(2)).sqrt();
-                    assert!((row[2] - dist).abs() < 1e-6);
+                    let row = &depot_rows[d * widths[1]..][..widths[1]];
+                    assert!(near(row[0], f[0] - ego[2]) && near(row[1], f[1] - ego[3]));
+                    assert!(near(row[2], dist(f[0], f[1])));
                     assert_eq!(row[3], o.depot_in_view()[d] as f32);
+                }
+                let payload_rows = &ep[b * np * widths[2]..][..np * widths[2]];
+                for e in o.has() {
+                    let (p, f) = (
+                        &payload_rows[e.src as usize * widths[2]..][..widths[2]],
+                        o.payload_features()[e.src as usize],
+                    );
+                    let depot = o.depot_features()[e.dst as usize];
+                    let trip = ((f[1] - depot[0]).powi(2) + (f[2] - depot[1]).powi(2)).sqrt();
+                    assert!(near(p[0], dist(depot[0], depot[1])) && near(p[1], trip));
+                    assert_eq!(p[2], (f[3] <= ego[4]) as u8 as f32, "the ego can carry it");
+                }
+                for d in 0..o.depot_features().len() {
                     if o.depot_in_view()[d] == 0 {
                         continue;
                     }
@@ -965,7 +997,8 @@ fn ego_inputs_name_the_request_the_world_would_assign() {
                         .has()
                         .iter()
                         .filter(|e| {
-                            e.dst as usize == d && ep[e.src as usize * widths[2] + 3] == 1.0
+                            e.dst as usize == d
+                                && payload_rows[e.src as usize * widths[2] + 3] == 1.0
                         })
                         .map(|e| e.src as usize)
                         .collect();
@@ -981,15 +1014,16 @@ fn ego_inputs_name_the_request_the_world_would_assign() {
                         Some(req) => {
                             assert_eq!(flagged.len(), 1, "one request is the ego's at depot {d}");
                             assert_eq!(o.payload_ids()[flagged[0]], req.id);
-                            let p = &ep[flagged[0] * widths[2]..][..widths[2]];
-                            assert_eq!(p[2], 1.0, "the ego can carry it");
                             // Its place: the depot's requests written before it.
                             let before = o
                                 .has()
                                 .iter()
                                 .filter(|e| e.dst as usize == d && (e.src as usize) < flagged[0])
                                 .count();
-                            assert_eq!(p[4], before as f32 / 5.0);
+                            assert_eq!(
+                                payload_rows[flagged[0] * widths[2] + 4],
+                                before as f32 / 5.0
+                            );
                             checked += 1;
                         }
                         None => {
@@ -1008,7 +1042,7 @@ fn ego_inputs_name_the_request_the_world_would_assign() {
         }
     }
     assert!(
-        checked > 100 && without > 100,
-        "{checked} with a request, {without} without"
+        checked > 100 && without > 100 && shared > 10,
+        "{checked} with a request, {without} without, {shared} shared batches"
     );
 }
