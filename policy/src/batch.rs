@@ -185,24 +185,26 @@ impl GraphBatch {
         let nd = max(&|o| o.header().n_depots as usize);
         let np = max(&|o| o.header().n_payloads as usize);
         let n = [nv, nd, np];
-        let widths = FEATURES;
-        let mut feats: [Vec<f32>; 3] = [0, 1, 2].map(|t| vec![0.0; bsz * n[t] * widths[t]]);
+        let mut feats: [Vec<f32>; 3] = [0, 1, 2].map(|t| vec![0.0; bsz * n[t] * FEATURES[t]]);
         let mut present: [Vec<f32>; 3] = [0, 1, 2].map(|t| vec![0.0; bsz * n[t]]);
         let mut mask = vec![0.0; bsz * nd];
         let mut ego_feats: [Vec<f32>; 3] = [0, 1, 2].map(|t| vec![0.0; bsz * n[t] * EGO_WIDTHS[t]]);
         for (b, o) in obs.iter().enumerate() {
             ego_inputs(o, b, n, &mut ego_feats);
             for (i, f) in o.vehicle_features().iter().enumerate() {
-                feats[VEHICLE][(b * nv + i) * 5..][..5].copy_from_slice(f);
+                let w = FEATURES[VEHICLE];
+                feats[VEHICLE][(b * nv + i) * w..][..w].copy_from_slice(f);
                 present[VEHICLE][b * nv + i] = 1.0;
             }
             for (i, f) in o.depot_features().iter().enumerate() {
-                feats[DEPOT][(b * nd + i) * 4..][..4].copy_from_slice(f);
+                let w = FEATURES[DEPOT];
+                feats[DEPOT][(b * nd + i) * w..][..w].copy_from_slice(f);
                 present[DEPOT][b * nd + i] = 1.0;
                 mask[b * nd + i] = o.action_mask()[i] as f32;
             }
             for (i, f) in o.payload_features().iter().enumerate() {
-                feats[PAYLOAD][(b * np + i) * 4..][..4].copy_from_slice(f);
+                let w = FEATURES[PAYLOAD];
+                feats[PAYLOAD][(b * np + i) * w..][..w].copy_from_slice(f);
                 present[PAYLOAD][b * np + i] = 1.0;
             }
         }
@@ -306,7 +308,11 @@ impl GraphBatch {
         GraphBatch {
             size: bsz,
             nodes: n,
-            features: [t3(fv, nv, 5), t3(fd, nd, 4), t3(fp, np, 4)],
+            features: [
+                t3(fv, nv, FEATURES[VEHICLE]),
+                t3(fd, nd, FEATURES[DEPOT]),
+                t3(fp, np, FEATURES[PAYLOAD]),
+            ],
             present: [t2(pv, nv), t2(pd, nd), t2(pp, np)],
             ego_features: [
                 t3(ev, nv, EGO_WIDTHS[VEHICLE]),

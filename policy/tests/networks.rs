@@ -29,12 +29,7 @@ fn observations(preset: &str, n: usize, configure: impl Fn(&mut Config)) -> Vec<
                 w.observe(v, &mut wr, &mut scratch);
                 out.push(b);
             }
-            let t = w.time();
-            let acts: Vec<_> = d
-                .iter()
-                .map(|&v| (v, Decision::Depot(((v + t) % cfg.world.depots) as u16)))
-                .collect();
-            w.apply(&acts).unwrap();
+            play_on(&mut w, &d);
             if out.len() >= n {
                 break;
             }
@@ -42,6 +37,17 @@ fn observations(preset: &str, n: usize, configure: impl Fn(&mut Config)) -> Vec<
     }
     out.truncate(n);
     out
+}
+
+/// Sends each decider to a depot that varies with it and the time (no
+/// policy: the observations are what matters).
+fn play_on(w: &mut World, deciders: &[u32]) {
+    let (t, depots) = (w.time(), w.config().world.depots);
+    let acts: Vec<_> = deciders
+        .iter()
+        .map(|&v| (v, Decision::Depot(((v + t) % depots) as u16)))
+        .collect();
+    w.apply(&acts).unwrap();
 }
 
 fn readers(bufs: &[ObsBuffer]) -> Vec<ObsReader<'_>> {
@@ -1033,12 +1039,7 @@ fn ego_inputs_name_the_request_the_world_would_assign() {
                     }
                 }
             }
-            let t = w.time();
-            let acts: Vec<_> = deciders
-                .iter()
-                .map(|&v| (v, Decision::Depot(((v + t) % cfg.world.depots) as u16)))
-                .collect();
-            w.apply(&acts).unwrap();
+            play_on(&mut w, &deciders);
         }
     }
     assert!(

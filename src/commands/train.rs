@@ -178,16 +178,13 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
     }
     // Only what this run evaluated and wrote (eval_every = 0 writes no best).
     let best = result["best_eval_fleet_reward"].as_f64();
-    match best {
-        Some(b) => println!(
-            "last window reward {:.1}; best evaluation {b:.1}",
-            f("last_fleet_reward")
-        ),
-        None => println!(
-            "last window reward {:.1}; no evaluation (eval_every = 0)",
-            f("last_fleet_reward")
-        ),
-    }
+    let evaluation = best.map_or("no evaluation (eval_every = 0)".to_string(), |b| {
+        format!("best evaluation {b:.1}")
+    });
+    println!(
+        "last window reward {:.1}; {evaluation}",
+        f("last_fleet_reward")
+    );
     let checkpoints = if config.checkpoint_every > 0 {
         ", checkpoints/"
     } else {
