@@ -678,3 +678,78 @@ fn reproduce_quick_writes_the_report_and_every_figure() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// examples/reward-breakdown's per-episode means (`--json`), 12 episodes.
+fn breakdown(args: &[&str]) -> serde_json::Value {
+    let bin = std::path::Path::new(env!("CARGO_BIN_EXE_skyfleet"));
+    let path = bin.parent().unwrap().join("examples/reward-breakdown");
+    assert!(
+        path.is_file(),
+        "build the examples first: {} is missing",
+        path.display()
+    );
+    let out = Command::new(path)
+        .args(args)
+        .args(["--episodes", "12", "--json"])
+        .output()
+        .expect("reward-breakdown runs");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("one JSON object")
+}
+
+/// The probes docs/RESULTS.md reads its bounds from do what they say: the
+/// masked ODLA never waits and flies its forced trips as far as it can,
+/// which costs it reward against ODLA; `--explore` changes only the trips
+/// made with nothing in view (stay: waits instead; farthest: reach 1).
+#[test]
+fn reward_breakdown_probes_change_only_what_they_name() {
+    let f = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap();
+    let odla = breakdown(&["--policy", "odla"]);
+    let masked = breakdown(&["--policy", "odla-masked"]);
+    assert!(
+        f(&odla, "waits") > 1.0 && f(&masked, "waits") == 0.0,
+        "{masked}"
+    );
+    assert!(f(&masked, "exploring_for_nothing") > 1.0, "{masked}");
+    assert_eq!(f(&masked, "reach_for_nothing"), 1.0);
+    assert!(f(&masked, "fleet_reward") < f(&odla, "fleet_reward"));
+    assert_eq!(
+        f(&masked, "deliveries"),
+        f(&odla, "deliveries"),
+        "{masked} {odla}"
+    );
+
+    let greedy = breakdown(&["--policy", "greedy"]);
+    let far = breakdown(&["--policy", "greedy", "--explore", "farthest"]);
+    let stay = breakdown(&["--policy", "greedy", "--explore", "stay"]);
+    let oracle = breakdown(&["--policy", "greedy", "--explore", "oracle"]);
+    // Greedy explores the nearest depot out of view; the probe the farthest.
+    assert!(f(&greedy, "reach_for_nothing") < 0.9, "{greedy}");
+    assert_eq!(f(&far, "reach_for_nothing"), 1.0);
+    assert!(
+        f(&greedy, "waits") < 2.0 && f(&stay, "waits") > 20.0,
+        "{stay}"
+    );
+    assert!(
+        f(&stay, "exploring") < f(&greedy, "exploring") / 2.0,
+        "{stay}"
+    );
+    // The oracle's empty trips out of view are almost all for nothing.
+    let astray = |v: &serde_json::Value| f(v, "exploring") - f(v, "exploring_for_nothing");
+    assert!(astray(&oracle) < astray(&far) / 4.0, "{oracle} {far}");
+    let refused = Command::new(
+        std::path::Path::new(env!("CARGO_BIN_EXE_skyfleet"))
+            .parent()
+            .unwrap()
+            .join("examples/reward-breakdown"),
+    )
+    .args(["--policy", "odla", "--explore", "stay", "--episodes", "1"])
+    .output()
+    .unwrap();
+    assert!(!refused.status.success());
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("POSG"));
+}

@@ -4,18 +4,51 @@
 //!
 //! cargo run --release --example reward-breakdown -- --preset train-oneshot \
 //!     --policy hetgat-encdec-masked-ego --weights models/hetgat-encdec-masked-ego.bpk
+//!
+//! Two kinds of probe measure what a policy could reach (docs/RESULTS.md):
+//! - `--policy odla-masked`, a reference, not a policy: ODLA (full state),
+//!   except that a vehicle it leaves unassigned must choose as a masked POSG
+//!   vehicle must. It cannot wait: its own depot is masked unless something
+//!   there is for it, and choosing it then takes that request. So it flies
+//!   to the farthest unmasked depot that holds nothing for it (the latest
+//!   arrival, the likeliest to come after a one-shot episode's end). What
+//!   that costs ODLA is what SPEC's mask costs a fleet that knew every queue.
+//! - `--explore RULE` keeps a POSG policy's choices except where nothing in
+//!   view is for the vehicle (the mask leaves it only depots out of view),
+//!   and there chooses by RULE instead.
 
-use clap::Parser;
+use clap::{Parser, ValueEnum};
 use policy::{ActionRule, PolicyName};
+use serde::Serialize;
 use shm_schemas::ObsBuffer;
-use world::Config;
+use world::baselines::Odla;
 use world::eval::Runner;
 use world::observation::{ObsScratch, layout_for};
+use world::{Config, Controller, Decision, World, decision_key};
+
+/// What a probed vehicle with nothing for it in view does instead.
+#[derive(Clone, Copy, PartialEq, clap::ValueEnum)]
+enum Explore {
+    /// The farthest depot out of view.
+    Farthest,
+    /// The out-of-view depot with the highest rate (ties: the farthest).
+    Rate,
+    /// The out-of-view depot farthest from every other vehicle's leg end
+    /// (the least likely to have been emptied); ties: the farthest from it.
+    Lonely,
+    /// Stay at its own depot: the unmasked action space's free wait (at a
+    /// client, where there is none, the farthest depot out of view).
+    Stay,
+    /// A bound no POSG policy reaches: the out-of-view depot whose request
+    /// for it pays it most, read from the world's queues; else the farthest.
+    Oracle,
+}
 
 #[derive(Parser)]
 struct Args {
     #[arg(long, default_value = "train-oneshot")]
     preset: String,
+    /// A policy `skyfleet eval` knows, or `odla-masked`.
     #[arg(long, default_value = "greedy")]
     policy: String,
     #[arg(long)]
@@ -26,10 +59,16 @@ struct Args {
     seed: u64,
     #[arg(long, value_enum, default_value_t = ActionRule::Sample)]
     actions: ActionRule,
+    /// Override a POSG policy's choice where nothing in view is for it.
+    #[arg(long, value_enum)]
+    explore: Option<Explore>,
+    /// Print the per-episode means as one JSON object.
+    #[arg(long)]
+    json: bool,
 }
 
-/// Per-episode sums.
-#[derive(Default)]
+/// Sums over the episodes (per-episode means when printed).
+#[derive(Default, Serialize)]
 struct Breakdown {
     fleet_reward: f64,
     deliveries: f64,
@@ -54,8 +93,12 @@ struct Breakdown {
     /// Every empty trip whose penalty was paid (arrived before the end).
     penalties_paid: f64,
     /// Summed over the trips for nothing: the chosen depot's distance over
-    /// the farthest out-of-view depot's (1: as far as it could go).
+    /// the farthest out-of-view depot's (1: as far as it could go); a mean
+    /// over those trips when printed.
     reach_for_nothing: f64,
+    /// `odla-masked`: unassigned vehicles with no unmasked depot free of
+    /// others' requests, left to wait (in the reference's favour).
+    left_waiting: f64,
 }
 
 /// What a decider saw before anyone moved.
@@ -65,14 +108,179 @@ struct Seen {
     mask: Vec<u8>,
     one_in_view: bool,
     anywhere: bool,
+    /// From the vehicle to each depot.
     dist: Vec<f64>,
+}
+
+impl Seen {
+    fn new(world: &mut World, v: u32, buf: &mut ObsBuffer, scratch: &mut ObsScratch) -> Seen {
+        let mut w = buf.writer();
+        world.observe(v, &mut w, scratch);
+        let o = buf.reader_trusted().expect("the world writes valid blocks");
+        let in_view = o.depot_in_view().to_vec();
+        let mask = o.action_mask().to_vec();
+        let one_in_view = (0..in_view.len()).any(|d| in_view[d] == 1 && mask[d] == 1);
+        let vehicle = &world.vehicles()[v as usize];
+        let anywhere = world
+            .depots()
+            .iter()
+            .any(|d| d.queue.iter().any(|r| r.size <= vehicle.capacity));
+        let at = world.nodes()[vehicle.node as usize];
+        // Depots are the first nodes (their ids index both).
+        let dist = (0..in_view.len())
+            .map(|d| at.dist(world.nodes()[d]))
+            .collect();
+        Seen {
+            node: vehicle.node,
+            in_view,
+            mask,
+            one_in_view,
+            anywhere,
+            dist,
+        }
+    }
+
+    /// The depot out of view that is largest by `key`, ties to the lower id.
+    fn out_of_view_by(&self, key: impl Fn(usize) -> (f64, f64)) -> Option<u16> {
+        (0..self.dist.len())
+            .filter(|&d| self.in_view[d] == 0)
+            .max_by(|&x, &y| key(x).partial_cmp(&key(y)).unwrap().then(y.cmp(&x)))
+            .map(|d| d as u16)
+    }
+
+    /// `rule`'s depot for vehicle `v`, where nothing in view is for it.
+    fn explore(&self, rule: Explore, world: &World, v: u32) -> Option<u16> {
+        let farthest = || self.out_of_view_by(|d| (self.dist[d], 0.0));
+        match rule {
+            Explore::Farthest => farthest(),
+            Explore::Rate => self.out_of_view_by(|d| (world.depots()[d].lambda, self.dist[d])),
+            Explore::Lonely => {
+                let nodes = world.nodes();
+                let others: Vec<_> = (0..world.vehicles().len())
+                    .filter(|&u| u != v as usize)
+                    .map(|u| world.leg_ends(u).1)
+                    .collect();
+                let lonely = |d: usize| {
+                    others
+                        .iter()
+                        .map(|p| p.dist(nodes[d]))
+                        .fold(f64::INFINITY, f64::min)
+                };
+                self.out_of_view_by(|d| (lonely(d), self.dist[d]))
+            }
+            Explore::Stay if (self.node as usize) < self.dist.len() => Some(self.node),
+            Explore::Stay => farthest(),
+            Explore::Oracle => {
+                let cap = world.vehicles()[v as usize].capacity;
+                let pays = |d: usize| {
+                    let r = world.depots()[d].queue.iter().find(|r| r.size <= cap)?;
+                    Some(world.assignment_reward(v as usize, r))
+                };
+                (0..self.dist.len())
+                    .filter(|&d| self.in_view[d] == 0 && pays(d).is_some())
+                    .max_by(|&x, &y| pays(x).partial_cmp(&pays(y)).unwrap().then(y.cmp(&x)))
+                    .map(|d| d as u16)
+                    .or_else(farthest)
+            }
+        }
+    }
+}
+
+/// `odla-masked`'s decisions for this dt (see the head of this file).
+fn odla_masked(
+    world: &mut World,
+    odla: &mut Odla,
+    buf: &mut ObsBuffer,
+    scratch: &mut ObsScratch,
+    decisions: &mut Vec<(u32, Decision)>,
+    left_waiting: &mut f64,
+) {
+    odla.plan(world, decisions);
+    for (v, decision) in decisions.iter_mut() {
+        if !matches!(decision, Decision::Wait) {
+            continue;
+        }
+        let mut w = buf.writer();
+        world.observe(*v, &mut w, scratch);
+        let o = buf.reader_trusted().expect("the world writes valid blocks");
+        let vehicle = &world.vehicles()[*v as usize];
+        let nodes = world.nodes();
+        let at = nodes[vehicle.node as usize];
+        let farthest = (0..world.depots().len())
+            .filter(|&d| o.action_mask()[d] == 1)
+            .filter(|&d| {
+                world.depots()[d]
+                    .queue
+                    .iter()
+                    .all(|r| r.size > vehicle.capacity)
+            })
+            .max_by(|&a, &b| {
+                at.dist(nodes[a])
+                    .total_cmp(&at.dist(nodes[b]))
+                    .then(b.cmp(&a))
+            });
+        match farthest {
+            Some(d) => *decision = Decision::Depot(d as u16),
+            None => *left_waiting += 1.0,
+        }
+    }
+}
+
+/// A POSG policy's decisions for this dt, with `rule` where nothing in view
+/// is for the vehicle. Draws are keyed as in `skyfleet eval`.
+#[allow(clippy::too_many_arguments)]
+fn probed(
+    world: &mut World,
+    policy: &mut dyn world::Policy,
+    rule: Explore,
+    seed: u64,
+    deciders: &[u32],
+    seen: &[Seen],
+    scratch: &mut ObsScratch,
+    decisions: &mut Vec<(u32, Decision)>,
+) {
+    let layout = layout_for(world.config());
+    let mut bufs = Vec::new();
+    let mut draws = Vec::new();
+    for &v in deciders {
+        let mut buf = ObsBuffer::new(layout);
+        let mut w = buf.writer();
+        world.observe(v, &mut w, scratch);
+        bufs.push(buf);
+        let decision = world.vehicles()[v as usize].decisions;
+        draws.push(decision_key(seed, world.episode(), v, decision));
+    }
+    let readers: Vec<_> = bufs
+        .iter()
+        .map(|b| b.reader_trusted().expect("the world writes valid blocks"))
+        .collect();
+    let mut choices = Vec::new();
+    policy.act_batch(&readers, &draws, &mut choices);
+    decisions.clear();
+    for ((&v, c), seen) in deciders.iter().zip(&choices).zip(seen) {
+        let depot = if seen.one_in_view {
+            c.depot
+        } else {
+            seen.explore(rule, world, v).unwrap_or(c.depot)
+        };
+        decisions.push((v, Decision::Depot(depot)));
+    }
 }
 
 fn main() -> Result<(), String> {
     let a = Args::parse();
     let cfg = Config::preset(&a.preset).map_err(|e| e.to_string())?;
-    let name = PolicyName::from_name(&a.policy).ok_or(format!("unknown policy {}", a.policy))?;
+    let masked_odla = a.policy == "odla-masked";
+    let name = if masked_odla {
+        PolicyName::Odla
+    } else {
+        PolicyName::from_name(&a.policy).ok_or(format!("unknown policy {}", a.policy))?
+    };
     let mut controller = name.controller(a.weights.as_deref(), "cpu", 0, a.actions)?;
+    if a.explore.is_some() && !matches!(controller, Controller::Posg(_)) {
+        return Err("--explore probes a POSG policy, not a planner".into());
+    }
+    let (mut odla, mut decisions) = (Odla::default(), Vec::new());
     let mut runner = Runner::new(&cfg, a.seed);
     let mut buf = ObsBuffer::new(layout_for(&cfg));
     let mut scratch = ObsScratch::default();
@@ -83,38 +291,39 @@ fn main() -> Result<(), String> {
         let mut paid_at = Vec::new();
         while runner.world.next_deciders().is_some() {
             let deciders = runner.world.deciders().to_vec();
-            // What each decider sees before anyone moves.
             let seen: Vec<Seen> = deciders
                 .iter()
-                .map(|&v| {
-                    let mut w = buf.writer();
-                    runner.world.observe(v, &mut w, &mut scratch);
-                    let o = buf.reader_trusted().expect("the world writes valid blocks");
-                    let in_view = o.depot_in_view().to_vec();
-                    let mask = o.action_mask().to_vec();
-                    let one_in_view = (0..in_view.len()).any(|d| in_view[d] == 1 && mask[d] == 1);
-                    let vehicle = &runner.world.vehicles()[v as usize];
-                    let anywhere = runner
-                        .world
-                        .depots()
-                        .iter()
-                        .any(|d| d.queue.iter().any(|r| r.size <= vehicle.capacity));
-                    let at = runner.world.nodes()[vehicle.node as usize];
-                    // Depots are the first nodes (their ids index both).
-                    let dist = (0..in_view.len())
-                        .map(|d| at.dist(runner.world.nodes()[d]))
-                        .collect();
-                    Seen {
-                        node: vehicle.node,
-                        in_view,
-                        mask,
-                        one_in_view,
-                        anywhere,
-                        dist,
-                    }
-                })
+                .map(|&v| Seen::new(&mut runner.world, v, &mut buf, &mut scratch))
                 .collect();
-            runner.decide(&mut controller);
+            match (&mut controller, a.explore) {
+                _ if masked_odla => {
+                    let w = &mut runner.world;
+                    odla_masked(
+                        w,
+                        &mut odla,
+                        &mut buf,
+                        &mut scratch,
+                        &mut decisions,
+                        &mut b.left_waiting,
+                    );
+                    runner.world.apply(&decisions).map_err(|e| e.to_string())?;
+                }
+                (Controller::Posg(policy), Some(rule)) => {
+                    let w = &mut runner.world;
+                    probed(
+                        w,
+                        policy.as_mut(),
+                        rule,
+                        a.seed,
+                        &deciders,
+                        &seen,
+                        &mut scratch,
+                        &mut decisions,
+                    );
+                    runner.world.apply(&decisions).map_err(|e| e.to_string())?;
+                }
+                _ => runner.decide(&mut controller),
+            }
             for (&v, seen) in deciders.iter().zip(&seen) {
                 let vehicle = &runner.world.vehicles()[v as usize];
                 let Some(pending) = &vehicle.pending else {
@@ -165,41 +374,78 @@ fn main() -> Result<(), String> {
         b.penalties_paid += paid(&mut paid_at);
         b.fleet_reward += runner.world.stats().fleet_reward;
     }
-    let n = a.episodes.max(1) as f64;
+    print(&a, per_episode(b, a.episodes));
+    Ok(())
+}
+
+/// Every sum over the episodes as a mean per episode (reach: per trip).
+fn per_episode(b: Breakdown, episodes: u64) -> Breakdown {
+    let n = episodes.max(1) as f64;
+    let reach = b.reach_for_nothing / b.exploring_for_nothing.max(1.0);
+    Breakdown {
+        fleet_reward: b.fleet_reward / n,
+        deliveries: b.deliveries / n,
+        payoff: b.payoff / n,
+        approach_cost: b.approach_cost / n,
+        waits: b.waits / n,
+        empty_taken: b.empty_taken / n,
+        empty_chosen: b.empty_chosen / n,
+        empty_passing_one_in_view: b.empty_passing_one_in_view / n,
+        exploring: b.exploring / n,
+        exploring_for_nothing: b.exploring_for_nothing / n,
+        exploring_paid: b.exploring_paid / n,
+        penalties_paid: b.penalties_paid / n,
+        reach_for_nothing: reach,
+        left_waiting: b.left_waiting / n,
+    }
+}
+
+fn print(a: &Args, b: Breakdown) {
+    if a.json {
+        println!("{}", serde_json::to_string(&b).expect("numbers serialise"));
+        return;
+    }
+    let probe = match a.explore {
+        Some(rule) => format!(
+            " (--explore {})",
+            rule.to_possible_value().unwrap().get_name()
+        ),
+        None => String::new(),
+    };
     println!(
-        "{} on {}, {} episodes from seed {}, per episode:",
+        "{}{probe} on {}, {} episodes from seed {}, per episode:",
         a.policy, a.preset, a.episodes, a.seed
     );
-    println!("  fleet reward            {:.1}", b.fleet_reward / n);
+    println!("  fleet reward            {:.1}", b.fleet_reward);
     println!(
         "  deliveries              {:.2} (payoff {:.1}, approach cost {:.1})",
-        b.deliveries / n,
-        b.payoff / n,
-        b.approach_cost / n
+        b.deliveries, b.payoff, b.approach_cost
     );
-    println!("  waits                   {:.2}", b.waits / n);
+    println!("  waits                   {:.2}", b.waits);
     println!(
         "  empty trips in view     {:.2} its request taken in the same dt, {:.2} to a depot with nothing for it",
-        b.empty_taken / n,
-        b.empty_chosen / n
+        b.empty_taken, b.empty_chosen
     );
     println!(
         "  out of view, passing one in view  {:.2}",
-        b.empty_passing_one_in_view / n
+        b.empty_passing_one_in_view
     );
     println!(
         "  exploring (nothing in view)       {:.2}: {:.2} with nothing for it anywhere, {:.2} arrived before the end (paid)",
-        b.exploring / n,
-        b.exploring_for_nothing / n,
-        b.exploring_paid / n
+        b.exploring, b.exploring_for_nothing, b.exploring_paid
     );
     println!(
         "  empty-trip penalties paid (arrived before the end)  {:.2}",
-        b.penalties_paid / n
+        b.penalties_paid
     );
     println!(
         "  trips for nothing went   {:.2} of the way to the farthest depot out of view",
-        b.reach_for_nothing / b.exploring_for_nothing.max(1.0)
+        b.reach_for_nothing
     );
-    Ok(())
+    if a.policy == "odla-masked" {
+        println!(
+            "  left waiting (no unmasked depot free of others' requests)  {:.2}",
+            b.left_waiting
+        );
+    }
 }
