@@ -96,15 +96,23 @@ fn a_short_training_run_learns_and_accounts_for_every_sample() {
     assert!(out_dir.join("mine.txt").exists());
     // Nothing lost, everything counted: published = used + dropped.
     let dropped = &r["dropped"];
-    let dropped_total: u64 = ["no_action", "stale_version", "no_successor", "unreadable"]
-        .iter()
-        .map(|k| dropped[*k].as_u64().unwrap())
-        .sum();
+    let reasons = [
+        "no_action",
+        "stale_version",
+        "no_successor",
+        "unreadable",
+        "bad_depot",
+    ];
+    let dropped_total: u64 = reasons.iter().map(|k| dropped[*k].as_u64().unwrap()).sum();
     let published = r["published"].as_u64().unwrap();
     let used = r["used"].as_u64().unwrap();
     assert_eq!(r["not_received"], 0, "{r}");
     assert_eq!(published, used + dropped_total, "{r}");
     assert_eq!(dropped["no_action"], 0, "no fallback in an honest run: {r}");
+    assert_eq!(
+        dropped["bad_depot"], 0,
+        "the project's workers name real depots: {r}"
+    );
     assert_eq!(
         dropped["stale_version"], 0,
         "synchronous: every decision of update k is version k: {r}"

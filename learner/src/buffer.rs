@@ -34,8 +34,10 @@ pub struct Sample {
     pub key: DecisionKey,
     pub block: Block,
     pub depot: u32,
+    /// log pi(depot) under the acting version, as the learner computes it.
     pub log_prob: f32,
-    /// The acting critic's output (normalised when value normalisation is on).
+    /// The acting version's critic output, as the learner computes it
+    /// (normalised when value normalisation is on).
     pub value: f32,
     pub reward: f32,
     pub advantage: f32,
@@ -54,17 +56,22 @@ pub struct Dropped {
     pub no_successor: u64,
     /// Blocks that did not read as observations.
     pub unreadable: u64,
+    /// The record names a depot its world does not have: the daemon refused
+    /// it and played the fallback, so the record is not what was played.
+    #[serde(default)]
+    pub bad_depot: u64,
 }
 
 impl Dropped {
     pub fn total(&self) -> u64 {
-        self.no_action + self.stale_version + self.no_successor + self.unreadable
+        self.no_action + self.stale_version + self.no_successor + self.unreadable + self.bad_depot
     }
     pub fn add(&mut self, o: &Dropped) {
         self.no_action += o.no_action;
         self.stale_version += o.stale_version;
         self.no_successor += o.no_successor;
         self.unreadable += o.unreadable;
+        self.bad_depot += o.bad_depot;
     }
 }
 
@@ -82,7 +89,15 @@ pub struct Batch {
     pub samples: Vec<Sample>,
     pub dropped: Dropped,
     pub episodes: Vec<EpisodeSummary>,
+    /// max |log pi| between what the workers recorded and what the learner
+    /// computed for the same decisions: rounding only (a worker pads its
+    /// batches as they come), or a worker that runs another network.
+    pub acting_log_prob_gap: f64,
 }
+
+/// What the learner computes for one block: the log-probability of the
+/// depot asked for (0 where none is) and the critic's output.
+pub type Evaluated = (f32, f32);
 
 impl WindowData {
     /// The episodes that ended in the window, in index order.
@@ -99,16 +114,20 @@ impl WindowData {
         by.into_values().collect()
     }
 
-    /// Joins the window into samples. `values_of` gives the critic's output
-    /// for blocks whose value no action record carries (the boundary and
-    /// actionless successors), in the space of the recorded values.
+    /// Joins the window into samples. `evaluate` runs the acting version
+    /// (the learner's network before the update) on blocks in order, each
+    /// with the depot chosen there if any: every log-probability and value
+    /// the update uses comes from it, not from the action records. So the
+    /// update depends only on what was observed, chosen and earned, never
+    /// on how a worker happened to batch its graphs (padding moves float
+    /// sums in the last bit), and one command trains one model.
     pub fn assemble(
         mut self,
         version: u64,
         gamma: f32,
         lambda: f32,
         norm: Option<&ValueNorm>,
-        values_of: impl FnOnce(&[&Block]) -> Vec<f32>,
+        evaluate: impl FnOnce(&[&Block], &[Option<u32>]) -> Vec<Evaluated>,
     ) -> Batch {
         let mut dropped = Dropped::default();
         let episodes = self.episodes();
@@ -143,6 +162,10 @@ impl WindowData {
                     }
                     Some(a) if a.policy_version as u64 != version => {
                         dropped.stale_version += 1;
+                        false
+                    }
+                    Some(a) if a.depot >= reader(&self.obs[&key]).header().n_depots as u32 => {
+                        dropped.bad_depot += 1;
                         false
                     }
                     Some(_) => true,
@@ -184,12 +207,33 @@ impl WindowData {
                 }
             }
         }
-        let refs: Vec<&Block> = to_value.iter().collect();
-        let computed = if refs.is_empty() {
+        // One pass over every decision of the runs, then the successors, in
+        // the runs' order (episode, vehicle, decision): the same window
+        // gives the same passes.
+        let run_keys: Vec<DecisionKey> = runs.iter().flat_map(|r| r.keys.iter().copied()).collect();
+        let mut refs: Vec<&Block> = run_keys.iter().map(|k| &self.obs[k]).collect();
+        let mut chosen: Vec<Option<u32>> = run_keys
+            .iter()
+            .map(|k| Some(self.actions[k].depot))
+            .collect();
+        refs.extend(to_value.iter());
+        chosen.extend(to_value.iter().map(|_| None));
+        let evaluated = if refs.is_empty() {
             Vec::new()
         } else {
-            values_of(&refs)
+            evaluate(&refs, &chosen)
         };
+        assert_eq!(evaluated.len(), refs.len(), "one evaluation a block");
+        let acting: HashMap<DecisionKey, Evaluated> = run_keys
+            .iter()
+            .copied()
+            .zip(evaluated.iter().copied())
+            .collect();
+        let computed: Vec<f32> = evaluated[run_keys.len()..].iter().map(|e| e.1).collect();
+        let acting_log_prob_gap = acting
+            .iter()
+            .map(|(k, e)| (self.actions[k].log_prob - e.0).abs() as f64)
+            .fold(0.0, f64::max);
         let real = |x: f32| norm.map_or(x, |n| n.denormalize(x));
         let mut samples = Vec::new();
         for mut run in runs {
@@ -203,7 +247,7 @@ impl WindowData {
                     if run.keys.is_empty() {
                         continue;
                     }
-                    let v = self.actions[&k].value;
+                    let v = acting[&k].1;
                     let r = reader(&self.obs[&k]).header().prev_reward;
                     (r, Tail::Recorded(v))
                 }
@@ -220,20 +264,16 @@ impl WindowData {
                 rewards.push(reader(&self.obs[&run.keys[i]]).header().prev_reward);
             }
             rewards.push(last_reward);
-            let values: Vec<f32> = run
-                .keys
-                .iter()
-                .map(|k| real(self.actions[k].value))
-                .collect();
+            let values: Vec<f32> = run.keys.iter().map(|k| real(acting[k].1)).collect();
             let (adv, ret) = gae(&rewards, &values, end, gamma, lambda);
             for (i, key) in run.keys.iter().enumerate() {
-                let a = self.actions[key];
+                let (log_prob, value) = acting[key];
                 samples.push(Sample {
                     key: *key,
                     block: self.obs.remove(key).expect("every run key has its block"),
-                    depot: a.depot,
-                    log_prob: a.log_prob,
-                    value: a.value,
+                    depot: self.actions[key].depot,
+                    log_prob,
+                    value,
                     reward: rewards[i],
                     advantage: adv[i],
                     ret: ret[i],
@@ -244,6 +284,7 @@ impl WindowData {
             samples,
             dropped,
             episodes,
+            acting_log_prob_gap,
         }
     }
 }

@@ -38,10 +38,6 @@ pub struct Terms {
     /// (ratio - 1) - log ratio, the low-variance KL estimate.
     pub approx_kl: f64,
     pub clipped: usize,
-    /// The largest |log ratio|: before the first step of an update it
-    /// measures how far the acting worker's log-probabilities are from the
-    /// learner's recomputation (they should agree).
-    pub max_abs_log_ratio: f64,
 }
 
 impl Terms {
@@ -52,7 +48,6 @@ impl Terms {
         self.entropy += o.entropy;
         self.approx_kl += o.approx_kl;
         self.clipped += o.clipped;
-        self.max_abs_log_ratio = self.max_abs_log_ratio.max(o.max_abs_log_ratio);
     }
 }
 
@@ -112,7 +107,6 @@ pub fn ppo_loss(net: &PolicyNet, part: &Part, c: Coefficients) -> (Tensor<1>, Te
             .iter()
             .filter(|&&l| (l.exp() - 1.0).abs() > c.clip)
             .count(),
-        max_abs_log_ratio: lr.iter().fold(0.0f64, |m, &l| m.max(l.abs() as f64)),
     };
     (loss, terms)
 }

@@ -314,13 +314,14 @@ fn train(args: &Args) -> Result<(), String> {
             gamma,
             lambda,
             ppo.value_norm.as_ref(),
-            |blocks| ppo.values(blocks),
+            |blocks, depots| ppo.evaluate(blocks, depots),
         );
         let collected = t.elapsed().as_secs_f64();
         collect_s += collected;
 
         let t = Instant::now();
-        let stats = policy::in_small_pool(|| ppo.update(&batch.samples));
+        let mut stats = policy::in_small_pool(|| ppo.update(&batch.samples));
+        stats.acting_log_prob_gap = batch.acting_log_prob_gap;
         update_s += t.elapsed().as_secs_f64();
         last = ppo.decisions >= args.decisions;
 

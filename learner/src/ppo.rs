@@ -1,7 +1,7 @@
 //! The update: epochs of shuffled minibatches over one window's samples,
 //! each minibatch's gradient from parts on all cores, clipped, then Adam.
 
-use crate::buffer::{Sample, reader};
+use crate::buffer::{Evaluated, Sample, reader};
 use crate::config::TrainConfig;
 use crate::gae::ValueNorm;
 use crate::loss::{Coefficients, Part, Terms, one_hot, ppo_loss, vector};
@@ -44,8 +44,9 @@ pub struct UpdateStats {
     pub grad_norm: f64,
     /// 1 - Var(returns - values) / Var(returns), before the update.
     pub explained_variance: f64,
-    /// max |log pi_learner - log pi_worker| over the first minibatch, before
-    /// any step: sampling and training must agree about the network.
+    /// max |log pi_learner - log pi_worker| over the window's decisions
+    /// ([`crate::buffer::Batch::acting_log_prob_gap`]): sampling and
+    /// training must agree about the network, up to rounding.
     pub acting_log_prob_gap: f64,
 }
 
@@ -105,13 +106,20 @@ impl Ppo {
         (self.net.valid(), self.device.clone().without_autodiff())
     }
 
-    /// The critic's output for blocks (in the space actions record values in).
-    pub fn values(&self, blocks: &[&Vec<u64>]) -> Vec<f32> {
+    /// For each block, the log-probability of its depot (0 where none is
+    /// given) and the critic's output (in the space actions record values
+    /// in), by the network as it is: [`WindowData::assemble`]'s `evaluate`.
+    ///
+    /// [`WindowData::assemble`]: crate::buffer::WindowData::assemble
+    pub fn evaluate(&self, blocks: &[&Vec<u64>], depots: &[Option<u32>]) -> Vec<Evaluated> {
         let readers: Vec<_> = blocks.iter().map(|b| reader(b)).collect();
         let (net, device) = self.inference();
-        policy::forward_observations(&net, &readers, &device)
-            .iter()
-            .flat_map(|o| o.values.clone())
+        let outputs = policy::forward_observations(&net, &readers, &device);
+        let rows = outputs.iter().flat_map(|o| o.rows());
+        rows.zip(depots)
+            .map(|((log_probs, value), depot)| {
+                (depot.map_or(0.0, |d| log_probs[d as usize]), value)
+            })
             .collect()
     }
 
@@ -218,11 +226,6 @@ impl Ppo {
                     policy::train::minibatch_gradients_with(&self.net, &parts, |net, part| {
                         ppo_loss(net, part, coefs)
                     });
-                if stats.minibatches == 0 {
-                    stats.acting_log_prob_gap = part_terms
-                        .iter()
-                        .fold(0.0, |m, t| m.max(t.max_abs_log_ratio));
-                }
                 part_terms.iter().for_each(|t| terms.add(t));
                 grad_norm +=
                     policy::train::clip_global_norm(&self.net, &mut grads, c.max_grad_norm) as f64;

@@ -276,16 +276,56 @@ fn a_window_joins_rewards_successors_boundaries_and_episode_ends() {
     w.actions.insert((0, 3, 0), record(0, 3, 0, 0.0, 2));
     w.obs.insert((0, 3, 1), block(0, 3, 1, 0.0));
     w.actions.insert((0, 3, 1), record(0, 3, 1, 0.0, 3));
-    let mut asked = 0;
-    let batch = w.assemble(3, 0.9, 0.8, None, |b| {
-        asked = b.len();
-        vec![10.0; b.len()]
+    // Vehicle 4: a record naming a depot its world lacks (the daemon played
+    // the fallback instead).
+    w.obs.insert((0, 4, 0), block(0, 4, 0, 0.0));
+    w.actions.insert(
+        (0, 4, 0),
+        ActionRecord {
+            depot: 999,
+            ..record(0, 4, 0, 0.0, 3)
+        },
+    );
+    // The learner's own pass: log pi = -d / 4 for the chosen depot (records
+    // say -1), values 0.5 + v / 2, and 10 for the boundary.
+    let mut asked = Vec::new();
+    let batch = w.assemble(3, 0.9, 0.8, None, |b, depots| {
+        asked = depots.to_vec();
+        b.iter()
+            .zip(depots)
+            .map(|(b, depot)| {
+                let h = reader(b).header();
+                match depot {
+                    Some(d) => {
+                        assert_eq!(*d, 1, "the recorded depot");
+                        (-(h.decision as f32) / 4.0, 0.5 + h.vehicle as f32 / 2.0)
+                    }
+                    None => (0.0, 10.0),
+                }
+            })
+            .collect()
     });
-    assert_eq!(asked, 1, "only the boundary block needs the critic");
+    // Every decision of the runs (vehicle 3's last too: its value
+    // bootstraps), then the boundary, which has no chosen depot.
+    assert_eq!(
+        asked,
+        [Some(1); 6].into_iter().chain([None]).collect::<Vec<_>>()
+    );
     assert_eq!(batch.dropped.no_action, 1);
     assert_eq!(batch.dropped.stale_version, 1);
     assert_eq!(batch.dropped.no_successor, 1);
+    assert_eq!(batch.dropped.bad_depot, 1);
     assert_eq!(batch.samples.len(), 5);
+    for s in &batch.samples {
+        assert_eq!(
+            s.log_prob,
+            -(s.key.2 as f32) / 4.0,
+            "the learner's, not the record's"
+        );
+        assert_eq!(s.value, 0.5 + s.key.1 as f32 / 2.0);
+    }
+    // |-1 - (-0/4)| for vehicle 1's decision 0 is the largest gap.
+    assert_eq!(batch.acting_log_prob_gap, 1.0);
     assert_eq!(batch.episodes.len(), 1);
     let by = |v: u32| {
         batch
