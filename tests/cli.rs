@@ -701,19 +701,28 @@ fn breakdown(args: &[&str]) -> serde_json::Value {
     serde_json::from_slice(&out.stdout).expect("one JSON object")
 }
 
-/// The probes docs/RESULTS.md reads its bounds from do what they say: the
-/// masked ODLA never waits and flies its forced trips as far as it can,
-/// which costs it reward against ODLA; `--explore` changes only the trips
-/// made with nothing in view (stay: waits instead; farthest: reach 1).
+/// The probes docs/RESULTS.md reads its references from do what they say:
+/// ODLA in the POSG action space stays where it can, in the masked one
+/// never, and both fly their forced trips as far as they can, which costs
+/// reward against ODLA; `--explore` changes only the trips made with
+/// nothing in view (stay: waits instead; farthest: reach 1).
 #[test]
 fn reward_breakdown_probes_change_only_what_they_name() {
     let f = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap();
     let odla = breakdown(&["--policy", "odla"]);
+    let posg = breakdown(&["--policy", "odla-posg"]);
     let masked = breakdown(&["--policy", "odla-masked"]);
     assert!(
         f(&odla, "waits") > 1.0 && f(&masked, "waits") == 0.0,
         "{masked}"
     );
+    assert!(f(&posg, "waits") > 1.0, "{posg}");
+    assert!(
+        f(&posg, "exploring") < f(&masked, "exploring"),
+        "{posg} {masked}"
+    );
+    assert_eq!(f(&posg, "reach_for_nothing"), 1.0);
+    assert!(f(&posg, "fleet_reward") < f(&odla, "fleet_reward"));
     assert!(f(&masked, "exploring_for_nothing") > 1.0, "{masked}");
     assert_eq!(f(&masked, "reach_for_nothing"), 1.0);
     assert!(f(&masked, "fleet_reward") < f(&odla, "fleet_reward"));

@@ -146,6 +146,17 @@ fn a_short_training_run_learns_and_accounts_for_every_sample() {
             .count()
             >= 2
     );
+    // The learner's pass over each window (the log-probabilities it trains
+    // on) agrees with the workers' to rounding: the same network, the
+    // version that acted, not the one after the step.
+    for line in std::fs::read_to_string(out_dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+    {
+        let row: Value = serde_json::from_str(line).unwrap();
+        let gap = row["acting_log_prob_gap"].as_f64().unwrap();
+        assert!(gap < 1e-4, "update {}: acting gap {gap}", row["update"]);
+    }
     // TensorBoard's own reader sees a point per update.
     let seen = tensorboard(
         &out_dir,

@@ -6,13 +6,17 @@
 //!     --policy hetgat-encdec-masked-ego --weights models/hetgat-encdec-masked-ego.bpk
 //!
 //! Two kinds of probe measure what a policy could reach (docs/RESULTS.md):
-//! - `--policy odla-masked`, a reference, not a policy: ODLA (full state),
-//!   except that a vehicle it leaves unassigned must choose as a masked POSG
-//!   vehicle must. It cannot wait: its own depot is masked unless something
-//!   there is for it, and choosing it then takes that request. So it flies
-//!   to the farthest unmasked depot that holds nothing for it (the latest
-//!   arrival, the likeliest to come after a one-shot episode's end). What
-//!   that costs ODLA is what SPEC's mask costs a fleet that knew every queue.
+//! - `--policy odla-posg` and `odla-masked`, references, not policies: ODLA
+//!   (full state), except that a vehicle it leaves unassigned must choose a
+//!   depot as a POSG vehicle must (ODLA's Wait is free anywhere; SPEC's
+//!   free wait is staying at one's own depot with nothing there for one).
+//!   `odla-posg` stays where it can and otherwise flies to the farthest
+//!   depot with nothing for it (the latest arrival, the likeliest to come
+//!   after a one-shot episode's end). `odla-masked` cannot stay: with
+//!   nothing for it in view, its whole view is masked, its own depot too,
+//!   so it flies to the farthest depot out of view. What each costs ODLA is
+//!   what the POSG action space, and then the mask, cost a fleet that knew
+//!   every queue (for these rules: no cheaper rule is claimed).
 //! - `--explore RULE` keeps a POSG policy's choices except where nothing in
 //!   view is for the vehicle (the mask leaves it only depots out of view),
 //!   and there chooses by RULE instead.
@@ -35,12 +39,14 @@ enum Explore {
     Rate,
     /// The out-of-view depot farthest from every other vehicle's leg end
     /// (the least likely to have been emptied); ties: the farthest from it.
+    /// It reads every vehicle's leg from the world, V_v's and the rest.
     Lonely,
     /// Stay at its own depot: the unmasked action space's free wait (at a
     /// client, where there is none, the farthest depot out of view).
     Stay,
-    /// A bound no POSG policy reaches: the out-of-view depot whose request
-    /// for it pays it most, read from the world's queues; else the farthest.
+    /// A reference no POSG policy can play: the out-of-view depot whose
+    /// request for it pays it most, read from the world's queues (another
+    /// decider of the same dt may take it first); else the farthest.
     Oracle,
 }
 
@@ -48,7 +54,7 @@ enum Explore {
 struct Args {
     #[arg(long, default_value = "train-oneshot")]
     preset: String,
-    /// A policy `skyfleet eval` knows, or `odla-masked`.
+    /// A policy `skyfleet eval` knows, `odla-posg` or `odla-masked`.
     #[arg(long, default_value = "greedy")]
     policy: String,
     #[arg(long)]
@@ -96,8 +102,9 @@ struct Breakdown {
     /// the farthest out-of-view depot's (1: as far as it could go); a mean
     /// over those trips when printed.
     reach_for_nothing: f64,
-    /// `odla-masked`: unassigned vehicles with no unmasked depot free of
-    /// others' requests, left to wait (in the reference's favour).
+    /// `odla-posg`/`odla-masked`: unassigned vehicles with no depot they
+    /// may choose free of others' requests, left to wait (in the
+    /// reference's favour).
     left_waiting: f64,
 }
 
@@ -186,9 +193,11 @@ impl Seen {
     }
 }
 
-/// `odla-masked`'s decisions for this dt (see the head of this file).
-fn odla_masked(
+/// `odla-posg`'s or (`masked`) `odla-masked`'s decisions for this dt (see
+/// the head of this file).
+fn odla_as_posg(
     world: &mut World,
+    masked: bool,
     odla: &mut Odla,
     buf: &mut ObsBuffer,
     scratch: &mut ObsScratch,
@@ -206,20 +215,27 @@ fn odla_masked(
         let vehicle = &world.vehicles()[*v as usize];
         let nodes = world.nodes();
         let at = nodes[vehicle.node as usize];
-        let farthest = (0..world.depots().len())
-            .filter(|&d| o.action_mask()[d] == 1)
-            .filter(|&d| {
-                world.depots()[d]
-                    .queue
-                    .iter()
-                    .all(|r| r.size > vehicle.capacity)
-            })
-            .max_by(|&a, &b| {
-                at.dist(nodes[a])
-                    .total_cmp(&at.dist(nodes[b]))
-                    .then(b.cmp(&a))
-            });
-        match farthest {
+        // Depots are the first nodes (their ids index both). A depot that
+        // holds something for it would hand it a request ODLA gave another.
+        let free = |d: usize| {
+            world.depots()[d]
+                .queue
+                .iter()
+                .all(|r| r.size > vehicle.capacity)
+        };
+        let stay = (vehicle.node as usize) < world.depots().len() && free(vehicle.node as usize);
+        let choice = if stay && !masked {
+            Some(vehicle.node as usize)
+        } else {
+            (0..world.depots().len())
+                .filter(|&d| free(d) && (!masked || o.action_mask()[d] == 1))
+                .max_by(|&a, &b| {
+                    at.dist(nodes[a])
+                        .total_cmp(&at.dist(nodes[b]))
+                        .then(b.cmp(&a))
+                })
+        };
+        match choice {
             Some(d) => *decision = Decision::Depot(d as u16),
             None => *left_waiting += 1.0,
         }
@@ -270,8 +286,12 @@ fn probed(
 fn main() -> Result<(), String> {
     let a = Args::parse();
     let cfg = Config::preset(&a.preset).map_err(|e| e.to_string())?;
-    let masked_odla = a.policy == "odla-masked";
-    let name = if masked_odla {
+    let odla_as = match a.policy.as_str() {
+        "odla-posg" => Some(false),
+        "odla-masked" => Some(true),
+        _ => None,
+    };
+    let name = if odla_as.is_some() {
         PolicyName::Odla
     } else {
         PolicyName::from_name(&a.policy).ok_or(format!("unknown policy {}", a.policy))?
@@ -296,10 +316,11 @@ fn main() -> Result<(), String> {
                 .map(|&v| Seen::new(&mut runner.world, v, &mut buf, &mut scratch))
                 .collect();
             match (&mut controller, a.explore) {
-                _ if masked_odla => {
+                _ if odla_as.is_some() => {
                     let w = &mut runner.world;
-                    odla_masked(
+                    odla_as_posg(
                         w,
+                        odla_as == Some(true),
                         &mut odla,
                         &mut buf,
                         &mut scratch,
@@ -379,25 +400,30 @@ fn main() -> Result<(), String> {
 }
 
 /// Every sum over the episodes as a mean per episode (reach: per trip).
-fn per_episode(b: Breakdown, episodes: u64) -> Breakdown {
+fn per_episode(mut b: Breakdown, episodes: u64) -> Breakdown {
     let n = episodes.max(1) as f64;
-    let reach = b.reach_for_nothing / b.exploring_for_nothing.max(1.0);
-    Breakdown {
-        fleet_reward: b.fleet_reward / n,
-        deliveries: b.deliveries / n,
-        payoff: b.payoff / n,
-        approach_cost: b.approach_cost / n,
-        waits: b.waits / n,
-        empty_taken: b.empty_taken / n,
-        empty_chosen: b.empty_chosen / n,
-        empty_passing_one_in_view: b.empty_passing_one_in_view / n,
-        exploring: b.exploring / n,
-        exploring_for_nothing: b.exploring_for_nothing / n,
-        exploring_paid: b.exploring_paid / n,
-        penalties_paid: b.penalties_paid / n,
-        reach_for_nothing: reach,
-        left_waiting: b.left_waiting / n,
+    b.reach_for_nothing /= b.exploring_for_nothing.max(1.0);
+    // Exhaustive: a new field has to be placed here.
+    let Breakdown {
+        fleet_reward: r,
+        deliveries: dl,
+        payoff: py,
+        approach_cost: ac,
+        waits: w,
+        empty_taken: et,
+        empty_chosen: ec,
+        empty_passing_one_in_view: ep,
+        exploring: ex,
+        exploring_for_nothing: en,
+        exploring_paid: xp,
+        penalties_paid: pp,
+        reach_for_nothing: _,
+        left_waiting: lw,
+    } = &mut b;
+    for sum in [r, dl, py, ac, w, et, ec, ep, ex, en, xp, pp, lw] {
+        *sum /= n;
     }
+    b
 }
 
 fn print(a: &Args, b: Breakdown) {
@@ -442,9 +468,9 @@ fn print(a: &Args, b: Breakdown) {
         "  trips for nothing went   {:.2} of the way to the farthest depot out of view",
         b.reach_for_nothing
     );
-    if a.policy == "odla-masked" {
+    if a.policy.starts_with("odla-") {
         println!(
-            "  left waiting (no unmasked depot free of others' requests)  {:.2}",
+            "  left waiting (no depot it may choose free of others' requests)  {:.2}",
             b.left_waiting
         );
     }

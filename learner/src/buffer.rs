@@ -89,8 +89,8 @@ pub struct Batch {
     pub samples: Vec<Sample>,
     pub dropped: Dropped,
     pub episodes: Vec<EpisodeSummary>,
-    /// max |log pi| between what the workers recorded and what the learner
-    /// computed for the same decisions: rounding only (a worker pads its
+    /// max |log pi_worker - log pi_learner| over the window's decisions (a
+    /// NaN record counts as infinite): rounding only (a worker pads its
     /// batches as they come), or a worker that runs another network.
     pub acting_log_prob_gap: f64,
 }
@@ -143,8 +143,8 @@ impl WindowData {
         }
         enum Tail {
             Done,
-            /// Value from the last decision dropped off the run (recorded).
-            Recorded(f32),
+            /// The value of the last decision, dropped off the run.
+            Value(f32),
             /// Value of this block, to compute.
             Compute(usize),
         }
@@ -233,6 +233,7 @@ impl WindowData {
         let acting_log_prob_gap = acting
             .iter()
             .map(|(k, e)| (self.actions[k].log_prob - e.0).abs() as f64)
+            .map(|g| if g.is_nan() { f64::INFINITY } else { g })
             .fold(0.0, f64::max);
         let real = |x: f32| norm.map_or(x, |n| n.denormalize(x));
         let mut samples = Vec::new();
@@ -241,7 +242,7 @@ impl WindowData {
                 Some(t) => t,
                 None => {
                     // Nothing says what the last decision earned: it goes, and
-                    // the rest bootstrap from its recorded value.
+                    // the rest bootstrap from its value.
                     let k = run.keys.pop().expect("runs are not empty");
                     dropped.no_successor += 1;
                     if run.keys.is_empty() {
@@ -249,12 +250,12 @@ impl WindowData {
                     }
                     let v = acting[&k].1;
                     let r = reader(&self.obs[&k]).header().prev_reward;
-                    (r, Tail::Recorded(v))
+                    (r, Tail::Value(v))
                 }
             };
             let end = match tail {
                 Tail::Done => SequenceEnd::Done,
-                Tail::Recorded(v) => SequenceEnd::Bootstrap(real(v)),
+                Tail::Value(v) => SequenceEnd::Bootstrap(real(v)),
                 Tail::Compute(i) => SequenceEnd::Bootstrap(real(computed[i])),
             };
             // Decision i's reward is the prev_reward of decision i + 1.

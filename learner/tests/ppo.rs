@@ -247,7 +247,7 @@ fn a_window_joins_rewards_successors_boundaries_and_episode_ends() {
     // Vehicle 0: decisions 4, 5, 6, then its episode ends (the last earned 7).
     for (d, r) in [(4, 99.0), (5, 1.0), (6, 2.0)] {
         w.obs.insert((0, 0, d), block(0, 0, d, r));
-        w.actions.insert((0, 0, d), record(0, 0, d, 0.5, 3));
+        w.actions.insert((0, 0, d), record(0, 0, d, -7.0, 3));
     }
     w.ends.insert(
         (0, 0),
@@ -266,7 +266,7 @@ fn a_window_joins_rewards_successors_boundaries_and_episode_ends() {
     // Vehicle 1: decisions 0, 1, cut by the boundary (decision 2 pending, earns 5).
     for d in 0..2 {
         w.obs.insert((0, 1, d), block(0, 1, d, 0.0));
-        w.actions.insert((0, 1, d), record(0, 1, d, 1.0, 3));
+        w.actions.insert((0, 1, d), record(0, 1, d, -7.0, 3));
     }
     w.boundary.insert((0, 1), block(0, 1, 2, 5.0));
     // Vehicle 2: its only decision got the fallback (no record).
@@ -286,8 +286,13 @@ fn a_window_joins_rewards_successors_boundaries_and_episode_ends() {
             ..record(0, 4, 0, 0.0, 3)
         },
     );
+    // Vehicle 5: decisions 0 and 1 (the first earned 3), nothing after.
+    for (d, r) in [(0, 0.0), (1, 3.0)] {
+        w.obs.insert((0, 5, d), block(0, 5, d, r));
+        w.actions.insert((0, 5, d), record(0, 5, d, -7.0, 3));
+    }
     // The learner's own pass: log pi = -d / 4 for the chosen depot (records
-    // say -1), values 0.5 + v / 2, and 10 for the boundary.
+    // say -1), values 0.5 + v / 2 (records say -7), and 10 for the boundary.
     let mut asked = Vec::new();
     let batch = w.assemble(3, 0.9, 0.8, None, |b, depots| {
         asked = depots.to_vec();
@@ -305,17 +310,21 @@ fn a_window_joins_rewards_successors_boundaries_and_episode_ends() {
             })
             .collect()
     });
-    // Every decision of the runs (vehicle 3's last too: its value
-    // bootstraps), then the boundary, which has no chosen depot.
+    // Every decision of the runs (the last of vehicles 3 and 5 too: their
+    // values bootstrap), then the boundary, which has no chosen depot.
     assert_eq!(
         asked,
-        [Some(1); 6].into_iter().chain([None]).collect::<Vec<_>>()
+        [Some(1); 8].into_iter().chain([None]).collect::<Vec<_>>()
     );
     assert_eq!(batch.dropped.no_action, 1);
     assert_eq!(batch.dropped.stale_version, 1);
-    assert_eq!(batch.dropped.no_successor, 1);
+    assert_eq!(batch.dropped.no_successor, 2);
     assert_eq!(batch.dropped.bad_depot, 1);
-    assert_eq!(batch.samples.len(), 5);
+    assert_eq!(batch.samples.len(), 6);
+    // Vehicle 5's decision 0 bootstraps from decision 1's computed value:
+    // A = 3 + 0.9 * 3 - 3 = 2.7.
+    let v5 = batch.samples.iter().find(|s| s.key.1 == 5).unwrap();
+    assert!((v5.advantage - 2.7).abs() < 1e-6, "{}", v5.advantage);
     for s in &batch.samples {
         assert_eq!(
             s.log_prob,
