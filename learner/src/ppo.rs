@@ -125,7 +125,7 @@ impl Ppo {
 
     fn part(&self, samples: &[&Sample], targets: &[f32], advantages: &[f32], scale: f32) -> Part {
         let readers: Vec<_> = samples.iter().map(|s| reader(&s.block)).collect();
-        let batch = GraphBatch::from_observations(&readers, &self.device);
+        let batch = GraphBatch::for_network(self.arch, &readers, &self.device);
         let depots = batch.nodes[policy::batch::DEPOT];
         let d = &self.device;
         Part {

@@ -90,7 +90,7 @@ fn update(c: &mut Criterion) {
         let dev = dev.autodiff();
         let mut net = Some(PolicyNet::new(Architecture::EncDecMasked, &dev));
         let mut adam = policy::optim::adam(Default::default());
-        let batch = GraphBatch::from_observations(&obs, &dev);
+        let batch = GraphBatch::for_network(Architecture::EncDecMasked, &obs, &dev);
         group.throughput(Throughput::Elements(1));
         group.bench_function(format!("{name}/encdec-masked/minibatch-48"), |b| {
             b.iter(|| {
@@ -107,7 +107,7 @@ fn update(c: &mut Criterion) {
     let dev = policy::device("cpu").unwrap().autodiff();
     let halves: Vec<GraphBatch> = obs
         .chunks(obs.len() / 2)
-        .map(|part| GraphBatch::from_observations(part, &dev))
+        .map(|part| GraphBatch::for_network(Architecture::EncDecMasked, part, &dev))
         .collect();
     let mut net = Some(PolicyNet::new(Architecture::EncDecMasked, &dev));
     let mut adam = policy::optim::adam(Default::default());

@@ -4,6 +4,7 @@
 //! loop over graphs. Built straight from observation blocks (in shared
 //! memory or not).
 
+use crate::nets::Architecture;
 use burn::tensor::{Device, Tensor, TensorData};
 use shm_schemas::{Edge, ObsReader};
 use std::sync::Arc;
@@ -124,7 +125,9 @@ pub struct GraphBatch {
     /// the ego to its depot, from its depot to its client, 1 if the ego can
     /// carry it, 1 if it is the one the ego would be assigned there (the
     /// first in the FIFO queue it can carry), and its place in the queue.
-    pub ego_features: [Tensor<3>; 3],
+    /// `None` in a batch built [`GraphBatch::for_network`] for a network
+    /// that does not read them.
+    pub ego_features: Option<[Tensor<3>; 3]>,
     /// Per relation of the Enc-Dec decoder graph ([`crate::nets`]): g -> val,
     /// depots -> g, depots -> val, depots -> depots (among present depots).
     pub decoder_edges: [Edges; 4],
@@ -164,21 +167,37 @@ fn dense(bsz: usize, n_dst: usize, n_src: usize, graphs: &[&[Edge]]) -> (Vec<f32
     (bias, has_in)
 }
 
+/// The edge form `device` runs fastest: host lists on the CPU, dense
+/// tensors elsewhere.
+fn fastest_form(device: &Device) -> EdgeForm {
+    if on_cpu(device) {
+        EdgeForm::Host
+    } else {
+        EdgeForm::Dense
+    }
+}
+
 impl GraphBatch {
     /// Pads to the largest graph of the batch; edges in the form the device
-    /// runs fastest (host lists on the CPU, dense tensors elsewhere).
+    /// runs fastest. Every input any network reads is built.
     pub fn from_observations(obs: &[ObsReader<'_>], device: &Device) -> GraphBatch {
-        let form = if on_cpu(device) {
-            EdgeForm::Host
-        } else {
-            EdgeForm::Dense
-        };
-        GraphBatch::with_edge_form(obs, device, form)
+        GraphBatch::build(obs, device, fastest_form(device), true)
+    }
+
+    /// As [`GraphBatch::from_observations`], with only the inputs `arch`
+    /// reads: the ego-relative rows cost a small network about a tenth of
+    /// its decisions/s, so the networks that ignore them skip them.
+    pub fn for_network(arch: Architecture, obs: &[ObsReader<'_>], device: &Device) -> GraphBatch {
+        GraphBatch::build(obs, device, fastest_form(device), arch.ego_inputs())
     }
 
     /// As [`GraphBatch::from_observations`], with the edges in `form` (dense
     /// on the CPU runs the layers composed of burn operations, as on a GPU).
     pub fn with_edge_form(obs: &[ObsReader<'_>], device: &Device, form: EdgeForm) -> GraphBatch {
+        GraphBatch::build(obs, device, form, true)
+    }
+
+    fn build(obs: &[ObsReader<'_>], device: &Device, form: EdgeForm, with_ego: bool) -> GraphBatch {
         let bsz = obs.len().max(1);
         let max = |f: &dyn Fn(&ObsReader<'_>) -> usize| obs.iter().map(f).max().unwrap_or(0).max(1);
         let nv = max(&|o| o.header().n_vehicles as usize);
@@ -188,9 +207,12 @@ impl GraphBatch {
         let mut feats: [Vec<f32>; 3] = [0, 1, 2].map(|t| vec![0.0; bsz * n[t] * FEATURES[t]]);
         let mut present: [Vec<f32>; 3] = [0, 1, 2].map(|t| vec![0.0; bsz * n[t]]);
         let mut mask = vec![0.0; bsz * nd];
-        let mut ego_feats: [Vec<f32>; 3] = [0, 1, 2].map(|t| vec![0.0; bsz * n[t] * EGO_WIDTHS[t]]);
+        let ego_width = |t: usize| if with_ego { EGO_WIDTHS[t] } else { 0 };
+        let mut ego_feats: [Vec<f32>; 3] = [0, 1, 2].map(|t| vec![0.0; bsz * n[t] * ego_width(t)]);
         for (b, o) in obs.iter().enumerate() {
-            ego_inputs(o, b, n, &mut ego_feats);
+            if with_ego {
+                ego_inputs(o, b, n, &mut ego_feats);
+            }
             for (i, f) in o.vehicle_features().iter().enumerate() {
                 let w = FEATURES[VEHICLE];
                 feats[VEHICLE][(b * nv + i) * w..][..w].copy_from_slice(f);
@@ -314,11 +336,13 @@ impl GraphBatch {
                 t3(fp, np, FEATURES[PAYLOAD]),
             ],
             present: [t2(pv, nv), t2(pd, nd), t2(pp, np)],
-            ego_features: [
-                t3(ev, nv, EGO_WIDTHS[VEHICLE]),
-                t3(ed, nd, EGO_WIDTHS[DEPOT]),
-                t3(ep, np, EGO_WIDTHS[PAYLOAD]),
-            ],
+            ego_features: with_ego.then(|| {
+                [
+                    t3(ev, nv, EGO_WIDTHS[VEHICLE]),
+                    t3(ed, nd, EGO_WIDTHS[DEPOT]),
+                    t3(ep, np, EGO_WIDTHS[PAYLOAD]),
+                ]
+            }),
             edges,
             extra_edges,
             decoder_edges,

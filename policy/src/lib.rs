@@ -301,7 +301,7 @@ pub fn forward_observations(
     device: &Device,
 ) -> Vec<BatchOutput> {
     let run = |part: &[ObsReader<'_>]| {
-        let batch = GraphBatch::from_observations(part, device);
+        let batch = GraphBatch::for_network(net.architecture(), part, device);
         let depots = batch.nodes[batch::DEPOT];
         let out = net.forward(&batch);
         BatchOutput {

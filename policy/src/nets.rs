@@ -285,13 +285,12 @@ impl PolicyNet {
             batch.decoder_edges.to_vec()
         };
         let mut h: Vec<Tensor<3>> = if self.architecture().ego_inputs() {
+            let ego = batch
+                .ego_features
+                .as_ref()
+                .expect("an -ego network needs a batch with ego inputs (GraphBatch::for_network)");
             (0..3)
-                .map(|t| {
-                    Tensor::cat(
-                        vec![batch.features[t].clone(), batch.ego_features[t].clone()],
-                        2,
-                    )
-                })
+                .map(|t| Tensor::cat(vec![batch.features[t].clone(), ego[t].clone()], 2))
                 .collect()
         } else {
             batch.features.to_vec()

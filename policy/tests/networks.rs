@@ -957,7 +957,7 @@ fn ego_inputs_name_the_request_the_world_would_assign() {
             shared += (obs.len() > 1) as usize;
             let batch = GraphBatch::from_observations(&obs, &dev);
             let rows = |t: usize| -> Vec<f32> {
-                batch.ego_features[t]
+                batch.ego_features.as_ref().unwrap()[t]
                     .clone()
                     .into_data()
                     .try_to_vec()
@@ -1046,4 +1046,32 @@ fn ego_inputs_name_the_request_the_world_would_assign() {
         checked > 100 && without > 100 && shared > 10,
         "{checked} with a request, {without} without, {shared} shared batches"
     );
+}
+
+/// A batch built for one network holds only the inputs it reads (the ego
+/// rows only for the `-ego` networks) and gives exactly the outputs of the
+/// batch that holds every input.
+#[test]
+fn a_batch_for_a_network_holds_what_it_reads_and_gives_the_same_outputs() {
+    let dev = Device::flex();
+    let bufs = observations("table1-row2", 24, |_| {});
+    let obs = readers(&bufs);
+    let full = GraphBatch::from_observations(&obs, &dev);
+    for arch in Architecture::ALL {
+        let net = PolicyNet::new(arch, &dev).map(&mut FixedWeights(5));
+        let lean = GraphBatch::for_network(arch, &obs, &dev);
+        assert_eq!(
+            lean.ego_features.is_some(),
+            arch.ego_inputs(),
+            "{}",
+            arch.name()
+        );
+        let host = |b: &GraphBatch| {
+            let out = net.forward(b);
+            let lp: Vec<f32> = out.log_probs.into_data().try_to_vec().unwrap();
+            let v: Vec<f32> = out.value.into_data().try_to_vec().unwrap();
+            (lp, v)
+        };
+        assert!(host(&lean) == host(&full), "{}", arch.name());
+    }
 }
