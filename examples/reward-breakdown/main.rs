@@ -25,10 +25,9 @@ use clap::{Parser, ValueEnum};
 use policy::{ActionRule, PolicyName};
 use serde::Serialize;
 use shm_schemas::ObsBuffer;
-use world::baselines::Odla;
 use world::eval::Runner;
 use world::observation::{ObsScratch, layout_for};
-use world::{Config, Controller, Decision, World, decision_key};
+use world::{Config, Controller, Decision, World};
 
 /// What a probed vehicle with nothing for it in view does instead.
 #[derive(Clone, Copy, PartialEq, clap::ValueEnum)]
@@ -147,12 +146,36 @@ impl Seen {
         }
     }
 
-    /// The depot out of view that is largest by `key`, ties to the lower id.
-    fn out_of_view_by(&self, key: impl Fn(usize) -> (f64, f64)) -> Option<u16> {
+    /// The depot `keep` allows that is largest by `key`, ties to the lower id.
+    fn best_by(
+        &self,
+        keep: impl Fn(usize) -> bool,
+        key: impl Fn(usize) -> (f64, f64),
+    ) -> Option<u16> {
         (0..self.dist.len())
-            .filter(|&d| self.in_view[d] == 0)
+            .filter(|&d| keep(d))
             .max_by(|&x, &y| key(x).partial_cmp(&key(y)).unwrap().then(y.cmp(&x)))
             .map(|d| d as u16)
+    }
+
+    /// The depot out of view that is largest by `key`, ties to the lower id.
+    fn out_of_view_by(&self, key: impl Fn(usize) -> (f64, f64)) -> Option<u16> {
+        self.best_by(|d| self.in_view[d] == 0, key)
+    }
+
+    /// What `odla-posg` (or, `masked`, `odla-masked`) has vehicle `v` do
+    /// where ODLA leaves it unassigned (see the head of this file). A depot
+    /// that holds something for it would hand it a request ODLA gave
+    /// another, so only the depots with nothing for it are chosen.
+    fn instead_of_waiting(&self, world: &World, v: u32, masked: bool) -> Option<u16> {
+        let cap = world.vehicles()[v as usize].capacity;
+        let free = |d: usize| world.depots()[d].queue.iter().all(|r| r.size > cap);
+        let at_depot = (self.node as usize) < self.dist.len();
+        if !masked && at_depot && free(self.node as usize) {
+            return Some(self.node);
+        }
+        let allowed = |d: usize| free(d) && (!masked || self.mask[d] == 1);
+        self.best_by(allowed, |d| (self.dist[d], 0.0))
     }
 
     /// `rule`'s depot for vehicle `v`, where nothing in view is for it.
@@ -183,103 +206,11 @@ impl Seen {
                     let r = world.depots()[d].queue.iter().find(|r| r.size <= cap)?;
                     Some(world.assignment_reward(v as usize, r))
                 };
-                (0..self.dist.len())
-                    .filter(|&d| self.in_view[d] == 0 && pays(d).is_some())
-                    .max_by(|&x, &y| pays(x).partial_cmp(&pays(y)).unwrap().then(y.cmp(&x)))
-                    .map(|d| d as u16)
+                let paying = |d: usize| self.in_view[d] == 0 && pays(d).is_some();
+                self.best_by(paying, |d| (pays(d).unwrap_or(0.0), 0.0))
                     .or_else(farthest)
             }
         }
-    }
-}
-
-/// `odla-posg`'s or (`masked`) `odla-masked`'s decisions for this dt (see
-/// the head of this file).
-fn odla_as_posg(
-    world: &mut World,
-    masked: bool,
-    odla: &mut Odla,
-    buf: &mut ObsBuffer,
-    scratch: &mut ObsScratch,
-    decisions: &mut Vec<(u32, Decision)>,
-    left_waiting: &mut f64,
-) {
-    odla.plan(world, decisions);
-    for (v, decision) in decisions.iter_mut() {
-        if !matches!(decision, Decision::Wait) {
-            continue;
-        }
-        let mut w = buf.writer();
-        world.observe(*v, &mut w, scratch);
-        let o = buf.reader_trusted().expect("the world writes valid blocks");
-        let vehicle = &world.vehicles()[*v as usize];
-        let nodes = world.nodes();
-        let at = nodes[vehicle.node as usize];
-        // Depots are the first nodes (their ids index both). A depot that
-        // holds something for it would hand it a request ODLA gave another.
-        let free = |d: usize| {
-            world.depots()[d]
-                .queue
-                .iter()
-                .all(|r| r.size > vehicle.capacity)
-        };
-        let stay = (vehicle.node as usize) < world.depots().len() && free(vehicle.node as usize);
-        let choice = if stay && !masked {
-            Some(vehicle.node as usize)
-        } else {
-            (0..world.depots().len())
-                .filter(|&d| free(d) && (!masked || o.action_mask()[d] == 1))
-                .max_by(|&a, &b| {
-                    at.dist(nodes[a])
-                        .total_cmp(&at.dist(nodes[b]))
-                        .then(b.cmp(&a))
-                })
-        };
-        match choice {
-            Some(d) => *decision = Decision::Depot(d as u16),
-            None => *left_waiting += 1.0,
-        }
-    }
-}
-
-/// A POSG policy's decisions for this dt, with `rule` where nothing in view
-/// is for the vehicle. Draws are keyed as in `skyfleet eval`.
-#[allow(clippy::too_many_arguments)]
-fn probed(
-    world: &mut World,
-    policy: &mut dyn world::Policy,
-    rule: Explore,
-    seed: u64,
-    deciders: &[u32],
-    seen: &[Seen],
-    scratch: &mut ObsScratch,
-    decisions: &mut Vec<(u32, Decision)>,
-) {
-    let layout = layout_for(world.config());
-    let mut bufs = Vec::new();
-    let mut draws = Vec::new();
-    for &v in deciders {
-        let mut buf = ObsBuffer::new(layout);
-        let mut w = buf.writer();
-        world.observe(v, &mut w, scratch);
-        bufs.push(buf);
-        let decision = world.vehicles()[v as usize].decisions;
-        draws.push(decision_key(seed, world.episode(), v, decision));
-    }
-    let readers: Vec<_> = bufs
-        .iter()
-        .map(|b| b.reader_trusted().expect("the world writes valid blocks"))
-        .collect();
-    let mut choices = Vec::new();
-    policy.act_batch(&readers, &draws, &mut choices);
-    decisions.clear();
-    for ((&v, c), seen) in deciders.iter().zip(&choices).zip(seen) {
-        let depot = if seen.one_in_view {
-            c.depot
-        } else {
-            seen.explore(rule, world, v).unwrap_or(c.depot)
-        };
-        decisions.push((v, Decision::Depot(depot)));
     }
 }
 
@@ -300,7 +231,6 @@ fn main() -> Result<(), String> {
     if a.explore.is_some() && !matches!(controller, Controller::Posg(_)) {
         return Err("--explore probes a POSG policy, not a planner".into());
     }
-    let (mut odla, mut decisions) = (Odla::default(), Vec::new());
     let mut runner = Runner::new(&cfg, a.seed);
     let mut buf = ObsBuffer::new(layout_for(&cfg));
     let mut scratch = ObsScratch::default();
@@ -315,36 +245,25 @@ fn main() -> Result<(), String> {
                 .iter()
                 .map(|&v| Seen::new(&mut runner.world, v, &mut buf, &mut scratch))
                 .collect();
-            match (&mut controller, a.explore) {
-                _ if odla_as.is_some() => {
-                    let w = &mut runner.world;
-                    odla_as_posg(
-                        w,
-                        odla_as == Some(true),
-                        &mut odla,
-                        &mut buf,
-                        &mut scratch,
-                        &mut decisions,
-                        &mut b.left_waiting,
-                    );
-                    runner.world.apply(&decisions).map_err(|e| e.to_string())?;
+            let left_waiting = &mut b.left_waiting;
+            runner.decide_with(&mut controller, |world, decisions| {
+                for ((v, decision), seen) in decisions.iter_mut().zip(&seen) {
+                    let instead = match (odla_as, a.explore, *decision) {
+                        (Some(masked), _, Decision::Wait) => {
+                            let choice = seen.instead_of_waiting(world, *v, masked);
+                            *left_waiting += choice.is_none() as u8 as f64;
+                            choice
+                        }
+                        (None, Some(rule), Decision::Depot(_)) if !seen.one_in_view => {
+                            seen.explore(rule, world, *v)
+                        }
+                        _ => None,
+                    };
+                    if let Some(depot) = instead {
+                        *decision = Decision::Depot(depot);
+                    }
                 }
-                (Controller::Posg(policy), Some(rule)) => {
-                    let w = &mut runner.world;
-                    probed(
-                        w,
-                        policy.as_mut(),
-                        rule,
-                        a.seed,
-                        &deciders,
-                        &seen,
-                        &mut scratch,
-                        &mut decisions,
-                    );
-                    runner.world.apply(&decisions).map_err(|e| e.to_string())?;
-                }
-                _ => runner.decide(&mut controller),
-            }
+            });
             for (&v, seen) in deciders.iter().zip(&seen) {
                 let vehicle = &runner.world.vehicles()[v as usize];
                 let Some(pending) = &vehicle.pending else {

@@ -81,6 +81,17 @@ impl Runner {
     /// Decides for every vehicle deciding at the current active timestep
     /// (after `world.next_deciders()` returned them) and applies it.
     pub fn decide(&mut self, controller: &mut Controller) {
+        self.decide_with(controller, |_, _| {});
+    }
+
+    /// As [`Runner::decide`], with `amend` shown the world and the decisions
+    /// (one a decider, in `world.deciders()` order) before they apply: a
+    /// probe's hook (examples/reward-breakdown), never a policy's.
+    pub fn decide_with(
+        &mut self,
+        controller: &mut Controller,
+        amend: impl FnOnce(&World, &mut [(VehicleId, Decision)]),
+    ) {
         let episode = self.world.episode();
         let mut deciders = std::mem::take(&mut self.deciders);
         deciders.clear();
@@ -114,6 +125,7 @@ impl Runner {
                 );
             }
         }
+        amend(&self.world, &mut self.decisions);
         let time = self.world.time();
         self.world
             .apply(&self.decisions)
