@@ -31,8 +31,8 @@ if [ "$(.venv/bin/python -c 'import importlib.metadata as m; print(m.version("te
   .venv/bin/python -m pip install -q --disable-pip-version-check "tensorboard==$TENSORBOARD_PY"
 fi
 # The Python package (python/, importable as `skyfleet`) and what its tests
-# use; reinstalled only when its sources change.
-PY_PINS="pettingzoo==1.25.0 gymnasium==1.4.0 numpy==2.4.6 pytest==9.2.0"
+# and lint (ruff) use; reinstalled only when its sources change.
+PY_PINS="pettingzoo==1.25.0 gymnasium==1.4.0 numpy==2.4.6 pytest==9.2.0 ruff==0.17.5"
 for pin in $PY_PINS; do
   if [ "$(.venv/bin/python -c "import importlib.metadata as m; print(m.version('${pin%%==*}'))" 2>/dev/null)" != "${pin##*==}" ]; then
     .venv/bin/python -m pip install -q --disable-pip-version-check $PY_PINS

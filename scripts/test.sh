@@ -19,7 +19,8 @@ RUSTDOCFLAGS="-D warnings" cargo doc --workspace --no-deps
 cargo build --workspace --all-targets
 # The soak plays for minutes here (20 s in a plain `cargo test`).
 SKYFLEET_SOAK_S="${SKYFLEET_SOAK_S:-120}" cargo test --workspace --all-targets
-# The Python package against the binaries just built.
+# The Python package against the binaries just built, after its lint.
+.venv/bin/ruff check
 SKYFLEET_BIN_DIR="${CARGO_TARGET_DIR:-target}/debug" .venv/bin/python -m pytest -q -p no:cacheprovider python/tests
 # The GPU path: the same tests that need wgpu, built with the feature.
 # `--tests` builds every workspace binary the tests start (learner,

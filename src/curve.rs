@@ -14,16 +14,12 @@ pub fn read_metrics(path: &Path) -> Result<Curve, String> {
     text.lines()
         .enumerate()
         .map(|(i, line)| {
-            let v: serde_json::Value = serde_json::from_str(line)
+            let row: learner::report::MetricsRow = serde_json::from_str(line)
                 .map_err(|e| format!("{} line {}: {e}", path.display(), i + 1))?;
-            let num = |k: &str| {
-                v[k].as_f64()
-                    .ok_or_else(|| format!("{} line {}: no number `{k}`", path.display(), i + 1))
-            };
             Ok((
-                num("decisions")?,
-                num("fleet_reward")?,
-                v["eval_fleet_reward"].as_f64(),
+                row.decisions as f64,
+                row.fleet_reward,
+                row.eval_fleet_reward,
             ))
         })
         .collect()

@@ -6,6 +6,7 @@ mod curve;
 mod render;
 mod reproduce;
 mod rollout;
+mod serial;
 mod train;
 
 use clap::{Parser, Subcommand};
@@ -37,8 +38,9 @@ enum Command {
     Render(commands::render::RenderArgs),
     /// Play episodes over shared memory: env-daemon and W agent processes.
     Rollout(commands::rollout::RolloutArgs),
-    /// Print the wire schema: version, layout hash and, for a world, every section's offset.
-    Schema(commands::WorldArgs),
+    /// Print the wire schema: version, layout hash and, for a world, every
+    /// section's offset; or, with --python, the Python package's wire module.
+    Schema(commands::schema::SchemaArgs),
     /// Write a network's seeded random initialisation as a weights file.
     InitWeights(commands::weights::InitWeightsArgs),
     /// Add the checksum trailer to a weights file an older skyfleet wrote

@@ -6,6 +6,7 @@ use crate::rollout::{
     HeartbeatWatch, INTERRUPTED, binary, describe, end_run, first_failed, fresh_run_id,
 };
 use indicatif::ProgressBar;
+use learner::report::{MetricsRow, Outcome};
 use serde::{Deserialize, Serialize};
 use std::io::BufRead;
 use std::path::{Path, PathBuf};
@@ -17,6 +18,9 @@ use std::time::{Duration, Instant};
 pub struct Training {
     /// `--preset NAME` or `--config FILE`, for the daemon.
     pub world_args: Vec<String>,
+    /// The same world, loaded (a serial run steps it itself).
+    pub world: world::Config,
+    pub arch: policy::Architecture,
     /// The checkpoint version to continue from.
     pub resume: Option<u64>,
     /// Versions between checkpoints (the training config's).
@@ -158,8 +162,8 @@ pub fn resume_point(out: &Path, launch: &Launch) -> Result<u64, String> {
 
 /// A line of the learner's stdout, as the launcher reads it.
 pub enum LearnerLine {
-    Progress(serde_json::Value),
-    Result(serde_json::Value),
+    Progress(Box<MetricsRow>),
+    Result(Box<Outcome>),
     /// A sign of life between progress lines (learner::alive).
     Alive,
 }
@@ -172,10 +176,7 @@ fn spawn(cmd: &mut Command, name: &str) -> Result<Child, String> {
 }
 
 /// Runs the training; returns the learner's result object.
-pub fn run(
-    t: &Training,
-    mut on_progress: impl FnMut(&serde_json::Value),
-) -> Result<serde_json::Value, String> {
+pub fn run(t: &Training, mut on_progress: impl FnMut(&MetricsRow)) -> Result<Outcome, String> {
     let run_id = fresh_run_id();
     // This user's private iceoryx2 exists before any agent looks for it.
     shm_schemas::transport::config()?;
@@ -264,9 +265,9 @@ pub fn run(
                 let parsed = if line == "alive" {
                     Ok(LearnerLine::Alive)
                 } else if let Some(j) = line.strip_prefix("progress ") {
-                    serde_json::from_str(j).map(LearnerLine::Progress)
+                    serde_json::from_str(j).map(|r| LearnerLine::Progress(Box::new(r)))
                 } else if let Some(j) = line.strip_prefix("result ") {
-                    serde_json::from_str(j).map(LearnerLine::Result)
+                    serde_json::from_str(j).map(|r| LearnerLine::Result(Box::new(r)))
                 } else {
                     continue;
                 };
@@ -277,7 +278,9 @@ pub fn run(
                         }
                     }
                     Err(e) => {
-                        eprintln!("skyfleet: the learner printed a line that is not JSON: {e}")
+                        eprintln!(
+                            "skyfleet: the learner printed a line this launcher cannot read: {e}"
+                        )
                     }
                 }
             }
@@ -298,10 +301,10 @@ pub fn run(
 fn supervise(
     children: &mut [(String, Child)],
     rx: &mpsc::Receiver<LearnerLine>,
-    on_progress: &mut impl FnMut(&serde_json::Value),
+    on_progress: &mut impl FnMut(&MetricsRow),
     run_id: &str,
     mut learner_watch: LearnerWatch,
-) -> Result<serde_json::Value, String> {
+) -> Result<Outcome, String> {
     let learner = children.len() - 1;
     let mut watch = HeartbeatWatch::new(run_id)?;
     let mut result = None;
@@ -310,7 +313,7 @@ fn supervise(
             learner_watch.progressed();
             match line {
                 LearnerLine::Progress(p) => on_progress(&p),
-                LearnerLine::Result(r) => result = Some(r),
+                LearnerLine::Result(r) => result = Some(*r),
                 LearnerLine::Alive => {}
             }
         }
@@ -323,7 +326,7 @@ fn supervise(
             let t0 = Instant::now();
             while result.is_none() && t0.elapsed() < Duration::from_secs(5) {
                 match rx.recv_timeout(Duration::from_millis(100)) {
-                    Ok(LearnerLine::Result(r)) => result = Some(r),
+                    Ok(LearnerLine::Result(r)) => result = Some(*r),
                     Ok(LearnerLine::Progress(p)) => on_progress(&p),
                     Ok(LearnerLine::Alive) => {}
                     Err(mpsc::RecvTimeoutError::Disconnected) => break,
@@ -435,19 +438,18 @@ impl LearnerWatch {
 }
 
 /// A bar over the decision budget, its message the latest update's figures.
-pub fn show(bar: &ProgressBar, p: &serde_json::Value) {
-    let f = |k: &str| p[k].as_f64().unwrap_or(f64::NAN);
-    bar.set_position(p["decisions"].as_u64().unwrap_or(0));
+pub fn show(bar: &ProgressBar, p: &MetricsRow) {
+    bar.set_position(p.decisions);
     bar.set_message(format!(
         "v{} ep {} reward {:.1} fulfil {:.1}% pi {:.3} v {:.3} kl {:.4} clip {:.2} {:.0} dec/s",
-        p["version"],
-        p["episodes"],
-        f("fleet_reward"),
-        f("fulfilment_pct"),
-        f("policy_loss"),
-        f("value_loss"),
-        f("approx_kl"),
-        f("clip_fraction"),
-        f("decisions_per_s"),
+        p.version,
+        p.episodes,
+        p.fleet_reward,
+        p.fulfilment_pct,
+        p.stats.policy_loss,
+        p.stats.value_loss,
+        p.stats.approx_kl,
+        p.stats.clip_fraction,
+        p.decisions_per_s,
     ));
 }

@@ -243,7 +243,7 @@ fn the_daemon_refuses_a_missing_or_unknown_world() {
         ),
         (
             &["--workers", "0", "--envs", "2"][..],
-            "--workers = 0 is out of range: allowed 1..=65536",
+            "--workers = 0 is out of range: allowed 1..=256",
         ),
         (
             &["--decisions", "0"][..],
@@ -438,8 +438,9 @@ fn network_policies_with_weights_and_devices() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// docs/protocol.md, the Python agent and the Python package state the schema version and
-/// layout hash the code has.
+/// docs/protocol.md and the Python agent state the schema version and layout
+/// hash the code has; the Python package's wire module is generated
+/// (`skyfleet schema --python`, checked against the file by shm-schemas).
 #[test]
 fn the_protocol_doc_and_the_python_agent_name_the_layout_hash() {
     let hash = format!("{:#018x}", shm_schemas::LAYOUT_HASH);
@@ -453,7 +454,10 @@ fn the_protocol_doc_and_the_python_agent_name_the_layout_hash() {
         "Schema version **{}**",
         shm_schemas::SCHEMA_VERSION
     )));
-    for file in ["examples/python-agent/agent.py", "python/skyfleet/_wire.py"] {
+    for file in [
+        "examples/python-agent/agent.py",
+        shm_schemas::python::MODULE_PATH,
+    ] {
         let text = std::fs::read_to_string(root.join(file)).unwrap();
         assert!(
             text.to_lowercase()
@@ -466,11 +470,11 @@ fn the_protocol_doc_and_the_python_agent_name_the_layout_hash() {
             shm_schemas::SCHEMA_VERSION
         );
     }
-    let wire = std::fs::read_to_string(root.join("python/skyfleet/_wire.py")).unwrap();
-    let silence = shm_schemas::run::DAEMON_SILENCE_MS as f64 / 1000.0;
-    assert!(
-        wire.contains(&format!("DAEMON_SILENCE_S = {silence:.1}")),
-        "_wire.py should say the daemon's silence bound, {silence} s"
+    let out = skyfleet(&["schema", "--python"]);
+    assert!(out.status.success());
+    assert_eq!(
+        String::from_utf8(out.stdout).unwrap(),
+        shm_schemas::python::module()
     );
 }
 
@@ -504,16 +508,14 @@ fn curves_draws_several_runs_into_one_png_and_svg() {
         std::fs::create_dir_all(&run).unwrap();
         let rows: String = (1..=20)
             .map(|u| {
-                let eval = if u % 5 == 0 {
-                    format!("{}", slope * u as f64 + 3.0)
-                } else {
-                    "null".into()
+                let row = learner::report::MetricsRow {
+                    update: u,
+                    decisions: u * 1200,
+                    fleet_reward: slope * u as f64,
+                    eval_fleet_reward: (u % 5 == 0).then_some(slope * u as f64 + 3.0),
+                    ..Default::default()
                 };
-                format!(
-                    "{{\"decisions\":{},\"fleet_reward\":{},\"eval_fleet_reward\":{eval}}}\n",
-                    u * 1200,
-                    slope * u as f64
-                )
+                serde_json::to_string(&row).unwrap() + "\n"
             })
             .collect();
         std::fs::write(run.join("metrics.jsonl"), rows).unwrap();

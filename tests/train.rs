@@ -210,6 +210,57 @@ fn pids_of(needle: &str) -> Vec<i32> {
     out
 }
 
+/// The schedule of the resume and serial tests: HetGCN (the smallest
+/// network), `decisions` in windows of 240, a checkpoint every 2 versions.
+fn hetgcn_config(dir: &Path, decisions: u64) -> PathBuf {
+    let cfg = dir.join("train.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "batch_decisions = 240\nminibatch = 48\nepochs = 2\nlr_start = 1e-3\nlr_end = 1e-4\n\
+             lr_decay_decisions = {decisions}\neval_every = 3\neval_episodes = 2\ncheckpoint_every = 2\n"
+        ),
+    )
+    .unwrap();
+    cfg
+}
+
+/// `skyfleet train` of that schedule on 4 worlds, seed 3, into `out`.
+fn hetgcn_train(cfg: &Path, decisions: u64, out: &Path) -> Command {
+    let mut c = skyfleet();
+    c.args(["train", "--preset", "train-oneshot", "--policy", "hetgcn"])
+        .args([
+            "--decisions",
+            &decisions.to_string(),
+            "--envs",
+            "4",
+            "--seed",
+            "3",
+        ])
+        .args(["--json", "--config"])
+        .arg(cfg)
+        .arg("--out")
+        .arg(out);
+    c
+}
+
+/// A HetGCN run's final weights (compared as numbers: a weights file
+/// carries random tensor ids).
+fn final_weights(d: &Path) -> Vec<f32> {
+    let device = policy::device("cpu").unwrap();
+    let net = policy::PolicyNet::new(policy::Architecture::HetGcn, &device);
+    policy::weights::flatten(&policy::load_weights(net, &d.join("final.bpk")).unwrap())
+}
+
+/// A run's metrics rows, without what measures time.
+fn untimed_rows(d: &Path) -> Vec<Value> {
+    std::fs::read_to_string(d.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| untimed(&serde_json::from_str(l).unwrap()))
+        .collect()
+}
+
 /// The fields of a metrics row that do not measure time.
 fn untimed(row: &Value) -> Value {
     let mut row = row.clone();
@@ -255,21 +306,10 @@ fn tensorboard(dir: &Path, snippet: &str) -> Vec<u64> {
 #[test]
 fn a_killed_learner_stops_the_run_and_resume_ends_as_if_uninterrupted() {
     let dir = scratch("kill");
-    let cfg = dir.join("train.toml");
-    std::fs::write(
-        &cfg,
-        "batch_decisions = 240\nminibatch = 48\nepochs = 2\nlr_start = 1e-3\nlr_end = 1e-4\n\
-         lr_decay_decisions = 1920\neval_every = 3\neval_episodes = 2\ncheckpoint_every = 2\n",
-    )
-    .unwrap();
+    let cfg = hetgcn_config(&dir, 1920);
     let train = |out_dir: &Path, workers: &str| {
-        let mut c = skyfleet();
-        c.args(["train", "--preset", "train-oneshot", "--policy", "hetgcn"])
-            .args(["--decisions", "1920", "--envs", "4", "--seed", "3"])
-            .args(["--workers", workers, "--json", "--config"])
-            .arg(&cfg)
-            .arg("--out")
-            .arg(out_dir);
+        let mut c = hetgcn_train(&cfg, 1920, out_dir);
+        c.args(["--workers", workers]);
         c
     };
     let whole = dir.join("whole");
@@ -383,11 +423,7 @@ fn a_killed_learner_stops_the_run_and_resume_ends_as_if_uninterrupted() {
         Some(reached - at(from)),
         "{r}"
     );
-    let weights = |d: &Path| {
-        let device = policy::device("cpu").unwrap();
-        let net = policy::PolicyNet::new(policy::Architecture::HetGcn, &device);
-        policy::weights::flatten(&policy::load_weights(net, &d.join("final.bpk")).unwrap())
-    };
+    let weights = final_weights;
     let (resumed, uninterrupted) = (weights(&out_dir), weights(&whole));
     let gap = resumed
         .iter()
@@ -398,13 +434,7 @@ fn a_killed_learner_stops_the_run_and_resume_ends_as_if_uninterrupted() {
         resumed == uninterrupted,
         "the resumed run's weights are the uninterrupted run's (largest gap {gap})"
     );
-    let rows = |d: &Path| -> Vec<Value> {
-        std::fs::read_to_string(d.join("metrics.jsonl"))
-            .unwrap()
-            .lines()
-            .map(|l| untimed(&serde_json::from_str(l).unwrap()))
-            .collect()
-    };
+    let rows = untimed_rows;
     assert_eq!(rows(&out_dir), rows(&whole));
     let whole_r: Value =
         serde_json::from_str(&std::fs::read_to_string(whole.join("result.json")).unwrap()).unwrap();
@@ -770,5 +800,63 @@ fn a_stuck_daemon_thread_is_named_and_the_run_stops() {
         "{err}"
     );
     assert_none_left(&run, Duration::from_secs(1), "stuck thread");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// `--serial` (world, policy and learner in one process) trains the run the
+/// processes over shared memory train: the same metrics rows and final
+/// weights; its checkpoints are whole (the worlds' states beside the
+/// learner's), and a serial `--resume` of the finished run trains nothing more.
+#[test]
+fn a_serial_run_is_the_shared_memory_run() {
+    let dir = scratch("serial");
+    let cfg = hetgcn_config(&dir, 1440);
+    let train = |out_dir: &Path, extra: &[&str]| {
+        let out = hetgcn_train(&cfg, 1440, out_dir)
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        serde_json::from_slice::<Value>(&out.stdout).unwrap()
+    };
+    let (shm, serial) = (dir.join("shm"), dir.join("serial"));
+    let r_shm = train(&shm, &["--workers", "2"]);
+    let r_serial = train(&serial, &["--serial"]);
+    // The acting gap compares the workers' batching with the learner's: a
+    // rounding, measured apart, not a property of the run.
+    let rows = |d: &Path| -> Vec<Value> {
+        let mut rows = untimed_rows(d);
+        for row in &mut rows {
+            let gap = row["acting_log_prob_gap"].as_f64().unwrap();
+            assert!(gap < 1e-4, "acting gap {gap}");
+            row.as_object_mut().unwrap().remove("acting_log_prob_gap");
+        }
+        rows
+    };
+    assert_eq!(rows(&serial).len(), 6);
+    assert_eq!(rows(&serial), rows(&shm));
+    for k in [
+        "published",
+        "used",
+        "dropped",
+        "episodes",
+        "boundary_observations",
+        "best_eval_fleet_reward",
+    ] {
+        assert_eq!(r_serial[k], r_shm[k], "{k}");
+    }
+    let weights = final_weights;
+    assert!(weights(&serial) == weights(&shm), "the same final weights");
+    for w in 0..4 {
+        let world = shm_schemas::training::checkpoint_world_file(&serial.join("checkpoints"), 4, w);
+        assert!(world.is_file(), "{} is missing", world.display());
+    }
+    let again = train(&serial, &["--serial", "--resume"]);
+    assert_eq!(again["updates"], r_serial["updates"], "{again}");
+    assert!(weights(&serial) == weights(&shm), "one update more");
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -270,18 +270,7 @@ pub fn serve(args: &WorkerArgs, tamper: &mut impl Tamper) -> Result<u64, String>
             .iter()
             .zip(&choices)
             .map(|(r, c)| {
-                let h = r.header();
-                ActionRecord {
-                    episode: h.episode,
-                    world: h.world,
-                    vehicle: h.vehicle,
-                    decision: h.decision,
-                    depot: c.depot as u32,
-                    log_prob: c.log_prob,
-                    value: c.value,
-                    policy_version: version,
-                    _reserved: 0,
-                }
+                ActionRecord::chosen(r.header(), c.depot as u32, c.log_prob, c.value, version)
             })
             .collect();
         decisions += records.len() as u64;

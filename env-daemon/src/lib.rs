@@ -12,7 +12,9 @@ pub mod checkpoint;
 pub mod episodes;
 mod error;
 pub mod pulse;
+pub mod serial;
 pub mod shard;
+pub mod window;
 
 pub use error::DaemonError;
 pub use pulse::{Activity, PulseWatch, Pulses};
@@ -47,6 +49,10 @@ pub struct RunPlan {
     /// refused and counted. Empty: any hello of the run is taken.
     pub token: String,
     pub busy_poll: bool,
+    /// After answers arrive, look for the next ones this long before
+    /// sleeping on the actions event: an agent that answers within it (one
+    /// world's Python env) is caught without the wake-up's latency.
+    pub spin: Duration,
     /// A training run: decisions per window (synchronous PPO's batch). The
     /// daemon then plays episodes until the learner's last version.
     pub train_batch: Option<u64>,
@@ -227,18 +233,21 @@ impl RunPlan {
         if !run::valid_run_id(run_id) {
             return Err(DaemonError::RunId(run_id.to_string()));
         }
-        if shards == 0 || shards > 256 {
+        if shards == 0 || shards > run::MAX_SHARDS {
             return Err(DaemonError::OutOfRange {
                 flag: "workers",
                 value: shards.into(),
-                allowed: "1..=256".into(),
+                allowed: format!("1..={}", run::MAX_SHARDS),
             });
         }
-        if worlds < shards || worlds > 65_536 {
+        if worlds < shards || worlds > run::MAX_WORLDS {
             return Err(DaemonError::OutOfRange {
                 flag: "envs",
                 value: worlds.into(),
-                allowed: format!("{shards}..=65536 (at least one world per worker)"),
+                allowed: format!(
+                    "{shards}..={} (at least one world per worker)",
+                    run::MAX_WORLDS
+                ),
             });
         }
         Ok(RunPlan {
@@ -258,6 +267,7 @@ impl RunPlan {
             )),
             token: String::new(),
             busy_poll: false,
+            spin: Duration::ZERO,
             train_batch: None,
             checkpoint: None,
             resume: None,
@@ -668,9 +678,7 @@ impl Trainer {
         threads: usize,
         window_pub: &transport::WordsPublisher,
     ) -> Result<(), DaemonError> {
-        use shm_schemas::training::{
-            WEIGHTS_HEADER_BYTES, WEIGHTS_LAST, WEIGHTS_MAGIC, WeightsHeader, WindowEnd,
-        };
+        use shm_schemas::training::{WEIGHTS_LAST, WindowEnd, decode_weights_header};
         let state = std::mem::replace(
             self,
             Trainer::Connecting {
@@ -710,19 +718,9 @@ impl Trainer {
                     .receive()
                     .map_err(transport::ctx("receiving weights"))?
                 {
-                    let bytes = sample.payload();
-                    if bytes.len() < WEIGHTS_HEADER_BYTES {
-                        return Err(DaemonError::Learner(
-                            "sent a weights sample shorter than its header".into(),
-                        ));
-                    }
-                    let h: WeightsHeader =
-                        bytemuck::pod_read_unaligned(&bytes[..WEIGHTS_HEADER_BYTES]);
-                    if h.magic != WEIGHTS_MAGIC {
-                        return Err(DaemonError::Learner(
-                            "sent a weights sample without its magic".into(),
-                        ));
-                    }
+                    let h = decode_weights_header(sample.payload()).map_err(|e| {
+                        DaemonError::Learner(format!("sent a weights sample it cannot read: {e}"))
+                    })?;
                     arrived = Some(h);
                 }
                 match arrived {

@@ -48,6 +48,10 @@ struct Args {
     /// Spin instead of sleeping on events (benchmarks only).
     #[arg(long)]
     busy_poll: bool,
+    /// After answers arrive, look for the next ones this many microseconds
+    /// before sleeping on the actions event (at most 10,000).
+    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u64).range(0..=10_000))]
+    spin_us: u64,
     /// A training run: decisions per synchronous PPO window. Episodes are
     /// then played until the learner publishes its last version.
     #[arg(long)]
@@ -57,7 +61,7 @@ struct Args {
     #[arg(long, requires = "train_batch")]
     checkpoint_dir: Option<PathBuf>,
     /// Training: the learner's checkpoint interval, in versions.
-    #[arg(long, default_value_t = 25)]
+    #[arg(long, default_value_t = shm_schemas::training::DEFAULT_CHECKPOINT_EVERY)]
     checkpoint_every: u64,
     /// Training: continue from the checkpoint of this version in --checkpoint-dir.
     #[arg(long, requires = "checkpoint_dir")]
@@ -113,6 +117,7 @@ fn main() -> ExitCode {
     // From the environment, not the command line, where any user's `ps` sees it.
     plan.token = shm_schemas::run::run_token_from_env();
     plan.busy_poll = a.busy_poll;
+    plan.spin = Duration::from_micros(a.spin_us);
     plan.batched = a.batched;
     if a.batched && plan.threads < plan.shards {
         // A thread of a batched run owning two shards waits on both while

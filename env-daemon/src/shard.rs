@@ -9,11 +9,11 @@ use crate::{Activity, Refusal, Rejections, RunPlan, SharedRun};
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use shm_schemas::run::{self, ACTION_WORDS, EVENT_OBS_READY, EVENT_STOP};
-use shm_schemas::training::{EPISODE_END_WORDS, EpisodeEnd};
+use shm_schemas::training::EPISODE_END_WORDS;
 use shm_schemas::transport::{
     self, EventListener, EventNotifier, ShardSizes, WordsPublisher, WordsService, WordsSubscriber,
 };
-use shm_schemas::{ActionRecord, FLAG_BOUNDARY, ObsHeader, ObsLayout, ObsWriter};
+use shm_schemas::{ActionRecord, ObsHeader, ObsLayout, ObsWriter};
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 use world::World;
@@ -287,6 +287,8 @@ pub fn run_thread(
     let tick = Duration::from_millis(20);
     // Training: the window this thread has reported closed.
     let mut closed_for: Option<u64> = None;
+    // Since when this thread has looked for answers without sleeping.
+    let mut spinning_since: Option<Instant> = None;
     loop {
         alive(Activity::Playing);
         if shared.aborted() || shared.finish.load(Ordering::SeqCst) {
@@ -396,7 +398,8 @@ pub fn run_thread(
             continue;
         }
         // Wait for actions (or a tick, to check timeouts and the abort flag).
-        if plan.busy_poll {
+        let spin_began = *spinning_since.get_or_insert_with(Instant::now);
+        if plan.busy_poll || spin_began.elapsed() < plan.spin {
             std::hint::spin_loop();
         } else {
             let outcome = waitset.wait_and_process_once_with_timeout(
@@ -425,6 +428,7 @@ pub fn run_thread(
         let now = Instant::now();
         for p in &mut ports {
             if receive_actions(plan, shared, p, &mut result.rejections)? {
+                spinning_since = None;
                 p.quiet_since = now;
                 p.owes = false;
                 p.unread = 0;
@@ -625,8 +629,7 @@ fn advance(
 /// one. Rollouts hand the next episode to whichever world asks.
 fn series_next(plan: &RunPlan, slot: &Slot) -> Option<u64> {
     (plan.train_batch.is_some() || plan.batched).then(|| {
-        plan.first_episode
-            .saturating_add(slot.id as u64 + plan.worlds as u64 * slot.played)
+        crate::window::series_episode(plan.first_episode, plan.worlds, slot.id, slot.played)
     })
 }
 
@@ -642,24 +645,7 @@ fn send_episode_end(
     slot: u32,
     outcomes: &WordsPublisher,
 ) -> Result<(), DaemonError> {
-    let stats = world.stats();
-    let n = world.vehicles().len() as u32;
-    let records: Vec<EpisodeEnd> = world
-        .final_rewards()
-        .zip(world.vehicles())
-        .enumerate()
-        .map(|(v, (final_reward, veh))| EpisodeEnd {
-            episode,
-            world: slot,
-            vehicle: v as u32,
-            decisions: veh.decisions,
-            final_reward: final_reward as f32,
-            requests: stats.requests as u32,
-            delivered: stats.delivered as u32,
-            fleet_reward: stats.fleet_reward as f32,
-            n_vehicles: n,
-        })
-        .collect();
+    let records = crate::window::episode_ends(world, episode, slot);
     Ok(transport::send_words(
         outcomes,
         bytemuck::cast_slice(&records),
@@ -685,7 +671,7 @@ fn offer(
         (Some(w), Some(batch)) => {
             // Each world takes an equal share of the window, so which
             // decisions fall in it does not depend on timing.
-            let quota = batch.div_ceil(plan.worlds as u64);
+            let quota = crate::window::quota(batch, plan.worlds);
             if slot.in_window.0 != w {
                 slot.in_window = (w, 0);
             }
@@ -783,7 +769,7 @@ fn send_boundary(
     scratch: &mut ObsScratch,
 ) -> Result<(), DaemonError> {
     for v in 0..slot.world.vehicles().len() {
-        let to_come = slot.world.reward_to_come(v) as f32;
+        let to_come = slot.world.reward_to_come(v);
         let kind = (
             "loaning a boundary observation",
             "sending a boundary observation",
@@ -795,11 +781,7 @@ fn send_boundary(
             boundary,
             scratch,
             kind,
-            |h| {
-                h.flags |= FLAG_BOUNDARY;
-                h.prev_reward = to_come;
-                h.policy_version = window as u32;
-            },
+            |h| crate::window::stamp_boundary(h, to_come, window),
         )?;
     }
     Ok(())

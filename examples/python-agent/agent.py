@@ -79,7 +79,7 @@ def wait_for_meta(node, run_id):
         try:
             service = open_pubsub(node, name, ctypes.c_uint8)
             break
-        except Exception:
+        except iox2.PublishSubscribeOpenError:  # not made yet
             node.wait(iox2.Duration.from_millis(10))
     else:
         raise SystemExit(f"python agent: no run metadata at {name}")

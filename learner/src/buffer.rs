@@ -29,6 +29,64 @@ pub struct WindowData {
     pub refused: u64,
 }
 
+/// A vehicle's consecutive usable decisions in a window.
+struct Run {
+    keys: Vec<DecisionKey>,
+    /// The successor's reward for the last decision, and what follows it.
+    tail: Option<(f32, Tail)>,
+}
+
+enum Tail {
+    Done,
+    /// The value of the last decision, dropped off the run.
+    Value(f32),
+    /// Value of this block, to compute.
+    Compute(usize),
+}
+
+impl WindowData {
+    /// An observation block answered in the window (a second copy of one
+    /// decision, or an unreadable block, is refused and counted).
+    pub fn add_observation(&mut self, words: &[u64]) {
+        match ObsReader::new(bytemuck::cast_slice(words)) {
+            Ok(o) => {
+                let h = o.header();
+                if self
+                    .obs
+                    .insert((h.episode, h.vehicle, h.decision), words.to_vec())
+                    .is_some()
+                {
+                    self.refused += 1;
+                }
+            }
+            Err(_) => self.refused += 1,
+        }
+    }
+
+    /// An action record; the first answer to a decision stands, as in the daemon.
+    pub fn add_action(&mut self, a: &ActionRecord) {
+        self.actions
+            .entry((a.episode, a.vehicle, a.decision))
+            .or_insert(*a);
+    }
+
+    /// A vehicle's boundary observation.
+    pub fn add_boundary(&mut self, words: &[u64]) {
+        match ObsReader::new(bytemuck::cast_slice(words)) {
+            Ok(o) => {
+                let h = o.header();
+                self.boundary.insert((h.episode, h.vehicle), words.to_vec());
+            }
+            Err(_) => self.refused += 1,
+        }
+    }
+
+    /// A vehicle's close of an episode.
+    pub fn add_end(&mut self, e: &EpisodeEnd) {
+        self.ends.insert((e.episode, e.vehicle), *e);
+    }
+}
+
 /// One decision ready for the update.
 pub struct Sample {
     pub key: DecisionKey,
@@ -131,82 +189,7 @@ impl WindowData {
     ) -> Batch {
         let mut dropped = Dropped::default();
         let episodes = self.episodes();
-        // Each vehicle's decisions in order.
-        let mut by_vehicle: BTreeMap<(u64, u32), Vec<u32>> = BTreeMap::new();
-        for &(e, v, d) in self.obs.keys() {
-            by_vehicle.entry((e, v)).or_default().push(d);
-        }
-        struct Run {
-            keys: Vec<DecisionKey>,
-            /// The successor's reward for the last decision, and what follows it.
-            tail: Option<(f32, Tail)>,
-        }
-        enum Tail {
-            Done,
-            /// The value of the last decision, dropped off the run.
-            Value(f32),
-            /// Value of this block, to compute.
-            Compute(usize),
-        }
-        let mut to_value: Vec<Block> = Vec::new();
-        let mut runs = Vec::new();
-        for ((e, v), mut ds) in by_vehicle {
-            ds.sort_unstable();
-            let mut current: Vec<DecisionKey> = Vec::new();
-            for (i, &d) in ds.iter().enumerate() {
-                let key = (e, v, d);
-                let usable = match self.actions.get(&key) {
-                    None => {
-                        dropped.no_action += 1;
-                        false
-                    }
-                    Some(a) if a.policy_version as u64 != version => {
-                        dropped.stale_version += 1;
-                        false
-                    }
-                    Some(a) if a.depot >= reader(&self.obs[&key]).header().n_depots as u32 => {
-                        dropped.bad_depot += 1;
-                        false
-                    }
-                    Some(_) => true,
-                };
-                if usable {
-                    current.push(key);
-                }
-                let next_in_window = ds.get(i + 1) == Some(&(d + 1));
-                if !usable || !next_in_window {
-                    if current.is_empty() {
-                        continue;
-                    }
-                    let last = current.last().unwrap().2;
-                    let tail = if !usable {
-                        // This decision is the run's successor, its value unknown.
-                        let block = &self.obs[&key];
-                        let reward = reader(block).header().prev_reward;
-                        to_value.push(block.clone());
-                        Some((reward, Tail::Compute(to_value.len() - 1)))
-                    } else if let Some(end) =
-                        self.ends.get(&(e, v)).filter(|x| x.decisions == last + 1)
-                    {
-                        Some((end.final_reward, Tail::Done))
-                    } else if let Some(b) = self
-                        .boundary
-                        .get(&(e, v))
-                        .filter(|b| reader(b).header().decision == last + 1)
-                    {
-                        let reward = reader(b).header().prev_reward;
-                        to_value.push(b.clone());
-                        Some((reward, Tail::Compute(to_value.len() - 1)))
-                    } else {
-                        None
-                    };
-                    runs.push(Run {
-                        keys: std::mem::take(&mut current),
-                        tail,
-                    });
-                }
-            }
-        }
+        let (runs, to_value) = self.runs(version, &mut dropped);
         // One pass over every decision of the runs, then the successors, in
         // the runs' order (episode, vehicle, decision): the same window
         // gives the same passes.
@@ -237,55 +220,144 @@ impl WindowData {
             .fold(0.0, f64::max);
         let real = |x: f32| norm.map_or(x, |n| n.denormalize(x));
         let mut samples = Vec::new();
-        for mut run in runs {
-            let (last_reward, tail) = match run.tail.take() {
-                Some(t) => t,
-                None => {
-                    // Nothing says what the last decision earned: it goes, and
-                    // the rest bootstrap from its value.
-                    let k = run.keys.pop().expect("runs are not empty");
-                    dropped.no_successor += 1;
-                    if run.keys.is_empty() {
-                        continue;
-                    }
-                    let v = acting[&k].1;
-                    let r = reader(&self.obs[&k]).header().prev_reward;
-                    (r, Tail::Value(v))
-                }
-            };
-            let end = match tail {
-                Tail::Done => SequenceEnd::Done,
-                Tail::Value(v) => SequenceEnd::Bootstrap(real(v)),
-                Tail::Compute(i) => SequenceEnd::Bootstrap(real(computed[i])),
-            };
-            // Decision i's reward is the prev_reward of decision i + 1.
-            let n = run.keys.len();
-            let mut rewards = Vec::with_capacity(n);
-            for i in 1..n {
-                rewards.push(reader(&self.obs[&run.keys[i]]).header().prev_reward);
-            }
-            rewards.push(last_reward);
-            let values: Vec<f32> = run.keys.iter().map(|k| real(acting[k].1)).collect();
-            let (adv, ret) = gae(&rewards, &values, end, gamma, lambda);
-            for (i, key) in run.keys.iter().enumerate() {
-                let (log_prob, value) = acting[key];
-                samples.push(Sample {
-                    key: *key,
-                    block: self.obs.remove(key).expect("every run key has its block"),
-                    depot: self.actions[key].depot,
-                    log_prob,
-                    value,
-                    reward: rewards[i],
-                    advantage: adv[i],
-                    ret: ret[i],
-                });
-            }
+        for run in runs {
+            self.samples_of(
+                run,
+                &acting,
+                &computed,
+                real,
+                (gamma, lambda),
+                &mut dropped,
+                &mut samples,
+            );
         }
         Batch {
             samples,
             dropped,
             episodes,
             acting_log_prob_gap,
+        }
+    }
+
+    /// Each vehicle's usable decisions as runs of consecutive ones, each
+    /// with what follows its last; and the successors' blocks whose value
+    /// is still to compute.
+    fn runs(&self, version: u64, dropped: &mut Dropped) -> (Vec<Run>, Vec<Block>) {
+        let mut by_vehicle: BTreeMap<(u64, u32), Vec<u32>> = BTreeMap::new();
+        for &(e, v, d) in self.obs.keys() {
+            by_vehicle.entry((e, v)).or_default().push(d);
+        }
+        let mut to_value: Vec<Block> = Vec::new();
+        let mut runs = Vec::new();
+        for ((e, v), mut ds) in by_vehicle {
+            ds.sort_unstable();
+            let mut current: Vec<DecisionKey> = Vec::new();
+            for (i, &d) in ds.iter().enumerate() {
+                let key = (e, v, d);
+                let usable = self.usable(key, version, dropped);
+                if usable {
+                    current.push(key);
+                }
+                let next_in_window = ds.get(i + 1) == Some(&(d + 1));
+                if (!usable || !next_in_window) && !current.is_empty() {
+                    let last = current.last().unwrap().2;
+                    let tail = if !usable {
+                        // This decision is the run's successor, its value unknown.
+                        Some(self.successor(&self.obs[&key], &mut to_value))
+                    } else if let Some(end) =
+                        self.ends.get(&(e, v)).filter(|x| x.decisions == last + 1)
+                    {
+                        Some((end.final_reward, Tail::Done))
+                    } else {
+                        self.boundary
+                            .get(&(e, v))
+                            .filter(|b| reader(b).header().decision == last + 1)
+                            .map(|b| self.successor(b, &mut to_value))
+                    };
+                    runs.push(Run {
+                        keys: std::mem::take(&mut current),
+                        tail,
+                    });
+                }
+            }
+        }
+        (runs, to_value)
+    }
+
+    /// Whether the decision can be trained on (each reason against counted).
+    fn usable(&self, key: DecisionKey, version: u64, dropped: &mut Dropped) -> bool {
+        match self.actions.get(&key) {
+            None => dropped.no_action += 1,
+            Some(a) if a.policy_version as u64 != version => dropped.stale_version += 1,
+            Some(a) if a.depot >= reader(&self.obs[&key]).header().n_depots as u32 => {
+                dropped.bad_depot += 1
+            }
+            Some(_) => return true,
+        }
+        false
+    }
+
+    /// A run's successor block: its reward for the run's last decision, and
+    /// its value to compute.
+    fn successor(&self, block: &Block, to_value: &mut Vec<Block>) -> (f32, Tail) {
+        let reward = reader(block).header().prev_reward;
+        to_value.push(block.clone());
+        (reward, Tail::Compute(to_value.len() - 1))
+    }
+
+    /// A run's samples with their rewards, advantages and returns.
+    #[allow(clippy::too_many_arguments)]
+    fn samples_of(
+        &mut self,
+        mut run: Run,
+        acting: &HashMap<DecisionKey, Evaluated>,
+        computed: &[f32],
+        real: impl Fn(f32) -> f32,
+        (gamma, lambda): (f32, f32),
+        dropped: &mut Dropped,
+        samples: &mut Vec<Sample>,
+    ) {
+        let (last_reward, tail) = match run.tail.take() {
+            Some(t) => t,
+            None => {
+                // Nothing says what the last decision earned: it goes, and
+                // the rest bootstrap from its value.
+                let k = run.keys.pop().expect("runs are not empty");
+                dropped.no_successor += 1;
+                if run.keys.is_empty() {
+                    return;
+                }
+                let v = acting[&k].1;
+                let r = reader(&self.obs[&k]).header().prev_reward;
+                (r, Tail::Value(v))
+            }
+        };
+        let end = match tail {
+            Tail::Done => SequenceEnd::Done,
+            Tail::Value(v) => SequenceEnd::Bootstrap(real(v)),
+            Tail::Compute(i) => SequenceEnd::Bootstrap(real(computed[i])),
+        };
+        // Decision i's reward is the prev_reward of decision i + 1.
+        let n = run.keys.len();
+        let mut rewards = Vec::with_capacity(n);
+        for i in 1..n {
+            rewards.push(reader(&self.obs[&run.keys[i]]).header().prev_reward);
+        }
+        rewards.push(last_reward);
+        let values: Vec<f32> = run.keys.iter().map(|k| real(acting[k].1)).collect();
+        let (adv, ret) = gae(&rewards, &values, end, gamma, lambda);
+        for (i, key) in run.keys.iter().enumerate() {
+            let (log_prob, value) = acting[key];
+            samples.push(Sample {
+                key: *key,
+                block: self.obs.remove(key).expect("every run key has its block"),
+                depot: self.actions[key].depot,
+                log_prob,
+                value,
+                reward: rewards[i],
+                advantage: adv[i],
+                ret: ret[i],
+            });
         }
     }
 }

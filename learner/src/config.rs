@@ -3,6 +3,9 @@
 
 use serde::{Deserialize, Serialize};
 
+/// SPEC's schedule: decisions trained on (and the learning rate's decay).
+pub const SPEC_DECISIONS: u64 = 300_000;
+
 /// PPO's settings. Defaults are the paper's; the options the paper does not
 /// name take the defaults of CleanRL's `ppo.py` (advantage normalisation per
 /// minibatch, global gradient-norm clip 0.5), stated beside each field;
@@ -64,14 +67,14 @@ impl Default for TrainConfig {
             gae_lambda: 0.95,
             lr_start: 1e-4,
             lr_end: 1e-5,
-            lr_decay_decisions: 300_000,
+            lr_decay_decisions: SPEC_DECISIONS,
             advantage_norm: true,
             value_norm: false,
             max_grad_norm: 0.5,
             clip_value_loss: false,
             eval_every: 10,
             eval_episodes: 20,
-            checkpoint_every: 25,
+            checkpoint_every: shm_schemas::training::DEFAULT_CHECKPOINT_EVERY,
         }
     }
 }

@@ -14,7 +14,9 @@ pub mod config;
 pub mod gae;
 pub mod loss;
 pub mod ppo;
+pub mod report;
 pub mod source;
 pub mod tensorboard;
+pub mod trainer;
 
-pub use config::TrainConfig;
+pub use config::{SPEC_DECISIONS, TrainConfig};

@@ -9,7 +9,7 @@ use burn::module::Module;
 use burn::optim::ModuleOptimizer;
 use burn::tensor::Device;
 use policy::{Architecture, GraphBatch, PolicyNet};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// The trainer's state: the network, its optimiser and what it has done.
 pub struct Ppo {
@@ -31,7 +31,7 @@ pub struct Ppo {
 }
 
 /// What one update did, averaged over its minibatches' samples.
-#[derive(Clone, Debug, Default, Serialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct UpdateStats {
     pub samples: usize,
     pub minibatches: usize,
@@ -46,7 +46,9 @@ pub struct UpdateStats {
     pub explained_variance: f64,
     /// max |log pi_learner - log pi_worker| over the window's decisions
     /// ([`crate::buffer::Batch::acting_log_prob_gap`]): sampling and
-    /// training must agree about the network, up to rounding.
+    /// training must agree about the network, up to rounding. (Runs before
+    /// 2026-12-17 did not write it.)
+    #[serde(default)]
     pub acting_log_prob_gap: f64,
 }
 

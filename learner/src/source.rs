@@ -14,7 +14,7 @@ use shm_schemas::transport::{
     self, BytesPublisher, BytesService, Ipc, Liveness, TransportError, WordsService,
     WordsSubscriber,
 };
-use shm_schemas::{ActionRecord, LAYOUT_HASH, ObsReader, SCHEMA_VERSION};
+use shm_schemas::{ActionRecord, LAYOUT_HASH, SCHEMA_VERSION};
 use std::time::{Duration, Instant};
 
 struct ShardStreams {
@@ -150,21 +150,8 @@ impl Source {
                 .receive()
                 .map_err(transport::ctx("receiving observations"))?
             {
-                let words = sample.payload();
-                match ObsReader::new(bytemuck::cast_slice(words)) {
-                    Ok(o) => {
-                        let h = o.header();
-                        r.observations += 1;
-                        if data
-                            .obs
-                            .insert((h.episode, h.vehicle, h.decision), words.to_vec())
-                            .is_some()
-                        {
-                            data.refused += 1;
-                        }
-                    }
-                    Err(_) => data.refused += 1,
-                }
+                r.observations += 1;
+                data.add_observation(sample.payload());
             }
             while let Some(sample) = s
                 .actions
@@ -175,10 +162,7 @@ impl Source {
                 let whole = words.len() / run::ACTION_WORDS * run::ACTION_WORDS;
                 for a in bytemuck::cast_slice::<u64, ActionRecord>(&words[..whole]) {
                     r.actions += 1;
-                    // The first answer stands, as in the daemon.
-                    data.actions
-                        .entry((a.episode, a.vehicle, a.decision))
-                        .or_insert(*a);
+                    data.add_action(a);
                 }
             }
             while let Some(sample) = s
@@ -186,15 +170,8 @@ impl Source {
                 .receive()
                 .map_err(transport::ctx("receiving boundary observations"))?
             {
-                let words = sample.payload();
-                match ObsReader::new(bytemuck::cast_slice(words)) {
-                    Ok(o) => {
-                        let h = o.header();
-                        r.boundary += 1;
-                        data.boundary.insert((h.episode, h.vehicle), words.to_vec());
-                    }
-                    Err(_) => data.refused += 1,
-                }
+                r.boundary += 1;
+                data.add_boundary(sample.payload());
             }
             while let Some(sample) = s
                 .outcomes
@@ -205,7 +182,7 @@ impl Source {
                 let whole = words.len() / EPISODE_END_WORDS * EPISODE_END_WORDS;
                 for e in bytemuck::cast_slice::<u64, EpisodeEnd>(&words[..whole]) {
                     r.episode_ends += 1;
-                    data.ends.insert((e.episode, e.vehicle), *e);
+                    data.add_end(e);
                 }
             }
         }
@@ -274,5 +251,36 @@ impl Source {
                 .map_err(|_| SourceError::Interrupted)?;
         }
         Ok(())
+    }
+}
+
+/// The learner binary's windows: the daemon's, over shared memory.
+impl crate::trainer::Windows for Source {
+    fn publish(
+        &mut self,
+        arch: u32,
+        version: u64,
+        last: bool,
+        params: &[f32],
+    ) -> Result<(), String> {
+        let flags = if last {
+            shm_schemas::training::WEIGHTS_LAST
+        } else {
+            0
+        };
+        Source::publish(self, arch, version, flags, params).map_err(|e| e.to_string())
+    }
+
+    fn collect(&mut self, version: u64) -> Result<WindowData, String> {
+        Source::collect(self, version).map_err(|e| match e {
+            SourceError::Interrupted => "interrupted; the run was stopped".to_string(),
+            e => e.to_string(),
+        })
+    }
+
+    fn finish_unread(&mut self) -> Result<(), String> {
+        // Nothing collected, so the daemon may not have read the version yet.
+        self.await_daemon_end(Duration::from_secs(30))
+            .map_err(|e| e.to_string())
     }
 }

@@ -7,6 +7,7 @@ use clap::builder::PossibleValue;
 use std::path::{Path, PathBuf};
 use std::sync::LazyLock;
 use world::Policy;
+use world::baselines::Baseline;
 
 /// A policy by name (`random`, `greedy`, `odla` or a network).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -33,9 +34,9 @@ impl PolicyName {
 
     pub fn name(self) -> &'static str {
         match self {
-            PolicyName::Random => "random",
-            PolicyName::Greedy => "greedy",
-            PolicyName::Odla => "odla",
+            PolicyName::Random => Baseline::Random.name(),
+            PolicyName::Greedy => Baseline::Greedy.name(),
+            PolicyName::Odla => Baseline::Odla.name(),
             PolicyName::Net(a) => a.name(),
         }
     }
@@ -89,7 +90,7 @@ impl PolicyName {
     ) -> Result<world::Controller, String> {
         self.check_rule(rule)?;
         match self {
-            PolicyName::Odla => world::Controller::baseline("odla"),
+            PolicyName::Odla => Ok(world::Controller::of(Baseline::Odla)),
             other => other
                 .posg(weights, device_name, init_seed, rule)
                 .map(world::Controller::Posg),

@@ -7,14 +7,13 @@ import stat
 
 import iceoryx2 as iox2
 
-PREFIX_FILE = "iox2-prefix"
-SHM_DIR = "/dev/shm"
+from ._schema import PREFIX_FILE, RUNTIME_DIR_ENV, SHM_DIR
 
 
 def runtime_dir():
     """$SKYFLEET_RUNTIME_DIR, else $XDG_RUNTIME_DIR/skyfleet, else /tmp/skyfleet-<uid>."""
-    if os.environ.get("SKYFLEET_RUNTIME_DIR"):
-        return os.environ["SKYFLEET_RUNTIME_DIR"]
+    if os.environ.get(RUNTIME_DIR_ENV):
+        return os.environ[RUNTIME_DIR_ENV]
     if os.environ.get("XDG_RUNTIME_DIR"):
         return os.path.join(os.environ["XDG_RUNTIME_DIR"], "skyfleet")
     return f"/tmp/skyfleet-{os.geteuid()}"

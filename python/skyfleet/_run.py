@@ -5,6 +5,8 @@ Ends the daemon and leaves nothing in shared memory when closed, collected,
 or when this process dies (the daemon gets SIGTERM and removes our node).
 """
 
+from __future__ import annotations
+
 import ctypes
 import itertools
 import json
@@ -27,13 +29,15 @@ from . import _private
 from .errors import ConfigError, DaemonError, SkyfleetError
 
 _runs = itertools.count()
+_NO_ENDS = np.zeros(0, dtype=wire.EPISODE_END_DTYPE)
+_NO_ENDS.flags.writeable = False
 _PR_SET_PDEATHSIG = 1
 # The daemon never gives up on the Python side's answer: a Python trainer
 # may think for minutes between steps. A dead process is noticed anyway.
 _NEVER_MS = 1 << 40
 
 
-def find_binary(name, given=None):
+def find_binary(name: str, given: str | None = None) -> str:
     """`given`, $SKYFLEET_<NAME>, $SKYFLEET_BIN_DIR/name, PATH, or next to `skyfleet`."""
     env = os.environ.get("SKYFLEET_" + name.upper().replace("-", "_"))
     for candidate in (given, env):
@@ -56,7 +60,7 @@ def find_binary(name, given=None):
     )
 
 
-def is_integer(value):
+def is_integer(value: object) -> bool:
     """A Python or numpy integer, not a bool."""
     return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
 
@@ -73,7 +77,7 @@ def _toml_value(v):
     raise ConfigError(f"config value {v!r} is not a number, string, bool or list")
 
 
-def config_toml(config):
+def config_toml(config: dict) -> str:
     """A config dict ({section: {key: value}}) as TOML text."""
     lines = []
     for section, table in config.items():
@@ -140,6 +144,7 @@ class Run:
         hello_timeout_s=30.0,
         daemon_timeout_s=60.0,
         spin_us=0,
+        daemon_spin_us=0,
         busy_poll=False,
         shards=1,
     ):
@@ -151,11 +156,11 @@ class Run:
         for name, value, low in (("num_worlds", worlds, 1), ("seed", seed, 0), ("first_episode", first_episode, 0)):
             if not is_integer(value) or value < low:
                 raise ConfigError(f"{name} = {value!r} is out of range: allowed integers >= {low}")
-        if not is_integer(shards) or not 1 <= shards <= min(worlds, 256):
-            raise ConfigError(f"shards = {shards!r} is out of range: allowed 1..={min(worlds, 256)} (at most one a world)")
+        if not is_integer(shards) or not 1 <= shards <= min(worlds, wire.MAX_SHARDS):
+            raise ConfigError(f"shards = {shards!r} is out of range: allowed 1..={min(worlds, wire.MAX_SHARDS)} (at most one a world)")
         self.shards = int(shards)
-        if worlds > 65536:
-            raise ConfigError(f"num_worlds = {worlds} is out of range: allowed 1..=65536")
+        if worlds > wire.MAX_WORLDS:
+            raise ConfigError(f"num_worlds = {worlds} is out of range: allowed 1..={wire.MAX_WORLDS}")
         if seed >= 1 << 64:
             raise ConfigError(f"seed = {seed} is out of range: allowed 0..2**64")
         last = (1 << 64) - 1
@@ -166,7 +171,11 @@ class Run:
                 f"episodes = {episodes!r} is out of range: allowed integers 1..={last - first_episode}, or None (no end)"
             )
         self.daemon_timeout_s = daemon_timeout_s
+        for name, value in (("spin_us", spin_us), ("daemon_spin_us", daemon_spin_us)):
+            if not is_integer(value) or not 0 <= value <= 10_000:
+                raise ConfigError(f"{name} = {value!r} is out of range: allowed integers 0..=10000")
         self.spin_s = spin_us / 1e6
+        self.daemon_spin_us = int(daemon_spin_us)
         self.run_id = f"py{os.getpid()}-{next(_runs)}-{os.urandom(3).hex()}"
         self.daemon_path = find_binary("env-daemon", daemon)
         # Everything that can be refused is refused before anything is made.
@@ -195,6 +204,8 @@ class Run:
         args = [self.daemon_path, "--run-id", self.run_id, "--batched"] + self.config_args
         if busy_poll:
             args.append("--busy-poll")
+        if self.daemon_spin_us:
+            args += ["--spin-us", str(self.daemon_spin_us)]
         self.snapshot_dir = None
         if render:
             self.snapshot_dir = os.path.join(self.tmp, "states")
@@ -214,7 +225,7 @@ class Run:
         on_death = _pdeathsig if threading.current_thread() is threading.main_thread() else None
         # The run's secret: the daemon refuses a hello without it (docs/protocol.md).
         self.token = secrets.token_hex(16)
-        env = dict(os.environ, SKYFLEET_RUN_TOKEN=self.token)
+        env = dict(os.environ, **{wire.RUN_TOKEN_ENV: self.token})
         self.proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=self.err, stdin=subprocess.DEVNULL, preexec_fn=on_death, env=env)
         # stdout carries a progress line an episode and the final result:
         # read as it comes (a file would grow without end), keep the result.
@@ -233,7 +244,7 @@ class Run:
         code = self.proc.wait()
         self.err.seek(0)
         words = self.err.read().decode(errors="replace").strip()
-        lines = [l.removeprefix("env-daemon: ") for l in words.splitlines() if l.strip()]
+        lines = [line.removeprefix("env-daemon: ") for line in words.splitlines() if line.strip()]
         if code < 0:
             # Killed: whatever it said before (a notice) is not why.
             try:
@@ -251,16 +262,16 @@ class Run:
 
     def _join(self):
         iox2.set_log_level_from_env_or(iox2.LogLevel.Fatal)
-        self.node = _private.node(f"skyfleet/{self.run_id}/agent/0")
+        self.node = _private.node(wire.AGENT_NODE.format(run=self.run_id, shard=0))
         deadline = time.monotonic() + 30
         while True:
             self._check_daemon("stopped before publishing the run's metadata")
             try:
-                meta_service = self._pubsub(f"skyfleet/{self.run_id}/meta", ctypes.c_uint8)
+                meta_service = self._pubsub(wire.META_SERVICE.format(run=self.run_id), ctypes.c_uint8)
                 break
-            except Exception:
+            except iox2.PublishSubscribeOpenError:  # not made yet
                 if time.monotonic() > deadline:
-                    raise DaemonError(f"env-daemon published no metadata for run {self.run_id} within 30 s")
+                    raise DaemonError(f"env-daemon published no metadata for run {self.run_id} within 30 s") from None
                 time.sleep(0.005)
         meta_sub = meta_service.subscriber_builder().create()
         while True:
@@ -283,7 +294,7 @@ class Run:
             raise DaemonError("env-daemon did not start a batched run (too old a daemon?)")
         self.dtype = wire.block_dtype(m["cap_vehicles"], m["cap_depots"], m["cap_payloads"], m["obs_words"])
         # The daemon beats every 0.2 s; silence means hung or stopped.
-        heartbeat = self._pubsub(f"skyfleet/{self.run_id}/heartbeat", ctypes.c_uint64)
+        heartbeat = self._pubsub(wire.HEARTBEAT_SERVICE.format(run=self.run_id), ctypes.c_uint64)
         self._heartbeat_sub = heartbeat.subscriber_builder().create()
         self._quiet_since = None
         self._services = [meta_service, heartbeat]
@@ -332,9 +343,9 @@ class Run:
         while True:
             try:
                 got = shard.obs_sub.receive()
-            except Exception as e:
+            except iox2.ReceiveError as e:
                 raise SkyfleetError(
-                    f"cannot take another observation batch ({e}): more than 8 steps' "
+                    f"cannot take another observation batch ({e}): more than {wire.BATCHED_OBS_BORROWED} steps' "
                     f"observations are still referenced; copy what you keep (np.copy), "
                     f"or make the env with copy=True; this step's answer is lost, so reset() "
                     f"the env before playing on"
@@ -393,6 +404,8 @@ class Run:
                     break
                 chunks.append(bytes(_payload(s)))
                 s.delete()
+        if not chunks:
+            return _NO_ENDS
         return np.frombuffer(b"".join(chunks), dtype=wire.EPISODE_END_DTYPE)
 
     def send(self, records):
@@ -407,11 +420,11 @@ class Run:
         for shard, part in parts:
             n = len(part)
             out = shard.actions_pub.loan_slice_uninit(n * wire.ACTION_WORDS)
-            ctypes.memmove(out.payload_ptr, part.ctypes.data, n * wire.ACTION_DTYPE.itemsize)
+            ctypes.memmove(out.payload_ptr, part.tobytes(), n * wire.ACTION_DTYPE.itemsize)
             out.assume_init().send()
             shard.notifier.notify_with_custom_event_id(iox2.EventId.new(wire.EVENT_ACTIONS_READY))
+        # A daemon that died is noticed by the wait for its answer.
         self._expect = [sh for sh, _ in parts]
-        self._check_daemon("stopped")
 
     def _finish(self):
         code = self.proc.wait()
@@ -438,10 +451,7 @@ class Run:
         self.__dict__.pop("_services", None)
         node = self.__dict__.pop("node", None)
         if node is not None:
-            try:
-                node.try_cleanup_dead_nodes()
-            except Exception:
-                pass
+            node.try_cleanup_dead_nodes()
 
 
 class _Shard:
@@ -451,13 +461,13 @@ class _Shard:
     def __init__(self, run, index, node):
         self.index = index
         self.stopped = False
-        self.node = node or _private.node(f"skyfleet/{run.run_id}/agent/{index}")
-        base = f"skyfleet/{run.run_id}/shard/{index}"
-        obs = run._pubsub(f"{base}/obs", ctypes.c_uint64, self.node)
-        actions = run._pubsub(f"{base}/actions", ctypes.c_uint64, self.node)
-        outcomes = run._pubsub(f"{base}/outcomes", ctypes.c_uint64, self.node)
-        obs_ready = run._event(f"{base}/obs-ready", self.node)
-        actions_ready = run._event(f"{base}/actions-ready", self.node)
+        self.node = node or _private.node(wire.AGENT_NODE.format(run=run.run_id, shard=index))
+        names = dict(run=run.run_id, shard=index)
+        obs = run._pubsub(wire.OBS_SERVICE.format(**names), ctypes.c_uint64, self.node)
+        actions = run._pubsub(wire.ACTIONS_SERVICE.format(**names), ctypes.c_uint64, self.node)
+        outcomes = run._pubsub(wire.OUTCOMES_SERVICE.format(**names), ctypes.c_uint64, self.node)
+        obs_ready = run._event(wire.OBS_READY_EVENT.format(**names), self.node)
+        actions_ready = run._event(wire.ACTIONS_READY_EVENT.format(**names), self.node)
         self.services = [obs, actions, outcomes, obs_ready, actions_ready]
         self.obs_sub = obs.subscriber_builder().create()
         self.outcomes_sub = outcomes.subscriber_builder().create()
@@ -470,7 +480,7 @@ class _Shard:
              "layout_hash": wire.LAYOUT_HASH, "pid": os.getpid(), "agent": "skyfleet python env",
              "token": run.token}
         ).encode()
-        self.hello_pub = run._pubsub(f"skyfleet/{run.run_id}/hello", ctypes.c_uint8, self.node).publisher_builder().initial_max_slice_len(4096).create()
+        self.hello_pub = run._pubsub(wire.HELLO_SERVICE.format(run=run.run_id), ctypes.c_uint8, self.node).publisher_builder().initial_max_slice_len(4096).create()
         out = self.hello_pub.loan_slice_uninit(len(hello))
         ctypes.memmove(out.payload_ptr, hello, len(hello))
         out.assume_init().send()
@@ -479,9 +489,6 @@ class _Shard:
         for name in ("hello_pub", "obs_sub", "outcomes_sub", "actions_pub", "listener", "notifier"):
             port = self.__dict__.pop(name, None)
             if port is not None:
-                try:
-                    port.delete()
-                except Exception:
-                    pass
+                port.delete()
         self.services = []
         self.node = None

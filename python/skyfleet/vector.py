@@ -1,7 +1,11 @@
 """`vector_env`: every ready decision of N worlds in one call, as padded
 batch arrays, one action array back (the batched form EnvPool offers)."""
 
+from __future__ import annotations
+
 import collections
+import os
+from typing import Any
 
 import numpy as np
 
@@ -31,7 +35,7 @@ class Batch:
     episode's figures).
     """
 
-    def __init__(self, records, ended, finished=False):
+    def __init__(self, records: np.ndarray, ended: np.ndarray, finished: bool = False) -> None:
         self.finished = finished
         self.records = records
         self.ended = ended
@@ -44,10 +48,10 @@ class Batch:
         self.reward = records["prev_reward"]
         self.action_mask = records["action_mask"]
 
-    def __len__(self):
+    def __len__(self) -> int:
         return len(self.records)
 
-    def copy(self):
+    def copy(self) -> Batch:
         return Batch(self.records.copy(), self.ended.copy(), self.finished)
 
 
@@ -76,7 +80,20 @@ class VectorEnv:
     `result` holds the daemon's report (the figures of `skyfleet eval`).
     """
 
-    def __init__(self, num_worlds=1, *, preset=None, config=None, seed=0, episodes=None, daemon=None, copy=False, spin_us=0, pipeline=False, **run_options):
+    def __init__(
+        self,
+        num_worlds: int = 1,
+        *,
+        preset: str | None = None,
+        config: str | os.PathLike | dict | None = None,
+        seed: int = 0,
+        episodes: int | None = None,
+        daemon: str | None = None,
+        copy: bool = False,
+        spin_us: int = 0,
+        pipeline: bool = False,
+        **run_options: Any,
+    ) -> None:
         self.num_worlds, self.preset, self.config, self.seed, self.episodes = num_worlds, preset, config, seed, episodes
         self.copy = copy
         self.pipeline = bool(pipeline)
@@ -89,7 +106,7 @@ class VectorEnv:
         self._batch = None
         self._start(seed)
 
-    def _start(self, seed):
+    def _start(self, seed: int) -> None:
         if self._run is not None:
             self._run.close()
             self._run = None
@@ -104,11 +121,11 @@ class VectorEnv:
         self._turns = collections.deque(range(self._run.shards)) if self.pipeline else None
 
     @property
-    def result(self):
+    def result(self) -> dict | None:
         """The daemon's report once every episode is played (else None)."""
         return self._run.result if self._run else None
 
-    def reset(self, seed=None):
+    def reset(self, seed: int | None = None) -> Batch:
         """Starts the worlds over (at episode 0 of `seed`, or of the seed
         already in use) and returns the first batch."""
         if seed is not None or not self._fresh:
@@ -116,7 +133,7 @@ class VectorEnv:
         self._fresh = False
         return self._next()
 
-    def _next(self):
+    def _next(self) -> Batch:
         if self._turns is None:
             records, ended = self._run.receive()
         else:
@@ -135,7 +152,7 @@ class VectorEnv:
         self._batch = Batch(records, ended)
         return self._batch
 
-    def step(self, actions, log_prob=None, value=None):
+    def step(self, actions: np.ndarray, log_prob: np.ndarray | None = None, value: np.ndarray | None = None) -> Batch:
         """Answers every row of the last batch (`actions[i]`: a depot id
         allowed by `action_mask[i]`) and returns the next batch."""
         b = self._batch
@@ -168,7 +185,7 @@ class VectorEnv:
             self._turns.rotate(-1)  # this shard steps while the next is answered
         return self._next()
 
-    def close(self):
+    def close(self) -> None:
         if "_run" not in self.__dict__:
             return  # __init__ failed before there was a run
         self._batch = None
@@ -176,16 +193,16 @@ class VectorEnv:
             self._run.close()
             self._run = None
 
-    def __enter__(self):
+    def __enter__(self) -> VectorEnv:
         return self
 
-    def __exit__(self, *exc):
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def __del__(self):
+    def __del__(self) -> None:
         self.close()
 
 
-def vector_env(num_worlds=1, **kwargs):
+def vector_env(num_worlds: int = 1, **kwargs: Any) -> VectorEnv:
     """N worlds in one env: see `VectorEnv`."""
     return VectorEnv(num_worlds, **kwargs)

@@ -15,7 +15,7 @@ from conftest import figures
 @pytest.mark.parametrize("preset,episodes", [("train-oneshot", 12), ("table1-row2", 2)])
 def test_greedy_through_parallel_env_is_evals_greedy(preset, episodes, eval_report):
     env = skyfleet.parallel_env(preset=preset, seed=5, episodes=episodes)
-    for e in range(episodes):
+    for _ in range(episodes):
         obs, _ = env.reset()
         paid = 0.0
         while env.agents:

@@ -43,7 +43,7 @@ def test_bad_arguments_name_the_argument():
 
 
 def test_actions_outside_the_mask_or_for_idle_vehicles_are_refused():
-    env = skyfleet.parallel_env(preset="train-oneshot", seed=0)
+    env = skyfleet.parallel_env(preset="train-oneshot", seed=0, every_vehicle=False)
     obs, _ = env.reset()
     good = {a: skyfleet.greedy(o) for a, o in obs.items()}
     a0 = next(iter(obs))
@@ -63,6 +63,30 @@ def test_actions_outside_the_mask_or_for_idle_vehicles_are_refused():
         env.step({**{a: skyfleet.greedy(o) for a, o in obs.items()}, idle: 0})
     # Refused steps changed nothing: the env plays on.
     env.step({a: skyfleet.greedy(o) for a, o in obs.items()})
+    env.close()
+
+
+def test_the_whole_fleet_form_ignores_idle_vehicles_actions():
+    """The default form: every vehicle in every dict; a vehicle that is not
+    deciding has an all-zero mask and whatever it is given is ignored."""
+    env = skyfleet.parallel_env(preset="train-oneshot", seed=0)
+    obs, infos = env.reset()
+    seen_idle = False
+    while env.agents:
+        assert env.agents == env.possible_agents and set(obs) == set(env.agents)
+        idle = [a for a in env.agents if not infos[a]["deciding"]]
+        for a in idle:
+            assert not obs[a]["action_mask"].any()
+            assert obs[a]["action_mask"].dtype == np.int8
+        acts = {a: (skyfleet.greedy(o) if infos[a]["deciding"] else 0) for a, o in obs.items()}
+        if idle and not seen_idle:
+            # A decider's action is still required.
+            deciding = next(a for a in env.agents if infos[a]["deciding"])
+            with pytest.raises(skyfleet.ActionError, match="no action for"):
+                env.step({a: d for a, d in acts.items() if a != deciding})
+        seen_idle |= bool(idle)
+        obs, _, _, _, infos = env.step(acts)
+    assert seen_idle
     env.close()
 
 

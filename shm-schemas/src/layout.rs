@@ -109,6 +109,24 @@ impl ObsLayout {
         }
     }
 
+    /// Every section with its name, in protocol order.
+    pub fn sections(&self) -> [(&'static str, Section); 12] {
+        [
+            ("vehicle_features", self.vehicle_features),
+            ("vehicle_ids", self.vehicle_ids),
+            ("depot_features", self.depot_features),
+            ("depot_in_view", self.depot_in_view),
+            ("action_mask", self.action_mask),
+            ("payload_features", self.payload_features),
+            ("payload_ids", self.payload_ids),
+            ("communicates", self.communicates),
+            ("visits", self.visits),
+            ("has", self.has),
+            ("assigned_to", self.assigned_to),
+            ("depends", self.depends),
+        ]
+    }
+
     /// Number of `u64` words of an aligned buffer holding one block.
     pub fn words(&self) -> usize {
         self.total_bytes / 8
@@ -126,22 +144,8 @@ mod tests {
             depots: 10,
             payloads: 25,
         });
-        let sections = [
-            layout.vehicle_features,
-            layout.vehicle_ids,
-            layout.depot_features,
-            layout.depot_in_view,
-            layout.action_mask,
-            layout.payload_features,
-            layout.payload_ids,
-            layout.communicates,
-            layout.visits,
-            layout.has,
-            layout.assigned_to,
-            layout.depends,
-        ];
         let mut end = std::mem::size_of::<ObsHeader>();
-        for s in sections {
+        for (_, s) in layout.sections() {
             assert_eq!(s.offset % 8, 0);
             assert!(s.offset >= end);
             end = s.offset + s.len;

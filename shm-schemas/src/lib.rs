@@ -8,10 +8,28 @@
 //! can live in an iceoryx2 sample and be read in place by any process, in any
 //! language. `docs/protocol.md` documents every field.
 
+/// A `#[repr(C)]` wire record whose field names, types and byte offsets are
+/// also kept as `FIELDS`: what the Python module ([`python`]) is generated
+/// from, so a field added, retyped or moved here reaches Python too.
+macro_rules! wire_record {
+    ($(#[$meta:meta])* pub struct $name:ident { $($(#[$fmeta:meta])* pub $field:ident : $ty:ident,)* }) => {
+        $(#[$meta])*
+        pub struct $name { $($(#[$fmeta])* pub $field: $ty,)* }
+
+        impl $name {
+            /// Every field as (name, Rust type, byte offset), in order.
+            pub const FIELDS: &'static [(&'static str, &'static str, usize)] =
+                &[$((stringify!($field), stringify!($ty), std::mem::offset_of!($name, $field)),)*];
+        }
+    };
+}
+
 mod layout;
 mod observation;
 #[cfg(feature = "transport")]
 pub mod private;
+#[cfg(feature = "transport")]
+pub mod python;
 pub mod result;
 pub mod run;
 pub mod training;
@@ -58,6 +76,7 @@ pub const fn fnv1a(bytes: &[u8]) -> u64 {
     hash
 }
 
+wire_record! {
 /// One action answering one observation, as an agent sends it back.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
@@ -78,6 +97,7 @@ pub struct ActionRecord {
     pub policy_version: u32,
     pub _reserved: u32,
 }
+}
 
 impl ActionRecord {
     /// The answer `depot` to the observation with header `h`, for a policy
@@ -91,6 +111,24 @@ impl ActionRecord {
             depot,
             policy_version: h.policy_version,
             ..ActionRecord::default()
+        }
+    }
+
+    /// The answer `depot` to the observation with header `h`, chosen by
+    /// policy version `version` with `log_prob` and critic `value`.
+    pub fn chosen(
+        h: &ObsHeader,
+        depot: u32,
+        log_prob: f32,
+        value: f32,
+        version: u32,
+    ) -> ActionRecord {
+        ActionRecord {
+            depot,
+            log_prob,
+            value,
+            policy_version: version,
+            ..ActionRecord::answering(h, depot)
         }
     }
 }

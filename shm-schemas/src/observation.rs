@@ -20,6 +20,7 @@ pub struct Edge {
     pub dst: u16,
 }
 
+wire_record! {
 /// Fixed header at byte 0 of every observation block (88 bytes).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
@@ -56,6 +57,7 @@ pub struct ObsHeader {
     pub total_bytes: u32,
     /// The weights version that must answer this observation (0 outside training).
     pub policy_version: u32,
+}
 }
 
 /// Flag bit: the rebalancing mask fell back to "nothing masked".

@@ -3,7 +3,6 @@
 
 use serde::{Deserialize, Serialize};
 
-/// Event id on `obs-ready`: new observations wait in the shard's `obs` service.
 /// How long the daemon waits for an observation's action before it plays
 /// the fallback, unless told otherwise (`--action-timeout-ms`).
 pub const ACTION_TIMEOUT_MS: u64 = 2_000;
@@ -59,11 +58,16 @@ pub fn fresh_run_token() -> Result<String, String> {
     Ok(bytes.iter().map(|b| format!("{b:02x}")).collect())
 }
 
+/// Event id on `obs-ready`: new observations wait in the shard's `obs` service.
 pub const EVENT_OBS_READY: usize = 1;
 /// Event id on `obs-ready`: the run is over; agents exit.
 pub const EVENT_STOP: usize = 2;
 /// Event id on `actions-ready`: new action batches wait in `actions`.
 pub const EVENT_ACTIONS_READY: usize = 1;
+
+/// The most shards (agent processes) a run may have, and worlds.
+pub const MAX_SHARDS: u32 = 256;
+pub const MAX_WORLDS: u32 = 65_536;
 
 /// u64 words of one action record in an `actions` sample.
 pub const ACTION_WORDS: usize = std::mem::size_of::<crate::ActionRecord>() / 8;
@@ -77,52 +81,95 @@ pub fn valid_run_id(run: &str) -> bool {
             .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_')
 }
 
-pub fn meta_service(run: &str) -> String {
-    format!("skyfleet/{run}/meta")
-}
+/// Every service and node name of a run as a template (`{run}`: the run id,
+/// `{shard}`: the shard), with the name the generated Python module gives it.
+/// The functions below fill them in.
+pub const NAME_TEMPLATES: &[(&str, &str)] = &[
+    ("META_SERVICE", META_SERVICE),
+    ("HEARTBEAT_SERVICE", HEARTBEAT_SERVICE),
+    ("HELLO_SERVICE", HELLO_SERVICE),
+    ("OBS_SERVICE", OBS_SERVICE),
+    ("OBS_READY_EVENT", OBS_READY_EVENT),
+    ("ACTIONS_SERVICE", ACTIONS_SERVICE),
+    ("ACTIONS_READY_EVENT", ACTIONS_READY_EVENT),
+    ("OUTCOMES_SERVICE", OUTCOMES_SERVICE),
+    ("BOUNDARY_SERVICE", BOUNDARY_SERVICE),
+    ("WINDOW_SERVICE", WINDOW_SERVICE),
+    ("WEIGHTS_SERVICE", WEIGHTS_SERVICE),
+    ("LEARNER_NODE", LEARNER_NODE),
+    ("DAEMON_NODE", DAEMON_NODE),
+    ("AGENT_NODE", AGENT_NODE),
+];
+
+const META_SERVICE: &str = "skyfleet/{run}/meta";
 /// The daemon's heartbeat: a counter, history 1.
+const HEARTBEAT_SERVICE: &str = "skyfleet/{run}/heartbeat";
+const HELLO_SERVICE: &str = "skyfleet/{run}/hello";
+const OBS_SERVICE: &str = "skyfleet/{run}/shard/{shard}/obs";
+const OBS_READY_EVENT: &str = "skyfleet/{run}/shard/{shard}/obs-ready";
+const ACTIONS_SERVICE: &str = "skyfleet/{run}/shard/{shard}/actions";
+const ACTIONS_READY_EVENT: &str = "skyfleet/{run}/shard/{shard}/actions-ready";
+/// Training and batched runs: the daemon's episode ends of a shard.
+const OUTCOMES_SERVICE: &str = "skyfleet/{run}/shard/{shard}/outcomes";
+/// Training only: a shard's boundary observations at a window's close.
+const BOUNDARY_SERVICE: &str = "skyfleet/{run}/shard/{shard}/boundary";
+/// Training only: the daemon's window ends.
+const WINDOW_SERVICE: &str = "skyfleet/{run}/window";
+/// Training only: the learner's weights, one sample a policy version.
+const WEIGHTS_SERVICE: &str = "skyfleet/{run}/weights";
+const LEARNER_NODE: &str = "skyfleet/{run}/learner";
+const DAEMON_NODE: &str = "skyfleet/{run}/daemon";
+const AGENT_NODE: &str = "skyfleet/{run}/agent/{shard}";
+
+fn fill(template: &str, run: &str) -> String {
+    template.replace("{run}", run)
+}
+
+fn fill_shard(template: &str, run: &str, shard: u32) -> String {
+    fill(template, run).replace("{shard}", &shard.to_string())
+}
+
+pub fn meta_service(run: &str) -> String {
+    fill(META_SERVICE, run)
+}
 pub fn heartbeat_service(run: &str) -> String {
-    format!("skyfleet/{run}/heartbeat")
+    fill(HEARTBEAT_SERVICE, run)
 }
 pub fn hello_service(run: &str) -> String {
-    format!("skyfleet/{run}/hello")
+    fill(HELLO_SERVICE, run)
 }
 pub fn obs_service(run: &str, shard: u32) -> String {
-    format!("skyfleet/{run}/shard/{shard}/obs")
+    fill_shard(OBS_SERVICE, run, shard)
 }
 pub fn obs_ready_event(run: &str, shard: u32) -> String {
-    format!("skyfleet/{run}/shard/{shard}/obs-ready")
+    fill_shard(OBS_READY_EVENT, run, shard)
 }
 pub fn actions_service(run: &str, shard: u32) -> String {
-    format!("skyfleet/{run}/shard/{shard}/actions")
+    fill_shard(ACTIONS_SERVICE, run, shard)
 }
 pub fn actions_ready_event(run: &str, shard: u32) -> String {
-    format!("skyfleet/{run}/shard/{shard}/actions-ready")
+    fill_shard(ACTIONS_READY_EVENT, run, shard)
 }
-/// Training and batched runs: the daemon's episode ends of a shard.
 pub fn outcomes_service(run: &str, shard: u32) -> String {
-    format!("skyfleet/{run}/shard/{shard}/outcomes")
+    fill_shard(OUTCOMES_SERVICE, run, shard)
 }
-/// Training only: a shard's boundary observations at a window's close.
 pub fn boundary_service(run: &str, shard: u32) -> String {
-    format!("skyfleet/{run}/shard/{shard}/boundary")
+    fill_shard(BOUNDARY_SERVICE, run, shard)
 }
-/// Training only: the daemon's window ends.
 pub fn window_service(run: &str) -> String {
-    format!("skyfleet/{run}/window")
+    fill(WINDOW_SERVICE, run)
 }
-/// Training only: the learner's weights, one sample a policy version.
 pub fn weights_service(run: &str) -> String {
-    format!("skyfleet/{run}/weights")
+    fill(WEIGHTS_SERVICE, run)
 }
 pub fn learner_node(run: &str) -> String {
-    format!("skyfleet/{run}/learner")
+    fill(LEARNER_NODE, run)
 }
 pub fn daemon_node(run: &str) -> String {
-    format!("skyfleet/{run}/daemon")
+    fill(DAEMON_NODE, run)
 }
 pub fn agent_node(run: &str, shard: u32) -> String {
-    format!("skyfleet/{run}/agent/{shard}")
+    fill_shard(AGENT_NODE, run, shard)
 }
 
 /// Published once by the daemon (history 1) before anything else: what an

@@ -2,6 +2,7 @@
 //! "Training"): episode ends and window ends from the daemon to the learner,
 //! and each new policy version's weights from the learner to everyone.
 
+wire_record! {
 /// One vehicle's close of an episode (daemon -> learner, `outcomes`): the
 /// reward of its last decision, which no later observation carries.
 #[repr(C)]
@@ -20,6 +21,7 @@ pub struct EpisodeEnd {
     pub delivered: u32,
     pub fleet_reward: f32,
     pub n_vehicles: u32,
+}
 }
 
 /// u64 words of one [`EpisodeEnd`].
@@ -45,6 +47,11 @@ pub struct WindowEnd {
 
 pub const WINDOW_END_WORDS: usize = std::mem::size_of::<WindowEnd>() / 8;
 
+/// The interval (in versions) at which the learner checkpoints and the
+/// daemon saves every world's state with it, unless a run's config says
+/// otherwise: the two must agree.
+pub const DEFAULT_CHECKPOINT_EVERY: u64 = 25;
+
 /// "SKYW": the first word of a weights sample.
 pub const WEIGHTS_MAGIC: u32 = u32::from_le_bytes(*b"SKYW");
 /// Weights flag bit: the last version; no further window opens.
@@ -56,7 +63,9 @@ pub const WEIGHTS_LAST: u32 = 1;
 #[derive(Clone, Copy, Debug, Default, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct WeightsHeader {
     pub magic: u32,
-    /// `policy::Architecture` index (0 Enc-Dec, 1 Enc-Dec masked, 2 HetGAT, 3 HetGCN).
+    /// `policy::Architecture` index (0 Enc-Dec, 1 Enc-Dec masked, 2 HetGAT,
+    /// 3 HetGCN, 4 Enc-Dec -dself, 5 Enc-Dec masked -dself, 6 Enc-Dec -ego,
+    /// 7 Enc-Dec masked -ego).
     pub arch: u32,
     pub version: u64,
     pub n_params: u64,
@@ -103,13 +112,7 @@ pub fn encode_weights(arch: u32, version: u64, flags: u32, params: &[f32]) -> Ve
 
 /// Reads a weights message, checking its magic, length and checksum.
 pub fn decode_weights(bytes: &[u8]) -> Result<(WeightsHeader, Vec<f32>), WeightsMessageError> {
-    if bytes.len() < WEIGHTS_HEADER_BYTES {
-        return Err(WeightsMessageError::Short(bytes.len()));
-    }
-    let header: WeightsHeader = bytemuck::pod_read_unaligned(&bytes[..WEIGHTS_HEADER_BYTES]);
-    if header.magic != WEIGHTS_MAGIC {
-        return Err(WeightsMessageError::Magic);
-    }
+    let header = decode_weights_header(bytes)?;
     let body = &bytes[WEIGHTS_HEADER_BYTES..];
     if body.len() as u64 != header.n_params.saturating_mul(4) {
         return Err(WeightsMessageError::Length {
@@ -129,6 +132,20 @@ pub fn decode_weights(bytes: &[u8]) -> Result<(WeightsHeader, Vec<f32>), Weights
         .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
         .collect();
     Ok((header, params))
+}
+
+/// A weights sample's header alone, checked as far as it goes (its length
+/// and magic): what a reader that does not load the parameters (the
+/// daemon, which only follows versions) needs.
+pub fn decode_weights_header(bytes: &[u8]) -> Result<WeightsHeader, WeightsMessageError> {
+    if bytes.len() < WEIGHTS_HEADER_BYTES {
+        return Err(WeightsMessageError::Short(bytes.len()));
+    }
+    let header: WeightsHeader = bytemuck::pod_read_unaligned(&bytes[..WEIGHTS_HEADER_BYTES]);
+    if header.magic != WEIGHTS_MAGIC {
+        return Err(WeightsMessageError::Magic);
+    }
+    Ok(header)
 }
 
 /// A training checkpoint's files, shared by the processes that write them

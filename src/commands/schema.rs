@@ -1,9 +1,32 @@
 //! `skyfleet schema`: the wire schema, and a world's block layout.
 
-use super::{WorldArgs, load};
+use super::load;
+use world::cli::WorldChoice;
 
-pub fn run(args: &WorldArgs) -> Result<(), String> {
-    let cfg = load(&args.world)?;
+#[derive(clap::Args)]
+pub struct SchemaArgs {
+    /// The world whose block layout to print: a named preset.
+    #[arg(long, required_unless_present_any = ["config", "python"], conflicts_with_all = ["config", "python"])]
+    pub preset: Option<String>,
+    /// ... or a TOML config file.
+    #[arg(long, conflicts_with = "python")]
+    pub config: Option<std::path::PathBuf>,
+    /// Print the Python package's wire module (python/skyfleet/_schema.py)
+    /// as shm-schemas generates it, instead of a world's layout.
+    #[arg(long)]
+    pub python: bool,
+}
+
+pub fn run(args: &SchemaArgs) -> Result<(), String> {
+    if args.python {
+        print!("{}", shm_schemas::python::module());
+        return Ok(());
+    }
+    let world = WorldChoice {
+        preset: args.preset.clone(),
+        config: args.config.clone(),
+    };
+    let cfg = load(&world)?;
     let layout = world::observation::layout_for(&cfg);
     println!("schema_version {}", shm_schemas::SCHEMA_VERSION);
     println!("layout_hash    {:#018x}", shm_schemas::LAYOUT_HASH);
@@ -17,21 +40,7 @@ pub fn run(args: &WorldArgs) -> Result<(), String> {
         layout.total_bytes,
         layout.words()
     );
-    let sections = [
-        ("vehicle_features", layout.vehicle_features),
-        ("vehicle_ids", layout.vehicle_ids),
-        ("depot_features", layout.depot_features),
-        ("depot_in_view", layout.depot_in_view),
-        ("action_mask", layout.action_mask),
-        ("payload_features", layout.payload_features),
-        ("payload_ids", layout.payload_ids),
-        ("communicates", layout.communicates),
-        ("visits", layout.visits),
-        ("has", layout.has),
-        ("assigned_to", layout.assigned_to),
-        ("depends", layout.depends),
-    ];
-    for (name, s) in sections {
+    for (name, s) in layout.sections() {
         println!("  {name:<17} offset {:>6}  bytes {:>6}", s.offset, s.len);
     }
     Ok(())

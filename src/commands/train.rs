@@ -18,7 +18,7 @@ pub struct TrainArgs {
     #[arg(long, value_enum, default_value = "hetgat-encdec-masked")]
     pub policy: policy::Architecture,
     /// Train until this many decisions were used (SPEC: 300,000).
-    #[arg(long, default_value_t = 300_000)]
+    #[arg(long, default_value_t = learner::SPEC_DECISIONS)]
     pub decisions: u64,
     /// Agent processes, one shard of the worlds each.
     #[arg(long, default_value_t = 1)]
@@ -48,6 +48,11 @@ pub struct TrainArgs {
     /// Print exactly one JSON object on stdout.
     #[arg(long)]
     pub json: bool,
+    /// World, policy and learner in this one process: no shared memory, no
+    /// child process (to step through an iteration in a debugger); the same
+    /// windows, metrics rows and final weights as the default run.
+    #[arg(long)]
+    pub serial: bool,
     /// An agent that was sent observations and answers nothing, or the
     /// learner stopped (SIGSTOP), for this long is named and the run stops.
     #[arg(long, default_value_t = shm_schemas::run::STALL_TIMEOUT_MS)]
@@ -82,15 +87,16 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
         Some(p) => learner::TrainConfig::from_file(p).map_err(|e| e.to_string())?,
         None => learner::TrainConfig::default(),
     };
-    if !(1..=65_536).contains(&args.workers) {
+    use shm_schemas::run::{MAX_SHARDS, MAX_WORLDS};
+    if !(1..=MAX_SHARDS).contains(&args.workers) {
         return Err(format!(
-            "--workers = {} is out of range: allowed 1..=65536",
+            "--workers = {} is out of range: allowed 1..={MAX_SHARDS}",
             args.workers
         ));
     }
-    if !(args.workers..=65_536).contains(&args.envs) {
+    if !(args.workers..=MAX_WORLDS).contains(&args.envs) {
         return Err(format!(
-            "--envs = {} is out of range: allowed {}..=65536 (at least one world per worker)",
+            "--envs = {} is out of range: allowed {}..={MAX_WORLDS} (at least one world per worker)",
             args.envs, args.workers
         ));
     }
@@ -120,6 +126,8 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
     };
     let plan = train::Training {
         world_args,
+        world: world_cfg.clone(),
+        arch: args.policy,
         resume,
         checkpoint_every: config.checkpoint_every,
         policy: args.policy.name().to_string(),
@@ -136,7 +144,11 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
         learner_timeout: std::time::Duration::from_secs(args.learner_timeout_s),
     };
     let bar = progress_bar(args.decisions, "decisions", args.json);
-    let result = train::run(&plan, |p| train::show(&bar, p));
+    let result = if args.serial {
+        crate::serial::run(&plan, |p| train::show(&bar, p))
+    } else {
+        train::run(&plan, |p| train::show(&bar, p))
+    };
     bar.finish_and_clear();
     let result = result?;
     let rows = curve::read_metrics(&args.out.join("metrics.jsonl"))?;
@@ -144,46 +156,48 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
     curve::draw(&runs, &args.out.join("curve.svg"))?;
     curve::draw(&runs, &args.out.join("curve.png"))?;
     if args.json {
-        println!("{result}");
+        println!(
+            "{}",
+            serde_json::to_string(&result).expect("a result serialises")
+        );
         return Ok(());
     }
-    let f = |k: &str| result[k].as_f64().unwrap_or(f64::NAN);
     println!("policy             {}", args.policy);
     println!(
         "decisions          {} in {} updates",
-        result["decisions"], result["updates"]
+        result.decisions, result.updates
     );
-    println!("episodes           {}", result["episodes"]);
+    println!("episodes           {}", result.episodes);
     println!(
         "wall               {:.1} s ({:.0} decisions/s, {:.2} updates/s)",
-        f("wall_s"),
-        f("decisions_per_s"),
-        f("updates_per_s")
+        result.wall_s, result.decisions_per_s, result.updates_per_s
     );
     println!(
         "time               collect {:.0} %, update {:.0} %, publish {:.0} %",
-        100.0 * f("collect_share"),
-        100.0 * f("update_share"),
-        100.0 * f("publish_share")
+        100.0 * result.collect_share,
+        100.0 * result.update_share,
+        100.0 * result.publish_share
     );
     println!(
         "samples            published {} = used {} + dropped {}",
-        result["published"], result["used"], result["dropped"]
+        result.published,
+        result.used,
+        serde_json::to_string(&result.dropped).expect("counts serialise")
     );
-    if let Some(v) = result["resumed_from_version"].as_u64() {
+    if let Some(v) = result.resumed_from_version {
         println!(
             "resumed            from the checkpoint of version {v}; the {} decisions after it were played again",
-            result["decisions_redone"]
+            result.decisions_redone
         );
     }
     // Only what this run evaluated and wrote (eval_every = 0 writes no best).
-    let best = result["best_eval_fleet_reward"].as_f64();
+    let best = result.best_eval_fleet_reward;
     let evaluation = best.map_or("no evaluation (eval_every = 0)".to_string(), |b| {
         format!("best evaluation {b:.1}")
     });
     println!(
         "last window reward {:.1}; {evaluation}",
-        f("last_fleet_reward")
+        result.last_fleet_reward
     );
     let checkpoints = if config.checkpoint_every > 0 {
         ", checkpoints/"

@@ -1,7 +1,7 @@
 //! In-process evaluation: play episodes with a policy and summarise them in
 //! SPEC's metrics (mean +- std over episodes).
 
-use crate::baselines::{Greedy, Odla, RandomPolicy};
+use crate::baselines::{Baseline, Greedy, Odla, RandomPolicy};
 use crate::config::Config;
 use crate::observation::{ObsScratch, layout_for};
 use crate::policy::{ActionChoice, Policy, decision_key};
@@ -16,19 +16,23 @@ pub enum Controller {
     Odla(Odla),
 }
 
-/// The built-in policies by name.
-pub const BASELINES: [&str; 3] = ["random", "greedy", "odla"];
-
 impl Controller {
+    /// A reference policy by its name.
     pub fn baseline(name: &str) -> Result<Controller, String> {
-        match name {
-            "random" => Ok(Controller::Posg(Box::new(RandomPolicy))),
-            "greedy" => Ok(Controller::Posg(Box::new(Greedy))),
-            "odla" => Ok(Controller::Odla(Odla::default())),
-            other => Err(format!(
-                "unknown policy `{other}`; known: {}",
-                BASELINES.join(", ")
+        match Baseline::from_name(name) {
+            Some(b) => Ok(Controller::of(b)),
+            None => Err(format!(
+                "unknown policy `{name}`; known: {}",
+                Baseline::ALL.map(Baseline::name).join(", ")
             )),
+        }
+    }
+
+    pub fn of(baseline: Baseline) -> Controller {
+        match baseline {
+            Baseline::Random => Controller::Posg(Box::new(RandomPolicy)),
+            Baseline::Greedy => Controller::Posg(Box::new(Greedy)),
+            Baseline::Odla => Controller::Odla(Odla::default()),
         }
     }
 }

@@ -1,5 +1,5 @@
 //! The world model of skyfleet, shared by the env-daemon, in-process
-//! evaluation and (later) the learner: the partially observable AAM game of
+//! evaluation and the learner's periodic evaluation: the partially observable AAM game of
 //! the paper as `SPEC.md` fixes it.
 //!
 //! Data flows one way: [`world`] (state and dynamics) -> [`observation`]

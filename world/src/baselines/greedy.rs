@@ -17,7 +17,7 @@ pub fn class_of(feature: f32) -> u8 {
 
 impl Policy for Greedy {
     fn name(&self) -> &'static str {
-        "greedy"
+        super::Baseline::Greedy.name()
     }
 
     fn act(&mut self, obs: &ObsReader<'_>, _draw: u64) -> ActionChoice {

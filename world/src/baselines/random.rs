@@ -9,7 +9,7 @@ pub struct RandomPolicy;
 
 impl Policy for RandomPolicy {
     fn name(&self) -> &'static str {
-        "random"
+        super::Baseline::Random.name()
     }
 
     fn act(&mut self, obs: &ObsReader<'_>, draw: u64) -> ActionChoice {
