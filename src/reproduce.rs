@@ -190,47 +190,67 @@ fn preset(name: &str, quick: bool) -> Result<Config, String> {
 }
 
 /// Every figure's jobs, in report order.
-fn plan(o: &Options) -> Result<(Vec<Figure>, Vec<Job>), String> {
-    let nets = learned(&o.models)?;
-    let everyone: Vec<Who> = nets.iter().cloned().chain(baselines()).collect();
-    let episodes = if o.quick { 1 } else { 20 };
-    let mut figures = Vec::new();
-    let mut jobs = Vec::new();
-    let mut figure = |id: &str, title: &str, x_label: &str, bars: bool| {
-        figures.push(Figure {
+/// The report's figures and the evaluations that fill them.
+struct Plan {
+    figures: Vec<Figure>,
+    jobs: Vec<Job>,
+    episodes: u64,
+}
+
+impl Plan {
+    /// A new figure; returns its index.
+    fn figure(&mut self, id: &str, title: &str, x_label: &str, bars: bool) -> usize {
+        self.figures.push(Figure {
             id: id.into(),
             title: title.into(),
             x_label: x_label.into(),
-            episodes,
+            episodes: self.episodes,
             seed: SEED,
             bars,
             points: Vec::new(),
         });
-        figures.len() - 1
+        self.figures.len() - 1
+    }
+
+    /// Every one of `who` on `config` at `x` of figure `figure`.
+    fn point(&mut self, figure: usize, who: &[Who], x: f64, world: &str, config: &Config) {
+        for w in who {
+            self.jobs.push(Job {
+                figure,
+                who: w.clone(),
+                x,
+                world: world.to_string(),
+                config: config.clone(),
+            });
+        }
+    }
+}
+
+fn plan(o: &Options) -> Result<(Vec<Figure>, Vec<Job>), String> {
+    let nets = learned(&o.models)?;
+    let everyone: Vec<Who> = nets.iter().cloned().chain(baselines()).collect();
+    let mut p = Plan {
+        figures: Vec::new(),
+        jobs: Vec::new(),
+        episodes: if o.quick { 1 } else { 20 },
     };
     // Table I: the masked Enc-Dec on the six rows, SPEC's and the baselines
     // beside it.
-    let t1 = figure(
+    let t1 = p.figure(
         "table1",
         "Table I: generalisation to other fleets and worlds",
         "row",
         true,
     );
     let spec = nets.iter().find(|w| w.label == SPEC_MASKED);
+    let table1: Vec<Who> = std::iter::once(&nets[0])
+        .chain(spec)
+        .chain(&everyone[nets.len()..])
+        .cloned()
+        .collect();
     for row in 1..=6 {
         let name = format!("table1-row{row}");
-        for who in std::iter::once(&nets[0])
-            .chain(spec)
-            .chain(&everyone[nets.len()..])
-        {
-            jobs.push(Job {
-                figure: t1,
-                who: who.clone(),
-                x: row as f64,
-                world: name.clone(),
-                config: preset(&name, o.quick)?,
-            });
-        }
+        p.point(t1, &table1, row as f64, &name, &preset(&name, o.quick)?);
     }
     // Fig. 7: one-shot; Fig. 8: on-demand, high- and low-yielding.
     for (id, title, name) in [
@@ -250,20 +270,21 @@ fn plan(o: &Options) -> Result<(Vec<Figure>, Vec<Job>), String> {
             "low-yield",
         ),
     ] {
-        let f = figure(id, title, "policy", true);
+        let f = p.figure(id, title, "policy", true);
+        let config = preset(name, o.quick)?;
         for (i, who) in everyone.iter().enumerate() {
-            jobs.push(Job {
-                figure: f,
-                who: who.clone(),
-                x: i as f64,
-                world: name.into(),
-                config: preset(name, o.quick)?,
-            });
+            p.point(f, std::slice::from_ref(who), i as f64, name, &config);
         }
     }
-    // Figs. 10 and 11: fleet size (1:1:1) at 10 depots k_d 5, 15 depots k_d 8,
-    // and low-yielding at k_d 5 and 8.
-    let sizes: &[u32] = if o.quick { &[3, 9] } else { &[3, 6, 9, 12, 15] };
+    fleet_sizes(&mut p, &everyone, o.quick)?;
+    observability(&mut p, &everyone, o.quick)?;
+    Ok((p.figures, p.jobs))
+}
+
+/// Figs. 10 and 11: fleet size (1:1:1) at 10 depots k_d 5, 15 depots k_d 8,
+/// and low-yielding at k_d 5 and 8.
+fn fleet_sizes(p: &mut Plan, everyone: &[Who], quick: bool) -> Result<(), String> {
+    let sizes: &[u32] = if quick { &[3, 9] } else { &[3, 6, 9, 12, 15] };
     for (id, title, base, k_d) in [
         (
             "fig10-d10-kd5",
@@ -290,52 +311,46 @@ fn plan(o: &Options) -> Result<(Vec<Figure>, Vec<Job>), String> {
             8,
         ),
     ] {
-        let f = figure(id, title, "vehicles in the fleet", false);
+        let f = p.figure(id, title, "vehicles in the fleet", false);
         for &n in sizes {
-            let mut c = preset(base, o.quick)?;
+            let mut c = preset(base, quick)?;
             c.world.fleet = [n / 3; 3];
             c.observation.k_d = k_d;
             c.validate().map_err(|e| format!("{id}: {e}"))?;
-            for who in &everyone {
-                jobs.push(Job {
-                    figure: f,
-                    who: who.clone(),
-                    x: n as f64,
-                    world: format!("{id}-n{n}"),
-                    config: c.clone(),
-                });
-            }
+            p.point(f, everyone, n as f64, &format!("{id}-n{n}"), &c);
         }
     }
-    // Fig. 12: fleet reward against the share of depots observed; 15
-    // vehicles, 15 depots, 12 clients.
-    let kds: &[u32] = if o.quick {
+    Ok(())
+}
+
+/// Fig. 12: fleet reward against the share of depots observed; 15
+/// vehicles, 15 depots, 12 clients.
+fn observability(p: &mut Plan, everyone: &[Who], quick: bool) -> Result<(), String> {
+    let kds: &[u32] = if quick {
         &[3, 15]
     } else {
         &[1, 3, 5, 8, 10, 12, 15]
     };
-    let f = figure(
+    let f = p.figure(
         "fig12-observability",
         "Fig. 12: fleet reward against the depots observed (15 vehicles, 15 depots, 12 clients)",
         "depots observed (% of 15)",
         false,
     );
     for &k in kds {
-        let mut c = preset("table1-row4", o.quick)?;
+        let mut c = preset("table1-row4", quick)?;
         c.world.fleet = [5, 5, 5];
         c.observation.k_d = k;
         c.validate().map_err(|e| format!("fig12: {e}"))?;
-        for who in &everyone {
-            jobs.push(Job {
-                figure: f,
-                who: who.clone(),
-                x: 100.0 * k as f64 / 15.0,
-                world: format!("fig12-kd{k}"),
-                config: c.clone(),
-            });
-        }
+        p.point(
+            f,
+            everyone,
+            100.0 * k as f64 / 15.0,
+            &format!("fig12-kd{k}"),
+            &c,
+        );
     }
-    Ok((figures, jobs))
+    Ok(())
 }
 
 fn command(job: &Job, episodes: u64, out: &Path, quick: bool) -> String {

@@ -147,24 +147,94 @@ impl WeightsFollower {
     }
 }
 
-/// Plays `args.shard` of run `args.run_id` until the daemon says stop;
-/// returns the decisions answered.
-pub fn serve(args: &WorkerArgs, tamper: &mut impl Tamper) -> Result<u64, String> {
-    let mut acting = Acting::new(args)?;
-    let node = transport::node(&run::agent_node(&args.run_id, args.shard))?;
+/// The shard's ports: observations in, actions out, their events.
+struct ShardPorts {
+    sub: transport::WordsSubscriber,
+    publisher: transport::WordsPublisher,
+    listener: transport::EventListener,
+    notifier: transport::EventNotifier,
+    /// The most observations a batch can hold (the samples one may borrow).
+    max_batch: usize,
+    /// Declared last, so they outlive the ports above.
+    _services: (
+        transport::WordsService,
+        transport::WordsService,
+        transport::EventService,
+        transport::EventService,
+    ),
+}
+
+impl ShardPorts {
+    fn open(node: &Node<transport::Ipc>, run_id: &str, shard: u32) -> Result<ShardPorts, String> {
+        let obs = transport::open_words(node, &run::obs_service(run_id, shard))?;
+        let actions = transport::open_words(node, &run::actions_service(run_id, shard))?;
+        let obs_ready = transport::open_event(node, &run::obs_ready_event(run_id, shard))?;
+        let actions_ready = transport::open_event(node, &run::actions_ready_event(run_id, shard))?;
+        let sub = obs
+            .subscriber_builder()
+            .create()
+            .map_err(transport::ctx("observation subscriber"))?;
+        let max_batch = obs.static_config().subscriber_max_borrowed_samples();
+        let publisher = actions
+            .publisher_builder()
+            .initial_max_slice_len(max_batch * ACTION_WORDS)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(transport::ctx("action publisher"))?;
+        let listener = obs_ready
+            .listener_builder()
+            .create()
+            .map_err(transport::ctx("obs-ready listener"))?;
+        let notifier = actions_ready
+            .notifier_builder()
+            .create()
+            .map_err(transport::ctx("actions-ready notifier"))?;
+        Ok(ShardPorts {
+            sub,
+            publisher,
+            listener,
+            notifier,
+            max_batch,
+            _services: (obs, actions, obs_ready, actions_ready),
+        })
+    }
+
+    /// One batch of action records, and the event that says so.
+    fn send(&self, records: &[ActionRecord]) -> Result<(), String> {
+        let words: &[u64] = bytemuck::cast_slice(records);
+        let sample = self
+            .publisher
+            .loan_slice_uninit(words.len())
+            .map_err(transport::ctx("loaning actions"))?;
+        let sample = sample.write_from_fn(|i| words[i]);
+        sample.send().map_err(transport::ctx("sending actions"))?;
+        self.notifier
+            .notify_with_custom_event_id(EventId::new(EVENT_ACTIONS_READY))
+            .map_err(transport::ctx("notifying actions-ready"))?;
+        Ok(())
+    }
+}
+
+/// The run's metadata, checked: its schema, the shard, and (a training
+/// run) that this agent plays a network, whose weights it then follows.
+fn join(
+    args: &WorkerArgs,
+    node: &Node<transport::Ipc>,
+    acting: &Acting,
+) -> Result<(RunMeta, Option<WeightsFollower>), String> {
     let meta = transport::read_meta(
-        &node,
+        node,
         &args.run_id,
         Duration::from_millis(run::HELLO_TIMEOUT_MS),
     )?;
-    let mut follower = if meta.trains {
+    let follower = if meta.trains {
         if !matches!(acting, Acting::Net(_)) {
             return Err(format!(
                 "run {} trains a network, but this agent plays `{}`",
                 meta.run_id, args.policy
             ));
         }
-        Some(WeightsFollower::open(&node, &args.run_id)?)
+        Some(WeightsFollower::open(node, &args.run_id)?)
     } else {
         None
     };
@@ -182,30 +252,17 @@ pub fn serve(args: &WorkerArgs, tamper: &mut impl Tamper) -> Result<u64, String>
             args.shard, meta.shards
         ));
     }
-    let obs = transport::open_words(&node, &run::obs_service(&args.run_id, args.shard))?;
-    let actions = transport::open_words(&node, &run::actions_service(&args.run_id, args.shard))?;
-    let obs_ready = transport::open_event(&node, &run::obs_ready_event(&args.run_id, args.shard))?;
-    let actions_ready =
-        transport::open_event(&node, &run::actions_ready_event(&args.run_id, args.shard))?;
-    let sub = obs
-        .subscriber_builder()
-        .create()
-        .map_err(transport::ctx("observation subscriber"))?;
-    let max_batch = obs.static_config().subscriber_max_borrowed_samples();
-    let publisher = actions
-        .publisher_builder()
-        .initial_max_slice_len(max_batch * ACTION_WORDS)
-        .allocation_strategy(AllocationStrategy::PowerOfTwo)
-        .create()
-        .map_err(transport::ctx("action publisher"))?;
-    let listener = obs_ready
-        .listener_builder()
-        .create()
-        .map_err(transport::ctx("obs-ready listener"))?;
-    let notifier = actions_ready
-        .notifier_builder()
-        .create()
-        .map_err(transport::ctx("actions-ready notifier"))?;
+    Ok((meta, follower))
+}
+
+/// Plays `args.shard` of run `args.run_id` until the daemon says stop;
+/// returns the decisions answered.
+pub fn serve(args: &WorkerArgs, tamper: &mut impl Tamper) -> Result<u64, String> {
+    let mut acting = Acting::new(args)?;
+    let node = transport::node(&run::agent_node(&args.run_id, args.shard))?;
+    let (meta, mut follower) = join(args, &node, &acting)?;
+    let ports = ShardPorts::open(&node, &args.run_id, args.shard)?;
+    let max_batch = ports.max_batch;
 
     let agent = format!("agent-worker {}", args.policy);
     let mut hello = Hello::new(&args.run_id, args.shard, &agent);
@@ -221,15 +278,18 @@ pub fn serve(args: &WorkerArgs, tamper: &mut impl Tamper) -> Result<u64, String>
     let mut stop = false;
     while !stop {
         if args.busy_poll {
-            let _ = listener.try_wait(|e| stop |= e.id.as_value() == EVENT_STOP);
+            let _ = ports
+                .listener
+                .try_wait(|e| stop |= e.id.as_value() == EVENT_STOP);
         } else {
-            transport::wait_events(&listener, Duration::from_millis(100), |e| {
+            transport::wait_events(&ports.listener, Duration::from_millis(100), |e| {
                 stop |= e.id.as_value() == EVENT_STOP
             })?;
         }
         transport::pause(&node, Duration::ZERO)?;
         while samples.len() < max_batch {
-            match sub
+            match ports
+                .sub
                 .receive()
                 .map_err(transport::ctx("receiving observations"))?
             {
@@ -239,7 +299,7 @@ pub fn serve(args: &WorkerArgs, tamper: &mut impl Tamper) -> Result<u64, String>
         }
         if samples.is_empty() {
             daemon
-                .check(&listener, &mut stop)
+                .check(&ports.listener, &mut stop)
                 .map_err(|e| format!("{e}; exiting"))?;
             continue;
         }
@@ -277,18 +337,9 @@ pub fn serve(args: &WorkerArgs, tamper: &mut impl Tamper) -> Result<u64, String>
         drop(readers);
         samples.clear();
         tamper.actions(&mut records, &meta);
-        if records.is_empty() {
-            continue;
+        if !records.is_empty() {
+            ports.send(&records)?;
         }
-        let words: &[u64] = bytemuck::cast_slice(&records);
-        let sample = publisher
-            .loan_slice_uninit(words.len())
-            .map_err(transport::ctx("loaning actions"))?;
-        let sample = sample.write_from_fn(|i| words[i]);
-        sample.send().map_err(transport::ctx("sending actions"))?;
-        notifier
-            .notify_with_custom_event_id(EventId::new(EVENT_ACTIONS_READY))
-            .map_err(transport::ctx("notifying actions-ready"))?;
     }
     Ok(decisions)
 }

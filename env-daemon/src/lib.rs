@@ -11,9 +11,11 @@ pub mod backpressure;
 pub mod checkpoint;
 pub mod episodes;
 mod error;
+use training::Trainer;
 pub mod pulse;
 pub mod serial;
 pub mod shard;
+mod training;
 pub mod window;
 
 pub use error::DaemonError;
@@ -408,23 +410,6 @@ fn conduct(
 ) -> Result<(), DaemonError> {
     let agents = plan.shards as usize;
     let meta_service = transport::create_meta(node, &plan.run_id, agents)?;
-    // Agents, the launcher and the learner watch it.
-    let heartbeat_service = transport::create_heartbeat(node, &plan.run_id, agents + 4)?;
-    let heartbeat = transport::stream_publisher(
-        &heartbeat_service,
-        1,
-        |_: &iceoryx2::port::BackpressureInfo| iceoryx2::port::BackpressureAction::DiscardData,
-    )?;
-    let mut beats = 0u64;
-    let mut last_beat = Instant::now() - Duration::from_secs(1);
-    let mut beat = || -> Result<(), DaemonError> {
-        if last_beat.elapsed() >= Duration::from_millis(run::HEARTBEAT_MS) {
-            last_beat = Instant::now();
-            beats += 1;
-            transport::send_words(&heartbeat, &[beats])?;
-        }
-        Ok(())
-    };
     let hello_service = transport::create_hello(node, &plan.run_id, agents)?;
     // The one reader's slot is taken at once, before anyone can open the service.
     let hellos = hello_service
@@ -437,11 +422,6 @@ fn conduct(
         .allocation_strategy(iceoryx2::prelude::AllocationStrategy::PowerOfTwo)
         .create()
         .map_err(transport::ctx("creating the metadata publisher"))?;
-
-    let wait = |what: &'static str| -> Result<(), DaemonError> {
-        transport::pause(node, Duration::from_millis(5))
-            .map_err(|_| DaemonError::InterruptedWhile(what))
-    };
     let window_service = match plan.train_batch {
         Some(_) => Some(transport::create_stream(
             node,
@@ -450,21 +430,15 @@ fn conduct(
         )?),
         None => None,
     };
+    // The hello timeout counts from here, the services' creation included.
     let t0 = Instant::now();
-    let mut pulses = PulseWatch::new(&shared.pulses);
-    let stuck = |pulses: &mut PulseWatch| -> Result<(), DaemonError> {
-        match pulses.stuck(&shared.pulses, THREAD_STUCK) {
-            Some((thread, doing, silent)) => {
-                let shards = (0..plan.shards).filter(|s| s % threads as u32 == thread as u32);
-                Err(DaemonError::ThreadStuck {
-                    thread,
-                    shards: shards.map(|s| s.to_string()).collect::<Vec<_>>().join(", "),
-                    doing,
-                    silent,
-                })
-            }
-            None => Ok(()),
-        }
+    let mut c = Conductor {
+        plan,
+        node,
+        shared,
+        threads,
+        heartbeat: Heartbeat::create(node, &plan.run_id, agents)?,
+        pulses: PulseWatch::new(&shared.pulses),
     };
     while shared
         .services_ready
@@ -474,9 +448,8 @@ fn conduct(
         if shared.aborted() {
             return Ok(());
         }
-        stuck(&mut pulses)?;
-        beat()?;
-        wait("while creating services")?;
+        c.tick()?;
+        c.wait("while creating services")?;
     }
     let meta = plan.meta();
     transport::send_bytes(
@@ -485,105 +458,212 @@ fn conduct(
             .expect("meta serialises")
             .as_bytes(),
     )?;
-
-    // Handshake: one hello per shard, each checked against the metadata.
     let mut greeter = Greeter {
         token: &plan.token,
         meta: &meta,
         pids: vec![0; agents],
         refused: hellos_refused,
     };
-    let agent_nodes: Vec<String> = (0..plan.shards)
-        .map(|s| run::agent_node(&plan.run_id, s))
-        .collect();
-    while greeter.pids.contains(&0) {
-        if t0.elapsed() > plan.hello_timeout {
-            let missing: Vec<usize> = (0..agents).filter(|&s| greeter.pids[s] == 0).collect();
-            return Err(DaemonError::NoHello {
-                missing,
-                waited: plan.hello_timeout,
-            });
-        }
-        // New subscribers get the metadata from history once we update.
-        let _ =
-            iceoryx2::port::update_connections::UpdateConnections::update_connections(&meta_pub);
-        greeter.read(&hellos)?;
-        stuck(&mut pulses)?;
-        beat()?;
-        wait("during the handshake")?;
-    }
-    *shared
-        .agent_pids
-        .lock()
-        .expect("no thread panics holding it") = greeter.pids.clone();
-    *shared.started.lock().expect("no thread panics holding it") = Some(Instant::now());
-    shared.go.store(true, std::sync::atomic::Ordering::SeqCst);
+    c.handshake(&mut greeter, &hellos, &meta_pub, t0)?;
+    c.watch_play(&mut greeter, &hellos, window_service.as_ref(), progress)
+}
 
-    // Play: report progress, and notice a dead agent (or learner) within a second.
-    let mut trainer = plan.train_batch.map(|_| Trainer::Connecting {
-        since: Instant::now(),
-    });
-    let readers = backpressure::Readers::new(&plan.run_id, shared.abort_flag(), plan.bounds());
-    let window_pub = match &window_service {
-        Some(w) => Some(transport::stream_publisher(
-            w,
-            shm_schemas::training::WINDOW_END_WORDS,
-            readers.on_full("the window stream".into(), false),
-        )?),
-        None => None,
-    };
-    let mut watched = agent_nodes.clone();
-    let mut last_check = Instant::now();
-    // A process counts as lost after two looks in a row (200 ms apart) without it.
-    let mut unseen = vec![0u32; agents + 1];
-    let mut reported = 0;
-    loop {
-        let done = shared
-            .episodes_done
-            .load(std::sync::atomic::Ordering::SeqCst);
-        if done != reported {
-            reported = done;
-            progress(done);
+/// The daemon's beat on `heartbeat`, at most every `HEARTBEAT_MS`.
+struct Heartbeat {
+    publisher: transport::WordsPublisher,
+    beats: u64,
+    last: Instant,
+    _service: transport::WordsService,
+}
+
+impl Heartbeat {
+    fn create(
+        node: &iceoryx2::node::Node<transport::Ipc>,
+        run_id: &str,
+        agents: usize,
+    ) -> Result<Heartbeat, DaemonError> {
+        // Agents, the launcher and the learner watch it.
+        let service = transport::create_heartbeat(node, run_id, agents + 4)?;
+        let publisher =
+            transport::stream_publisher(&service, 1, |_: &iceoryx2::port::BackpressureInfo| {
+                iceoryx2::port::BackpressureAction::DiscardData
+            })?;
+        Ok(Heartbeat {
+            publisher,
+            beats: 0,
+            last: Instant::now() - Duration::from_secs(1),
+            _service: service,
+        })
+    }
+
+    fn beat(&mut self) -> Result<(), DaemonError> {
+        if self.last.elapsed() >= Duration::from_millis(run::HEARTBEAT_MS) {
+            self.last = Instant::now();
+            self.beats += 1;
+            transport::send_words(&self.publisher, &[self.beats])?;
         }
-        if shared.aborted() || done >= plan.episodes || shared.finish.load(Ordering::SeqCst) {
-            return Ok(());
-        }
-        // A hello now is for a shard that has its agent: refused, counted.
-        greeter.read(&hellos)?;
-        beat()?;
-        if let (Some(t), Some(w)) = (&mut trainer, &window_pub) {
-            let was_connecting = matches!(t, Trainer::Connecting { .. });
-            if let Err(e) = t.advance(plan, node, shared, threads, w) {
-                let services: Vec<_> = window_service.iter().collect();
-                return Err(readers.stalled(&services).map_or(e, DaemonError::Stalled));
+        Ok(())
+    }
+}
+
+/// The daemon's main thread while its threads play: the handshake, then
+/// the progress, the training windows and the watch over every process.
+struct Conductor<'a> {
+    plan: &'a RunPlan,
+    node: &'a iceoryx2::node::Node<transport::Ipc>,
+    shared: &'a SharedRun,
+    threads: usize,
+    heartbeat: Heartbeat,
+    pulses: PulseWatch,
+}
+
+impl Conductor<'_> {
+    /// A beat, and a playing thread that stopped beating named.
+    fn tick(&mut self) -> Result<(), DaemonError> {
+        self.stuck()?;
+        self.heartbeat.beat()
+    }
+
+    fn stuck(&mut self) -> Result<(), DaemonError> {
+        match self.pulses.stuck(&self.shared.pulses, THREAD_STUCK) {
+            Some((thread, doing, silent)) => {
+                let threads = self.threads as u32;
+                let shards = (0..self.plan.shards).filter(|s| s % threads == thread as u32);
+                Err(DaemonError::ThreadStuck {
+                    thread,
+                    shards: shards.map(|s| s.to_string()).collect::<Vec<_>>().join(", "),
+                    doing,
+                    silent,
+                })
             }
-            if was_connecting && !matches!(t, Trainer::Connecting { .. }) {
-                watched.push(run::learner_node(&plan.run_id));
-            }
+            None => Ok(()),
         }
-        if last_check.elapsed() >= Duration::from_millis(200) {
-            last_check = Instant::now();
-            stuck(&mut pulses)?;
-            for (s, state) in transport::liveness(&watched).into_iter().enumerate() {
-                unseen[s] = if state == Liveness::Alive || (s < agents && shared.is_stopped(s)) {
-                    0
-                } else {
-                    unseen[s] + 1
-                };
-                if unseen[s] >= 2 {
-                    let what = if state == Liveness::Dead {
-                        "died"
-                    } else {
-                        "is gone"
-                    };
-                    if s == agents {
-                        return Err(DaemonError::Learner(format!("{what}; stopping the run")));
-                    }
-                    return Err(DaemonError::AgentGone { shard: s, what });
+    }
+
+    fn wait(&self, what: &'static str) -> Result<(), DaemonError> {
+        transport::pause(self.node, Duration::from_millis(5))
+            .map_err(|_| DaemonError::InterruptedWhile(what))
+    }
+
+    /// One hello per shard, each checked against the metadata; then the go.
+    fn handshake(
+        &mut self,
+        greeter: &mut Greeter<'_>,
+        hellos: &transport::BytesSubscriber,
+        meta_pub: &transport::BytesPublisher,
+        t0: Instant,
+    ) -> Result<(), DaemonError> {
+        let (plan, shared) = (self.plan, self.shared);
+        while greeter.pids.contains(&0) {
+            if t0.elapsed() > plan.hello_timeout {
+                let missing: Vec<usize> = (0..plan.shards as usize)
+                    .filter(|&s| greeter.pids[s] == 0)
+                    .collect();
+                return Err(DaemonError::NoHello {
+                    missing,
+                    waited: plan.hello_timeout,
+                });
+            }
+            // New subscribers get the metadata from history once we update.
+            let _ =
+                iceoryx2::port::update_connections::UpdateConnections::update_connections(meta_pub);
+            greeter.read(hellos)?;
+            self.tick()?;
+            self.wait("during the handshake")?;
+        }
+        *shared
+            .agent_pids
+            .lock()
+            .expect("no thread panics holding it") = greeter.pids.clone();
+        *shared.started.lock().expect("no thread panics holding it") = Some(Instant::now());
+        shared.go.store(true, std::sync::atomic::Ordering::SeqCst);
+        Ok(())
+    }
+
+    /// Play: report progress, run the training windows, and notice a dead
+    /// agent (or learner) within a second.
+    fn watch_play(
+        &mut self,
+        greeter: &mut Greeter<'_>,
+        hellos: &transport::BytesSubscriber,
+        window_service: Option<&transport::WordsService>,
+        progress: &mut impl FnMut(u64),
+    ) -> Result<(), DaemonError> {
+        let (plan, shared) = (self.plan, self.shared);
+        let agents = plan.shards as usize;
+        let mut trainer = plan.train_batch.map(|_| Trainer::new());
+        let readers = backpressure::Readers::new(&plan.run_id, shared.abort_flag(), plan.bounds());
+        let window_pub = match window_service {
+            Some(w) => Some(transport::stream_publisher(
+                w,
+                shm_schemas::training::WINDOW_END_WORDS,
+                readers.on_full("the window stream".into(), false),
+            )?),
+            None => None,
+        };
+        let mut watched: Vec<String> = (0..plan.shards)
+            .map(|s| run::agent_node(&plan.run_id, s))
+            .collect();
+        let mut last_check = Instant::now();
+        // A process counts as lost after two looks in a row (200 ms apart) without it.
+        let mut unseen = vec![0u32; agents + 1];
+        let mut reported = 0;
+        loop {
+            let done = shared
+                .episodes_done
+                .load(std::sync::atomic::Ordering::SeqCst);
+            if done != reported {
+                reported = done;
+                progress(done);
+            }
+            if shared.aborted() || done >= plan.episodes || shared.finish.load(Ordering::SeqCst) {
+                return Ok(());
+            }
+            // A hello now is for a shard that has its agent: refused, counted.
+            greeter.read(hellos)?;
+            self.heartbeat.beat()?;
+            if let (Some(t), Some(w)) = (&mut trainer, &window_pub) {
+                let was_connecting = t.is_connecting();
+                if let Err(e) = t.advance(plan, self.node, shared, self.threads, w) {
+                    let services: Vec<_> = window_service.into_iter().collect();
+                    return Err(readers.stalled(&services).map_or(e, DaemonError::Stalled));
+                }
+                if was_connecting && !t.is_connecting() {
+                    watched.push(run::learner_node(&plan.run_id));
                 }
             }
+            if last_check.elapsed() >= Duration::from_millis(200) {
+                last_check = Instant::now();
+                self.stuck()?;
+                self.lost(&watched, &mut unseen)?;
+            }
+            self.wait("while playing")?;
         }
-        wait("while playing")?;
+    }
+
+    /// A watched process (the agents, then the learner) missing from two
+    /// looks in a row, named.
+    fn lost(&self, watched: &[String], unseen: &mut [u32]) -> Result<(), DaemonError> {
+        let agents = self.plan.shards as usize;
+        for (s, state) in transport::liveness(watched).into_iter().enumerate() {
+            unseen[s] = if state == Liveness::Alive || (s < agents && self.shared.is_stopped(s)) {
+                0
+            } else {
+                unseen[s] + 1
+            };
+            if unseen[s] >= 2 {
+                let what = if state == Liveness::Dead {
+                    "died"
+                } else {
+                    "is gone"
+                };
+                if s == agents {
+                    return Err(DaemonError::Learner(format!("{what}; stopping the run")));
+                }
+                return Err(DaemonError::AgentGone { shard: s, what });
+            }
+        }
+        Ok(())
     }
 }
 
@@ -646,149 +726,6 @@ impl Greeter<'_> {
             return Ok(());
         }
         *pid = hello.pid.max(1);
-        Ok(())
-    }
-}
-
-/// The conductor's side of synchronous training: open window k when the
-/// learner's version k arrives, and close it when every thread's worlds
-/// wait at its boundary.
-enum Trainer {
-    Connecting {
-        since: Instant,
-    },
-    AwaitVersion {
-        weights: transport::BytesSubscriber,
-        _service: transport::BytesService,
-        next: u64,
-    },
-    Open {
-        weights: transport::BytesSubscriber,
-        _service: transport::BytesService,
-        version: u64,
-    },
-}
-
-impl Trainer {
-    fn advance(
-        &mut self,
-        plan: &RunPlan,
-        node: &iceoryx2::node::Node<transport::Ipc>,
-        shared: &SharedRun,
-        threads: usize,
-        window_pub: &transport::WordsPublisher,
-    ) -> Result<(), DaemonError> {
-        use shm_schemas::training::{WEIGHTS_LAST, WindowEnd, decode_weights_header};
-        let state = std::mem::replace(
-            self,
-            Trainer::Connecting {
-                since: Instant::now(),
-            },
-        );
-        *self = match state {
-            Trainer::Connecting { since } => {
-                match transport::open_bytes(node, &run::weights_service(&plan.run_id)) {
-                    Ok(service) => {
-                        let weights = service
-                            .subscriber_builder()
-                            .create()
-                            .map_err(transport::ctx("creating the weights subscriber"))?;
-                        Trainer::AwaitVersion {
-                            weights,
-                            _service: service,
-                            next: plan.first_window(),
-                        }
-                    }
-                    Err(_) if since.elapsed() > plan.hello_timeout => {
-                        return Err(DaemonError::NoLearner {
-                            service: run::weights_service(&plan.run_id),
-                            waited: plan.hello_timeout,
-                        });
-                    }
-                    Err(_) => Trainer::Connecting { since },
-                }
-            }
-            Trainer::AwaitVersion {
-                weights,
-                _service,
-                next,
-            } => {
-                let mut arrived = None;
-                while let Some(sample) = weights
-                    .receive()
-                    .map_err(transport::ctx("receiving weights"))?
-                {
-                    let h = decode_weights_header(sample.payload()).map_err(|e| {
-                        DaemonError::Learner(format!("sent a weights sample it cannot read: {e}"))
-                    })?;
-                    arrived = Some(h);
-                }
-                match arrived {
-                    Some(h) if h.version == next && h.flags & WEIGHTS_LAST != 0 => {
-                        shared.finish.store(true, Ordering::SeqCst);
-                        Trainer::AwaitVersion {
-                            weights,
-                            _service,
-                            next,
-                        }
-                    }
-                    Some(h) if h.version == next => {
-                        shared.window_published.store(0, Ordering::SeqCst);
-                        shared.threads_closed.store(0, Ordering::SeqCst);
-                        shared.window_boundary.store(0, Ordering::SeqCst);
-                        shared.window_episodes.store(0, Ordering::SeqCst);
-                        shared.window_fallbacks.store(0, Ordering::SeqCst);
-                        shared.window.store(next, Ordering::SeqCst);
-                        Trainer::Open {
-                            weights,
-                            _service,
-                            version: next,
-                        }
-                    }
-                    Some(h) if h.version > next => {
-                        return Err(DaemonError::Learner(format!(
-                            "published version {} while window {next} was awaited",
-                            h.version
-                        )));
-                    }
-                    _ => Trainer::AwaitVersion {
-                        weights,
-                        _service,
-                        next,
-                    },
-                }
-            }
-            Trainer::Open {
-                weights,
-                _service,
-                version,
-            } => {
-                if shared.threads_closed.load(Ordering::SeqCst) >= threads {
-                    let end = WindowEnd {
-                        version,
-                        decisions: shared.window_published.load(Ordering::SeqCst),
-                        boundary: shared.window_boundary.load(Ordering::SeqCst),
-                        episodes: shared.window_episodes.load(Ordering::SeqCst),
-                        fallbacks: shared.window_fallbacks.load(Ordering::SeqCst),
-                    };
-                    transport::send_words(
-                        window_pub,
-                        bytemuck::cast_slice(std::slice::from_ref(&end)),
-                    )?;
-                    Trainer::AwaitVersion {
-                        weights,
-                        _service,
-                        next: version + 1,
-                    }
-                } else {
-                    Trainer::Open {
-                        weights,
-                        _service,
-                        version,
-                    }
-                }
-            }
-        };
         Ok(())
     }
 }

@@ -134,7 +134,6 @@ pub fn run_thread(
     let alive = |what: Activity| shared.pulses.beat(thread, what);
     alive(Activity::Playing);
     let node = transport::node(&run::daemon_node(&plan.run_id))?;
-    let layout: ObsLayout = plan.layout;
     let mut ports = Vec::new();
     // Kept apart from `ports`: the waitset borrows them while ports change.
     let mut listeners: Vec<EventListener> = Vec::new();
@@ -142,99 +141,10 @@ pub fn run_thread(
     let mut services = Vec::new();
     for &shard in &shards {
         alive(Activity::Playing);
-        let worlds: Vec<u32> = (0..plan.worlds)
-            .filter(|w| w % plan.shards == shard)
-            .collect();
-        let sizes = ShardSizes {
-            obs_words: layout.words(),
-            max_outstanding: (worlds.len() * plan.config.n_vehicles() as usize).max(1),
-        };
-        let readers = Readers::new(&plan.run_id, shared.abort_flag(), plan.bounds())
-            .of_thread(shared.pulses.clone(), thread);
-        let obs = if plan.batched {
-            transport::create_obs_batched(&node, &plan.run_id, shard)?
-        } else {
-            let readers = if plan.train_batch.is_some() { 2 } else { 1 };
-            transport::create_obs(&node, &plan.run_id, shard, sizes, readers)?
-        };
-        let actions = transport::create_actions(&node, &plan.run_id, shard, sizes)?;
-        let obs_ready = transport::create_event(&node, &run::obs_ready_event(&plan.run_id, shard))?;
-        let actions_ready =
-            transport::create_event(&node, &run::actions_ready_event(&plan.run_id, shard))?;
-        let on_full = |what: &str, drops| readers.on_full(format!("shard {shard}'s {what}"), drops);
-        let obs_publisher = if plan.batched {
-            transport::obs_batch_publisher(&obs, sizes, on_full("observations", true))?
-        } else {
-            transport::obs_publisher(&obs, sizes, on_full("observations", true))?
-        };
-        let mut streams = vec![obs];
-        let training = match plan.train_batch {
-            Some(_) => {
-                let boundary = transport::create_stream(
-                    &node,
-                    &run::boundary_service(&plan.run_id, shard),
-                    sizes.max_outstanding,
-                )?;
-                let ports = TrainingPorts {
-                    boundary: transport::stream_publisher(
-                        &boundary,
-                        sizes.obs_words,
-                        on_full("boundary observations", false),
-                    )?,
-                };
-                streams.push(boundary);
-                Some(ports)
-            }
-            None => None,
-        };
-        let outcomes = if plan.train_batch.is_some() || plan.batched {
-            // A pass ends at most one episode a world: room for two passes.
-            let service = transport::create_stream(
-                &node,
-                &run::outcomes_service(&plan.run_id, shard),
-                (2 * worlds.len()).max(64),
-            )?;
-            let publisher = transport::stream_publisher(
-                &service,
-                EPISODE_END_WORDS * plan.config.n_vehicles() as usize,
-                on_full("episode outcomes", false),
-            )?;
-            streams.push(service);
-            Some(publisher)
-        } else {
-            None
-        };
-        let p = ShardPorts {
-            shard,
-            obs: obs_publisher,
-            training,
-            outcomes,
-            obs_ready: obs_ready
-                .notifier_builder()
-                .create()
-                .map_err(transport::ctx("obs-ready notifier"))?,
-            actions: actions
-                .subscriber_builder()
-                .create()
-                .map_err(transport::ctx("actions subscriber"))?,
-            slots: worlds
-                .iter()
-                .map(|&id| new_slot(plan, id))
-                .collect::<Result<_, _>>()?,
-            readers,
-            quiet_since: Instant::now(),
-            owes: false,
-            unread: 0,
-            streams,
-        };
-        listeners.push(
-            actions_ready
-                .listener_builder()
-                .create()
-                .map_err(transport::ctx("actions-ready listener"))?,
-        );
-        services.push((actions, obs_ready, actions_ready));
+        let (p, listener, kept) = open_shard(plan, shared, &node, thread, shard)?;
         ports.push(p);
+        listeners.push(listener);
+        services.push(kept);
     }
     // Fixed series: each world's episode in play (its next, or the resumed
     // one) is known before any world plays, so none is folded out of order.
@@ -262,19 +172,157 @@ pub fn run_thread(
             }
         }
     }
+    let result = play(plan, shared, &alive, &mut ports, &listeners)?;
+    // STOP at once (a batched agent waits for it), but the ports stay until
+    // every thread is done: a sample is not lost with its publisher before
+    // the agent has read it.
+    for p in &ports {
+        shared.shard_stopped(p.shard);
+        let _ = p
+            .obs_ready
+            .notify_with_custom_event_id(EventId::new(EVENT_STOP));
+    }
+    shared.threads_done.fetch_add(1, Ordering::SeqCst);
+    while shared.threads_done.load(Ordering::SeqCst) < shared.threads.load(Ordering::SeqCst)
+        && !shared.aborted()
+    {
+        alive(Activity::Playing);
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    drop(services);
+    Ok(result)
+}
 
+/// What a shard's ports are made from, kept while they live.
+type ShardServices = (
+    WordsService,
+    transport::EventService,
+    transport::EventService,
+);
+
+/// One shard's services and ports, and its worlds' slots.
+fn open_shard(
+    plan: &RunPlan,
+    shared: &SharedRun,
+    node: &Node<transport::Ipc>,
+    thread: usize,
+    shard: u32,
+) -> Result<(ShardPorts, EventListener, ShardServices), DaemonError> {
+    let layout: ObsLayout = plan.layout;
+    let worlds: Vec<u32> = (0..plan.worlds)
+        .filter(|w| w % plan.shards == shard)
+        .collect();
+    let sizes = ShardSizes {
+        obs_words: layout.words(),
+        max_outstanding: (worlds.len() * plan.config.n_vehicles() as usize).max(1),
+    };
+    let readers = Readers::new(&plan.run_id, shared.abort_flag(), plan.bounds())
+        .of_thread(shared.pulses.clone(), thread);
+    let obs = if plan.batched {
+        transport::create_obs_batched(node, &plan.run_id, shard)?
+    } else {
+        let readers = if plan.train_batch.is_some() { 2 } else { 1 };
+        transport::create_obs(node, &plan.run_id, shard, sizes, readers)?
+    };
+    let actions = transport::create_actions(node, &plan.run_id, shard, sizes)?;
+    let obs_ready = transport::create_event(node, &run::obs_ready_event(&plan.run_id, shard))?;
+    let actions_ready =
+        transport::create_event(node, &run::actions_ready_event(&plan.run_id, shard))?;
+    let on_full = |what: &str, drops| readers.on_full(format!("shard {shard}'s {what}"), drops);
+    let obs_publisher = if plan.batched {
+        transport::obs_batch_publisher(&obs, sizes, on_full("observations", true))?
+    } else {
+        transport::obs_publisher(&obs, sizes, on_full("observations", true))?
+    };
+    let mut streams = vec![obs];
+    let training = match plan.train_batch {
+        Some(_) => {
+            let boundary = transport::create_stream(
+                node,
+                &run::boundary_service(&plan.run_id, shard),
+                sizes.max_outstanding,
+            )?;
+            let ports = TrainingPorts {
+                boundary: transport::stream_publisher(
+                    &boundary,
+                    sizes.obs_words,
+                    on_full("boundary observations", false),
+                )?,
+            };
+            streams.push(boundary);
+            Some(ports)
+        }
+        None => None,
+    };
+    let outcomes = if plan.train_batch.is_some() || plan.batched {
+        // A pass ends at most one episode a world: room for two passes.
+        let service = transport::create_stream(
+            node,
+            &run::outcomes_service(&plan.run_id, shard),
+            (2 * worlds.len()).max(64),
+        )?;
+        let publisher = transport::stream_publisher(
+            &service,
+            EPISODE_END_WORDS * plan.config.n_vehicles() as usize,
+            on_full("episode outcomes", false),
+        )?;
+        streams.push(service);
+        Some(publisher)
+    } else {
+        None
+    };
+    let p = ShardPorts {
+        shard,
+        obs: obs_publisher,
+        training,
+        outcomes,
+        obs_ready: obs_ready
+            .notifier_builder()
+            .create()
+            .map_err(transport::ctx("obs-ready notifier"))?,
+        actions: actions
+            .subscriber_builder()
+            .create()
+            .map_err(transport::ctx("actions subscriber"))?,
+        slots: worlds
+            .iter()
+            .map(|&id| new_slot(plan, id))
+            .collect::<Result<_, _>>()?,
+        readers,
+        quiet_since: Instant::now(),
+        owes: false,
+        unread: 0,
+        streams,
+    };
+    let listener = actions_ready
+        .listener_builder()
+        .create()
+        .map_err(transport::ctx("actions-ready listener"))?;
+    Ok((p, listener, (actions, obs_ready, actions_ready)))
+}
+
+/// The thread's loop: step every world whose decisions were applied and
+/// send its observations, close training windows, wait for actions and
+/// apply the answered ones, until no episode is left or the run ends.
+fn play(
+    plan: &RunPlan,
+    shared: &SharedRun,
+    alive: &impl Fn(Activity),
+    ports: &mut [ShardPorts],
+    listeners: &[EventListener],
+) -> Result<ThreadResult, DaemonError> {
     let waitset = WaitSetBuilder::new()
         .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
         .create::<transport::Ipc>()
         .map_err(transport::ctx("creating the waitset"))?;
-    for p in &mut ports {
+    for p in ports.iter_mut() {
         p.learn_readers();
         p.quiet_since = Instant::now();
     }
     // Training: the window whose readers were learnt (the learner joins before it opens).
     let mut learnt_for: Option<u64> = None;
     let mut guards = Vec::new();
-    for l in &listeners {
+    for l in listeners {
         guards.push(
             waitset
                 .attach_notification(l)
@@ -300,69 +348,22 @@ pub fn run_thread(
         if window.is_some() && window != learnt_for && window != Some(crate::NO_WINDOW) {
             learnt_for = window;
             // A new window: the learner's update was no agent's silence.
-            for p in &mut ports {
+            for p in ports.iter_mut() {
                 p.learn_readers();
                 p.quiet_since = Instant::now();
                 p.owes = false;
                 p.unread = 0;
             }
         }
-        // Step every world whose decisions were applied; send observations.
-        let mut busy = false;
-        let mut all_held = true;
-        for p in &mut ports {
-            let mut sent = 0usize;
-            let mut pending = 0usize;
-            let was_waiting = p.awaits_answers();
-            for slot in &mut p.slots {
-                alive(Activity::Playing);
-                let why = |e: DaemonError| explain(&p.readers, &p.streams, p.shard, e);
-                if slot.ready {
-                    slot.ready = false;
-                    slot.unsent = advance(plan, shared, slot, p.outcomes.as_ref(), &mut result)
-                        .map_err(why)?;
-                }
-                if slot.unsent && plan.batched {
-                    pending += slot.outstanding.len();
-                } else if slot.unsent {
-                    sent += offer(
-                        plan,
-                        shared,
-                        slot,
-                        &p.obs,
-                        p.training.as_ref(),
-                        window,
-                        &mut scratch,
-                    )
-                    .map_err(why)?;
-                }
-                busy |= slot.episode.is_some();
-                all_held &= slot.episode.is_none()
-                    || (slot.unsent && slot.held_in.is_some() && slot.held_in == window);
-            }
-            if pending > 0 {
-                sent += offer_batch(plan, &mut p.slots, &p.obs, pending, &mut scratch, &alive)
-                    .map_err(|e| explain(&p.readers, &p.streams, p.shard, e))?;
-            }
-            let undelivered = p.readers.take_undelivered();
-            p.unread += undelivered;
-            for _ in 0..undelivered {
-                result.rejections.refuse(
-                    Refusal::Undelivered,
-                    format!("shard {}: the agent's buffer is full", p.shard),
-                );
-            }
-            result.published += sent as u64;
-            if sent > 0 && !was_waiting && !p.owes {
-                p.quiet_since = Instant::now();
-                p.unread = 0;
-            }
-            if sent > 0 {
-                p.obs_ready
-                    .notify_with_custom_event_id(EventId::new(EVENT_OBS_READY))
-                    .map_err(transport::ctx("notifying obs-ready"))?;
-            }
-        }
+        let (busy, all_held) = step_worlds(
+            plan,
+            shared,
+            alive,
+            ports,
+            window,
+            &mut scratch,
+            &mut result,
+        )?;
         if !busy {
             break;
         }
@@ -371,27 +372,7 @@ pub fn run_thread(
         {
             if all_held && closed_for != Some(w) {
                 closed_for = Some(w);
-                // The learner's checkpoint of version w + 1 pairs with
-                // these worlds; they are on disk before the window closes.
-                if let Some(c) = &plan.checkpoint
-                    && c.every > 0
-                    && (w + 1) % c.every == 0
-                {
-                    for slot in ports.iter().flat_map(|p| &p.slots) {
-                        alive(Activity::WritingCheckpoint);
-                        checkpoint::save(
-                            &c.dir,
-                            w + 1,
-                            &WorldState {
-                                world: slot.id,
-                                episode: slot.episode,
-                                played: slot.played,
-                                snapshot: slot.world.snapshot(),
-                            },
-                        )?;
-                    }
-                }
-                shared.threads_closed.fetch_add(1, Ordering::SeqCst);
+                close_window(plan, shared, alive, ports, w)?;
             }
             // Waiting for the learner's next version: look again shortly.
             std::thread::sleep(Duration::from_micros(500));
@@ -425,92 +406,215 @@ pub fn run_thread(
                 Err(e) => return Err(transport::ctx("waiting for actions")(e).into()),
             }
         }
-        let now = Instant::now();
-        for p in &mut ports {
-            if receive_actions(plan, shared, p, &mut result.rejections)? {
-                spinning_since = None;
-                p.quiet_since = now;
-                p.owes = false;
-                p.unread = 0;
-            } else if p.awaits_answers()
-                && now.duration_since(p.quiet_since) >= plan.stall_timeout
-                // Silent and not reading (or stopped): hung. A slow agent
-                // (one long forward pass, say) reads what it is sent.
-                && (p.unread > 0 || transport::process_stopped(shared.agent_pid(p.shard)))
-            {
-                return Err(DaemonError::AgentHung {
-                    shard: p.shard,
-                    pid: shared.agent_pid(p.shard),
-                    silent: now.duration_since(p.quiet_since),
-                });
-            }
-            let mut timed_out = false;
-            for slot in &mut p.slots {
-                alive(Activity::Playing);
-                if slot.episode.is_none() || slot.ready || slot.unsent {
-                    continue;
-                }
-                if slot.answered < slot.outstanding.len()
-                    && now.duration_since(slot.sent_at) >= plan.action_timeout
-                {
-                    // Missing actions: the documented fallback.
-                    for o in slot.outstanding.iter_mut().filter(|o| o.answer.is_none()) {
-                        result.rejections.refuse(
-                            Refusal::Missing,
-                            format!(
-                                "shard {} world {} vehicle {}: no action within {:?}",
-                                p.shard, slot.id, o.vehicle, plan.action_timeout
-                            ),
-                        );
-                        o.answer = Some(fallback(&mut slot.world, o.vehicle));
-                        shared.window_fallbacks.fetch_add(1, Ordering::SeqCst);
-                    }
-                    slot.answered = slot.outstanding.len();
-                    timed_out = true;
-                }
-                if slot.answered == slot.outstanding.len() {
-                    decisions.clear();
-                    decisions.extend(
-                        slot.outstanding
-                            .iter()
-                            .map(|o| (o.vehicle, Decision::Depot(o.answer.unwrap()))),
-                    );
-                    let time = slot.world.time();
-                    slot.world
-                        .apply(&decisions)
-                        .map_err(|e| DaemonError::World {
-                            world: slot.id,
-                            why: e.to_string(),
-                        })?;
-                    if let Some(r) = &mut slot.recorder {
-                        r.step(time, &decisions);
-                    }
-                    slot.outstanding.clear();
-                    slot.answered = 0;
-                    slot.ready = true;
-                    result.round_trips += 1;
-                }
-            }
-            p.owes |= timed_out;
+        if take_answers(plan, shared, alive, ports, &mut result, &mut decisions)? {
+            spinning_since = None;
         }
     }
-    // STOP at once (a batched agent waits for it), but the ports stay until
-    // every thread is done: a sample is not lost with its publisher before
-    // the agent has read it.
-    for p in &ports {
-        shared.shard_stopped(p.shard);
-        let _ = p
-            .obs_ready
-            .notify_with_custom_event_id(EventId::new(EVENT_STOP));
-    }
-    shared.threads_done.fetch_add(1, Ordering::SeqCst);
-    while shared.threads_done.load(Ordering::SeqCst) < shared.threads.load(Ordering::SeqCst)
-        && !shared.aborted()
-    {
-        alive(Activity::Playing);
-        std::thread::sleep(Duration::from_millis(2));
-    }
     Ok(result)
+}
+
+/// Steps every world whose decisions were applied and sends its deciders'
+/// observations (or, training with its share of the window reached, holds
+/// it). Returns whether any world still plays, and whether every one holds.
+fn step_worlds(
+    plan: &RunPlan,
+    shared: &SharedRun,
+    alive: &impl Fn(Activity),
+    ports: &mut [ShardPorts],
+    window: Option<u64>,
+    scratch: &mut ObsScratch,
+    result: &mut ThreadResult,
+) -> Result<(bool, bool), DaemonError> {
+    let mut busy = false;
+    let mut all_held = true;
+    for p in ports.iter_mut() {
+        let mut sent = 0usize;
+        let mut pending = 0usize;
+        let was_waiting = p.awaits_answers();
+        for slot in &mut p.slots {
+            alive(Activity::Playing);
+            let why = |e: DaemonError| explain(&p.readers, &p.streams, p.shard, e);
+            if slot.ready {
+                slot.ready = false;
+                slot.unsent =
+                    advance(plan, shared, slot, p.outcomes.as_ref(), result).map_err(why)?;
+            }
+            if slot.unsent && plan.batched {
+                pending += slot.outstanding.len();
+            } else if slot.unsent {
+                sent += offer(
+                    plan,
+                    shared,
+                    slot,
+                    &p.obs,
+                    p.training.as_ref(),
+                    window,
+                    scratch,
+                )
+                .map_err(why)?;
+            }
+            busy |= slot.episode.is_some();
+            all_held &= slot.episode.is_none()
+                || (slot.unsent && slot.held_in.is_some() && slot.held_in == window);
+        }
+        if pending > 0 {
+            sent += offer_batch(plan, &mut p.slots, &p.obs, pending, scratch, alive)
+                .map_err(|e| explain(&p.readers, &p.streams, p.shard, e))?;
+        }
+        let undelivered = p.readers.take_undelivered();
+        p.unread += undelivered;
+        for _ in 0..undelivered {
+            result.rejections.refuse(
+                Refusal::Undelivered,
+                format!("shard {}: the agent's buffer is full", p.shard),
+            );
+        }
+        result.published += sent as u64;
+        if sent > 0 && !was_waiting && !p.owes {
+            p.quiet_since = Instant::now();
+            p.unread = 0;
+        }
+        if sent > 0 {
+            p.obs_ready
+                .notify_with_custom_event_id(EventId::new(EVENT_OBS_READY))
+                .map_err(transport::ctx("notifying obs-ready"))?;
+        }
+    }
+    Ok((busy, all_held))
+}
+
+/// Every world holds at window `w`'s close: the checkpoint's world states
+/// (the learner's checkpoint of version w + 1 pairs with these worlds; they
+/// are on disk before the window closes), then this thread's close.
+fn close_window(
+    plan: &RunPlan,
+    shared: &SharedRun,
+    alive: &impl Fn(Activity),
+    ports: &[ShardPorts],
+    w: u64,
+) -> Result<(), DaemonError> {
+    if let Some(c) = &plan.checkpoint
+        && c.every > 0
+        && (w + 1).is_multiple_of(c.every)
+    {
+        for slot in ports.iter().flat_map(|p| &p.slots) {
+            alive(Activity::WritingCheckpoint);
+            checkpoint::save(
+                &c.dir,
+                w + 1,
+                &WorldState {
+                    world: slot.id,
+                    episode: slot.episode,
+                    played: slot.played,
+                    snapshot: slot.world.snapshot(),
+                },
+            )?;
+        }
+    }
+    shared.threads_closed.fetch_add(1, Ordering::SeqCst);
+    Ok(())
+}
+
+/// Reads every shard's answers, names an agent that hangs, falls back for
+/// actions past their timeout, and applies each world's decisions once
+/// all are answered. Returns whether any answer came.
+fn take_answers(
+    plan: &RunPlan,
+    shared: &SharedRun,
+    alive: &impl Fn(Activity),
+    ports: &mut [ShardPorts],
+    result: &mut ThreadResult,
+    decisions: &mut Vec<(VehicleId, Decision)>,
+) -> Result<bool, DaemonError> {
+    let now = Instant::now();
+    let mut heard = false;
+    for p in ports.iter_mut() {
+        if receive_actions(plan, shared, p, &mut result.rejections)? {
+            heard = true;
+            p.quiet_since = now;
+            p.owes = false;
+            p.unread = 0;
+        } else if p.awaits_answers()
+            && now.duration_since(p.quiet_since) >= plan.stall_timeout
+            // Silent and not reading (or stopped): hung. A slow agent
+            // (one long forward pass, say) reads what it is sent.
+            && (p.unread > 0 || transport::process_stopped(shared.agent_pid(p.shard)))
+        {
+            return Err(DaemonError::AgentHung {
+                shard: p.shard,
+                pid: shared.agent_pid(p.shard),
+                silent: now.duration_since(p.quiet_since),
+            });
+        }
+        let mut timed_out = false;
+        for slot in &mut p.slots {
+            alive(Activity::Playing);
+            if slot.episode.is_none() || slot.ready || slot.unsent {
+                continue;
+            }
+            if slot.answered < slot.outstanding.len()
+                && now.duration_since(slot.sent_at) >= plan.action_timeout
+            {
+                fall_back(plan, shared, p.shard, slot, result);
+                timed_out = true;
+            }
+            if slot.answered == slot.outstanding.len() {
+                apply_answers(slot, decisions)?;
+                result.round_trips += 1;
+            }
+        }
+        p.owes |= timed_out;
+    }
+    Ok(heard)
+}
+
+/// Missing actions: the documented fallback, each refused as missing.
+fn fall_back(
+    plan: &RunPlan,
+    shared: &SharedRun,
+    shard: u32,
+    slot: &mut Slot,
+    result: &mut ThreadResult,
+) {
+    for o in slot.outstanding.iter_mut().filter(|o| o.answer.is_none()) {
+        result.rejections.refuse(
+            Refusal::Missing,
+            format!(
+                "shard {} world {} vehicle {}: no action within {:?}",
+                shard, slot.id, o.vehicle, plan.action_timeout
+            ),
+        );
+        o.answer = Some(fallback(&mut slot.world, o.vehicle));
+        shared.window_fallbacks.fetch_add(1, Ordering::SeqCst);
+    }
+    slot.answered = slot.outstanding.len();
+}
+
+/// A world's answered decisions, applied (and recorded); it is ready to step.
+fn apply_answers(
+    slot: &mut Slot,
+    decisions: &mut Vec<(VehicleId, Decision)>,
+) -> Result<(), DaemonError> {
+    decisions.clear();
+    decisions.extend(
+        slot.outstanding
+            .iter()
+            .map(|o| (o.vehicle, Decision::Depot(o.answer.unwrap()))),
+    );
+    let time = slot.world.time();
+    slot.world
+        .apply(decisions)
+        .map_err(|e| DaemonError::World {
+            world: slot.id,
+            why: e.to_string(),
+        })?;
+    if let Some(r) = &mut slot.recorder {
+        r.step(time, decisions);
+    }
+    slot.outstanding.clear();
+    slot.answered = 0;
+    slot.ready = true;
+    Ok(())
 }
 
 /// A world's slot: fresh, or as a resumed run's checkpoint left it (at an

@@ -65,8 +65,25 @@ pub struct NetPolicy {
 /// Why a weights file cannot be used.
 #[derive(Debug, thiserror::Error)]
 pub enum WeightsError {
-    #[error("weights file {path}: {message}")]
-    Refused { path: String, message: String },
+    /// It cannot be read or written.
+    #[error("weights file {path}: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    /// Its trailer is missing or does not match its bytes.
+    #[error("weights file {path}: {why}")]
+    Damaged { path: String, why: String },
+    /// It is whole but holds another network's parameters (or none burn reads).
+    #[error("weights file {path}: {why}")]
+    OtherNetwork { path: String, why: String },
+    /// burn could not encode the network's record.
+    #[error("weights file {path}: {why}")]
+    Encode { path: String, why: String },
+    /// `seal-weights` of a file that has its trailer already.
+    #[error("weights file {path}: is sealed already")]
+    SealedAlready { path: String },
 }
 
 impl NetPolicy {
@@ -111,20 +128,36 @@ impl NetPolicy {
     }
 }
 
-/// The error for weights file `path`, with the reason given.
-fn refused(path: &Path) -> impl Fn(String) -> WeightsError + Copy + '_ {
-    move |message| WeightsError::Refused {
-        path: path.display().to_string(),
-        message,
+fn shown(path: &Path) -> String {
+    path.display().to_string()
+}
+
+fn io(path: &Path) -> impl Fn(std::io::Error) -> WeightsError + '_ {
+    move |source| WeightsError::Io {
+        path: shown(path),
+        source,
+    }
+}
+
+fn damaged(path: &Path) -> impl Fn(String) -> WeightsError + '_ {
+    move |why| WeightsError::Damaged {
+        path: shown(path),
+        why,
+    }
+}
+
+fn other_network(path: &Path) -> impl Fn(String) -> WeightsError + '_ {
+    move |why| WeightsError::OtherNetwork {
+        path: shown(path),
+        why,
     }
 }
 
 /// Loads `path` into `net`, refusing a damaged file or one of another network.
 pub fn load_weights(net: PolicyNet, path: &Path) -> Result<PolicyNet, WeightsError> {
-    let refuse = refused(path);
-    let bytes = std::fs::read(path).map_err(|e| refuse(e.to_string()))?;
-    let record = record_file::open(&bytes).map_err(refuse)?;
-    load_record(net, record).map_err(refuse)
+    let bytes = std::fs::read(path).map_err(io(path))?;
+    let record = record_file::open(&bytes).map_err(damaged(path))?;
+    load_record(net, record).map_err(other_network(path))
 }
 
 /// `net` with the parameters of burn's record bytes `record`.
@@ -145,28 +178,29 @@ fn load_record(net: PolicyNet, record: &[u8]) -> Result<PolicyNet, String> {
 
 /// Writes `net`'s weights, sealed (see [`record_file`]), whole or not at all.
 pub fn save_weights(net: &PolicyNet, path: &Path) -> Result<(), WeightsError> {
-    let refuse = refused(path);
     let record = net
         .clone()
         .into_record()
         .into_bytes()
-        .map_err(|e| refuse(e.to_string()))?;
-    record_file::write(path, &record_file::seal(&record)).map_err(refuse)
+        .map_err(|e| WeightsError::Encode {
+            path: shown(path),
+            why: e.to_string(),
+        })?;
+    record_file::write(path, &record_file::seal(&record)).map_err(io(path))
 }
 
 /// Seals a weights file an older skyfleet wrote (burn's record without
 /// the trailer), after checking it loads into `net`'s network.
 pub fn seal_legacy_weights(net: PolicyNet, path: &Path) -> Result<PolicyNet, WeightsError> {
-    let refuse = refused(path);
-    let bytes = std::fs::read(path).map_err(|e| refuse(e.to_string()))?;
+    let bytes = std::fs::read(path).map_err(io(path))?;
     if record_file::has_trailer(&bytes) {
         // Sealed already, or sealed and since damaged: never re-sealed.
-        let why = record_file::open(&bytes)
-            .err()
-            .unwrap_or_else(|| "is sealed already".into());
-        return Err(refuse(why));
+        return Err(match record_file::open(&bytes) {
+            Err(why) => damaged(path)(why),
+            Ok(_) => WeightsError::SealedAlready { path: shown(path) },
+        });
     }
-    let net = load_record(net, &bytes).map_err(refuse)?;
+    let net = load_record(net, &bytes).map_err(other_network(path))?;
     save_weights(&net, path)?;
     Ok(net)
 }

@@ -66,12 +66,10 @@ pub fn open(bytes: &[u8]) -> Result<&[u8], String> {
 }
 
 /// Writes `bytes` to `path` whole or not at all (aside, then renamed).
-pub fn write(path: &Path, bytes: &[u8]) -> Result<(), String> {
+pub fn write(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     let mut aside = path.as_os_str().to_owned();
     aside.push(".part");
-    std::fs::write(&aside, bytes)
-        .and_then(|_| std::fs::rename(&aside, path))
-        .map_err(|e| e.to_string())
+    std::fs::write(&aside, bytes).and_then(|_| std::fs::rename(&aside, path))
 }
 
 #[cfg(test)]

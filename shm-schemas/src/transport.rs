@@ -26,9 +26,14 @@ pub type EventNotifier = Notifier<Ipc>;
 /// What went wrong in the shared-memory transport.
 #[derive(Debug, thiserror::Error)]
 pub enum TransportError {
-    /// An iceoryx2 call failed: what was being done, and iceoryx2's error.
-    #[error("{what}: {detail}")]
-    Ipc { what: String, detail: String },
+    /// An iceoryx2 call failed: what was being done, and iceoryx2's error
+    /// (kept as the source; shown as iceoryx2 names it).
+    #[error("{what}: {source:?}")]
+    Ipc {
+        what: String,
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
     /// SIGINT or SIGTERM ended a wait.
     #[error("interrupted (SIGINT or SIGTERM)")]
     Interrupted,
@@ -71,10 +76,12 @@ impl From<TransportError> for String {
 }
 
 /// Turns any iceoryx2 error into a [`TransportError`] naming what failed.
-pub fn ctx<E: std::fmt::Debug>(what: impl std::fmt::Display) -> impl FnOnce(E) -> TransportError {
+pub fn ctx<E: std::error::Error + Send + Sync + 'static>(
+    what: impl std::fmt::Display,
+) -> impl FnOnce(E) -> TransportError {
     move |e| TransportError::Ipc {
         what: what.to_string(),
-        detail: format!("{e:?}"),
+        source: Box::new(e),
     }
 }
 

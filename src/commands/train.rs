@@ -65,6 +65,33 @@ pub struct TrainArgs {
 }
 
 pub fn run(args: &TrainArgs) -> Result<(), String> {
+    let (plan, config) = plan(args)?;
+    let bar = progress_bar(args.decisions, "decisions", args.json);
+    let result = if args.serial {
+        crate::serial::run(&plan, |p| train::show(&bar, p))
+    } else {
+        train::run(&plan, |p| train::show(&bar, p))
+    };
+    bar.finish_and_clear();
+    let result = result?;
+    let rows = curve::read_metrics(&args.out.join("metrics.jsonl"))?;
+    let runs = [(args.policy.name().to_string(), rows)];
+    curve::draw(&runs, &args.out.join("curve.svg"))?;
+    curve::draw(&runs, &args.out.join("curve.png"))?;
+    if args.json {
+        println!(
+            "{}",
+            serde_json::to_string(&result).expect("a result serialises")
+        );
+    } else {
+        summary(args, &config, &result);
+    }
+    Ok(())
+}
+
+/// Every flag checked, and the run's folder made ready (fresh, or the
+/// interrupted run's checked for `--resume`) before anything starts.
+fn plan(args: &TrainArgs) -> Result<(train::Training, learner::TrainConfig), String> {
     // --world, not --config: that flag names the training config here.
     let world = match &args.world {
         Some(f) => WorldChoice::file(f.clone()),
@@ -72,37 +99,11 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
     };
     let world_cfg = load(&world)?;
     let world_args = world.as_args();
-    policy::device(&args.device)?;
-    shm_schemas::run::check_stall_timeout(
-        args.stall_timeout_ms,
-        shm_schemas::run::ACTION_TIMEOUT_MS,
-    )?;
-    if !(1..=86_400).contains(&args.learner_timeout_s) {
-        return Err(format!(
-            "--learner-timeout-s = {} is out of range: allowed 1..=86400",
-            args.learner_timeout_s
-        ));
-    }
     let config = match &args.config {
         Some(p) => learner::TrainConfig::from_file(p).map_err(|e| e.to_string())?,
         None => learner::TrainConfig::default(),
     };
-    use shm_schemas::run::{MAX_SHARDS, MAX_WORLDS};
-    if !(1..=MAX_SHARDS).contains(&args.workers) {
-        return Err(format!(
-            "--workers = {} is out of range: allowed 1..={MAX_SHARDS}",
-            args.workers
-        ));
-    }
-    if !(args.workers..=MAX_WORLDS).contains(&args.envs) {
-        return Err(format!(
-            "--envs = {} is out of range: allowed {}..={MAX_WORLDS} (at least one world per worker)",
-            args.envs, args.workers
-        ));
-    }
-    if args.decisions == 0 {
-        return Err("--decisions = 0 is out of range: allowed 1..".into());
-    }
+    check(args)?;
     let launch = train::Launch {
         policy: args.policy.name().to_string(),
         world_args: world_args.clone(),
@@ -126,7 +127,7 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
     };
     let plan = train::Training {
         world_args,
-        world: world_cfg.clone(),
+        world: world_cfg,
         arch: args.policy,
         resume,
         checkpoint_every: config.checkpoint_every,
@@ -143,25 +144,43 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
         stall_timeout: std::time::Duration::from_millis(args.stall_timeout_ms),
         learner_timeout: std::time::Duration::from_secs(args.learner_timeout_s),
     };
-    let bar = progress_bar(args.decisions, "decisions", args.json);
-    let result = if args.serial {
-        crate::serial::run(&plan, |p| train::show(&bar, p))
-    } else {
-        train::run(&plan, |p| train::show(&bar, p))
-    };
-    bar.finish_and_clear();
-    let result = result?;
-    let rows = curve::read_metrics(&args.out.join("metrics.jsonl"))?;
-    let runs = [(args.policy.name().to_string(), rows)];
-    curve::draw(&runs, &args.out.join("curve.svg"))?;
-    curve::draw(&runs, &args.out.join("curve.png"))?;
-    if args.json {
-        println!(
-            "{}",
-            serde_json::to_string(&result).expect("a result serialises")
-        );
-        return Ok(());
+    Ok((plan, config))
+}
+
+/// The flags' ranges, each refused by name.
+fn check(args: &TrainArgs) -> Result<(), String> {
+    use shm_schemas::run::{MAX_SHARDS, MAX_WORLDS};
+    policy::device(&args.device)?;
+    shm_schemas::run::check_stall_timeout(
+        args.stall_timeout_ms,
+        shm_schemas::run::ACTION_TIMEOUT_MS,
+    )?;
+    if !(1..=86_400).contains(&args.learner_timeout_s) {
+        return Err(format!(
+            "--learner-timeout-s = {} is out of range: allowed 1..=86400",
+            args.learner_timeout_s
+        ));
     }
+    if !(1..=MAX_SHARDS).contains(&args.workers) {
+        return Err(format!(
+            "--workers = {} is out of range: allowed 1..={MAX_SHARDS}",
+            args.workers
+        ));
+    }
+    if !(args.workers..=MAX_WORLDS).contains(&args.envs) {
+        return Err(format!(
+            "--envs = {} is out of range: allowed {}..={MAX_WORLDS} (at least one world per worker)",
+            args.envs, args.workers
+        ));
+    }
+    if args.decisions == 0 {
+        return Err("--decisions = 0 is out of range: allowed 1..".into());
+    }
+    Ok(())
+}
+
+/// What a person reads at the end of a run.
+fn summary(args: &TrainArgs, config: &learner::TrainConfig, result: &learner::report::Outcome) {
     println!("policy             {}", args.policy);
     println!(
         "decisions          {} in {} updates",
@@ -217,5 +236,4 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
         args.policy,
         args.out.join("final.bpk").display()
     );
-    Ok(())
 }
