@@ -19,18 +19,32 @@ struct SerialSource {
     acting: policy::NetPolicy,
 }
 
+/// Why the serial run's windows cannot go on.
+#[derive(Debug, thiserror::Error)]
+enum SerialSourceError {
+    #[error(transparent)]
+    Worlds(#[from] env_daemon::serial::SerialError),
+    /// The acting network refused the learner's version.
+    #[error("the acting network: {0}")]
+    Weights(String),
+}
+
 impl Windows for SerialSource {
+    type Error = SerialSourceError;
+
     fn publish(
         &mut self,
         arch: u32,
         _version: u64,
         _last: bool,
         params: &[f32],
-    ) -> Result<(), String> {
-        self.acting.load_flat(arch, params)
+    ) -> Result<(), SerialSourceError> {
+        self.acting
+            .load_flat(arch, params)
+            .map_err(SerialSourceError::Weights)
     }
 
-    fn collect(&mut self, version: u64) -> Result<WindowData, String> {
+    fn collect(&mut self, version: u64) -> Result<WindowData, SerialSourceError> {
         let parts = self.worlds.play_window(version, &mut self.acting)?;
         let mut data = WindowData::default();
         parts
@@ -63,7 +77,7 @@ pub fn run(t: &Training, mut on_progress: impl FnMut(&MetricsRow)) -> Result<Out
     if let Some(v) = t.resume {
         let from =
             env_daemon::checkpoint::load(&dir, v, t.envs, &t.world).map_err(|e| e.to_string())?;
-        worlds.resume(&t.world, &from)?;
+        worlds.resume(&t.world, &from).map_err(|e| e.to_string())?;
     }
     let acting =
         policy::NetPolicy::new(arch, None, policy::device("cpu")?, 0).map_err(|e| e.to_string())?;
@@ -82,4 +96,5 @@ pub fn run(t: &Training, mut on_progress: impl FnMut(&MetricsRow)) -> Result<Out
         on_progress(row);
         Ok(())
     })
+    .map_err(|e| e.to_string())
 }

@@ -13,6 +13,31 @@ use world::observation::ObsScratch;
 use world::world::{Decision, NodeId, VehicleId};
 use world::{ActionChoice, World, decision_key};
 
+/// Why the serial worlds cannot go on.
+#[derive(Debug, thiserror::Error)]
+pub enum SerialError {
+    /// An observation block could not be written or read back.
+    #[error("world {world}: an observation: {source}")]
+    Observation {
+        world: u32,
+        #[source]
+        source: shm_schemas::SchemaError,
+    },
+    /// A world refused the decisions it was given.
+    #[error("world {world}: {source}")]
+    Decisions {
+        world: u32,
+        #[source]
+        source: world::world::DecisionError,
+    },
+    /// A checkpoint's world could not be restored.
+    #[error("world {world}: the checkpoint: {why}")]
+    Restore { world: u32, why: String },
+    /// Writing the worlds' states beside the learner's checkpoint.
+    #[error(transparent)]
+    Checkpoint(#[from] crate::DaemonError),
+}
+
 /// What one window brought, as the daemon would have sent it.
 #[derive(Default)]
 pub struct WindowParts {
@@ -79,14 +104,14 @@ impl SerialWorlds {
 
     /// Every world as a checkpoint left it (at an active timestep, its
     /// deciders not yet answered).
-    pub fn resume(&mut self, config: &world::Config, from: &Resumed) -> Result<(), String> {
+    pub fn resume(&mut self, config: &world::Config, from: &Resumed) -> Result<(), SerialError> {
         for w in &mut self.worlds {
+            let restore = |why: String| SerialError::Restore { world: w.id, why };
             let state = from
                 .worlds
                 .get(&w.id)
-                .ok_or_else(|| format!("the checkpoint has no world {}", w.id))?;
-            w.world = World::restore(config.clone(), state.snapshot.clone())
-                .map_err(|e| format!("world {}: {e}", w.id))?;
+                .ok_or_else(|| restore("it has no state for this world".into()))?;
+            w.world = World::restore(config.clone(), state.snapshot.clone()).map_err(restore)?;
             w.episode = state.episode;
             w.played = state.played;
             w.deciders.clear();
@@ -105,7 +130,7 @@ impl SerialWorlds {
         &mut self,
         version: u64,
         policy: &mut dyn world::Policy,
-    ) -> Result<WindowParts, String> {
+    ) -> Result<WindowParts, SerialError> {
         let mut parts = WindowParts::default();
         let quota = window::quota(self.batch, self.worlds.len() as u32);
         let n_worlds = self.worlds.len() as u32;
@@ -140,7 +165,7 @@ impl SerialWorlds {
             let Some(&(_, first, _)) = round.first() else {
                 continue;
             };
-            self.decide(first, version, policy, &mut parts)?;
+            self.decide(first, version, policy, &mut parts);
             for (i, from, to) in round {
                 let decisions: Vec<(VehicleId, Decision)> = parts.actions[from..to]
                     .iter()
@@ -149,7 +174,10 @@ impl SerialWorlds {
                 let w = &mut self.worlds[i];
                 w.world
                     .apply(&decisions)
-                    .map_err(|e| format!("world {}: {e}", w.id))?;
+                    .map_err(|source| SerialError::Decisions {
+                        world: w.id,
+                        source,
+                    })?;
             }
         }
         parts.end.version = version;
@@ -167,11 +195,14 @@ impl SerialWorlds {
         version: u64,
         policy: &mut dyn world::Policy,
         parts: &mut WindowParts,
-    ) -> Result<(), String> {
+    ) {
         let readers: Vec<ObsReader<'_>> = parts.observations[first..]
             .iter()
-            .map(|b| ObsReader::new_trusted(bytemuck::cast_slice(b)).map_err(|e| e.to_string()))
-            .collect::<Result<_, _>>()?;
+            .map(|b| {
+                ObsReader::new_trusted(bytemuck::cast_slice(b))
+                    .expect("a block this stepper wrote reads back")
+            })
+            .collect();
         let draws: Vec<u64> = readers
             .iter()
             .map(|r| {
@@ -190,14 +221,13 @@ impl SerialWorlds {
                 version,
             ));
         }
-        Ok(())
     }
 }
 
 impl SerialWorlds {
     /// The learner's checkpoint of version `window + 1` pairs with the
     /// worlds as this window closes.
-    fn save_states(&self, window: u64) -> Result<(), String> {
+    fn save_states(&self, window: u64) -> Result<(), SerialError> {
         let Some(c) = &self.checkpoints else {
             return Ok(());
         };
@@ -211,7 +241,7 @@ impl SerialWorlds {
                 played: w.played,
                 snapshot: w.world.snapshot(),
             };
-            checkpoint::save(&c.dir, window + 1, &state).map_err(|e| e.to_string())?;
+            checkpoint::save(&c.dir, window + 1, &state)?;
         }
         Ok(())
     }
@@ -247,7 +277,7 @@ impl SerialWorld {
         version: u64,
         scratch: &mut ObsScratch,
         parts: &mut WindowParts,
-    ) -> Result<(), String> {
+    ) -> Result<(), SerialError> {
         for v in 0..self.world.vehicles().len() {
             let to_come = self.world.reward_to_come(v);
             let block = observe(layout, self, v as VehicleId, scratch, |h| {
@@ -266,10 +296,15 @@ fn observe(
     v: VehicleId,
     scratch: &mut ObsScratch,
     stamp: impl FnOnce(&mut ObsHeader),
-) -> Result<Vec<u64>, String> {
+) -> Result<Vec<u64>, SerialError> {
     let mut block = vec![0u64; layout.words()];
     let mut writer =
-        ObsWriter::new(layout, bytemuck::cast_slice_mut(&mut block)).map_err(|e| e.to_string())?;
+        ObsWriter::new(layout, bytemuck::cast_slice_mut(&mut block)).map_err(|source| {
+            SerialError::Observation {
+                world: w.id,
+                source,
+            }
+        })?;
     w.world.observe(v, &mut writer, scratch);
     stamp(writer.sections().0);
     Ok(block)

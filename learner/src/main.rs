@@ -92,7 +92,8 @@ fn train(args: &Args) -> Result<(), String> {
     let outcome = learner::trainer::train(&settings, &world, &mut source, |row| {
         let line = serde_json::to_string(row).expect("a row serialises");
         say(&format!("progress {line}"))
-    })?;
+    })
+    .map_err(|e| e.to_string())?;
     let text = serde_json::to_string(&outcome).expect("an outcome serialises");
     say(&format!("result {text}"))
 }

@@ -54,7 +54,7 @@ pub enum SourceError {
     Protocol(String),
     #[error("the daemon is gone while window {0} was being collected")]
     DaemonGone(u64),
-    #[error("interrupted (SIGINT or SIGTERM)")]
+    #[error("interrupted (SIGINT or SIGTERM); the run was stopped")]
     Interrupted,
     #[error("refused to join run {run}: {why}")]
     Refused { run: String, why: String },
@@ -256,31 +256,29 @@ impl Source {
 
 /// The learner binary's windows: the daemon's, over shared memory.
 impl crate::trainer::Windows for Source {
+    type Error = SourceError;
+
     fn publish(
         &mut self,
         arch: u32,
         version: u64,
         last: bool,
         params: &[f32],
-    ) -> Result<(), String> {
+    ) -> Result<(), SourceError> {
         let flags = if last {
             shm_schemas::training::WEIGHTS_LAST
         } else {
             0
         };
-        Source::publish(self, arch, version, flags, params).map_err(|e| e.to_string())
+        Ok(Source::publish(self, arch, version, flags, params)?)
     }
 
-    fn collect(&mut self, version: u64) -> Result<WindowData, String> {
-        Source::collect(self, version).map_err(|e| match e {
-            SourceError::Interrupted => "interrupted; the run was stopped".to_string(),
-            e => e.to_string(),
-        })
+    fn collect(&mut self, version: u64) -> Result<WindowData, SourceError> {
+        Source::collect(self, version)
     }
 
-    fn finish_unread(&mut self) -> Result<(), String> {
+    fn finish_unread(&mut self) -> Result<(), SourceError> {
         // Nothing collected, so the daemon may not have read the version yet.
         self.await_daemon_end(Duration::from_secs(30))
-            .map_err(|e| e.to_string())
     }
 }

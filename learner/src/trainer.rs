@@ -18,8 +18,62 @@ use std::time::{Duration, Instant};
 /// Episode seeds of the periodic evaluation: fixed, whatever the run.
 pub const EVAL_SEED: u64 = 9_000_001;
 
+/// Why a training run stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// The device the update was to run on.
+    #[error("{0}")]
+    Device(String),
+    /// A file or folder of the run's could not be made, read or written.
+    #[error("{what} {}: {source}", path.display())]
+    File {
+        what: &'static str,
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// `--resume` with settings other than the interrupted run's.
+    #[error("resuming: {name} differs from the interrupted run's; resume with the same settings")]
+    ResumeDiffers { name: &'static str },
+    /// The interrupted run's metrics end before its checkpoint.
+    #[error("resuming: {} holds fewer rows than the checkpoint's updates", path.display())]
+    FewerRows { path: PathBuf },
+    /// Saving or restoring a checkpoint.
+    #[error("{0}")]
+    Checkpoint(String),
+    #[error("resuming: the checkpoint's progress: {0}")]
+    Progress(#[source] serde_json::Error),
+    #[error("writing metrics.csv: {0}")]
+    Csv(#[from] csv::Error),
+    #[error(transparent)]
+    Weights(#[from] policy::WeightsError),
+    /// The periodic evaluation's network.
+    #[error("the periodic evaluation: {0}")]
+    Eval(String),
+    /// Where the windows come from (the daemon gone, the run interrupted, ...).
+    #[error("{0}")]
+    Windows(#[source] Box<dyn std::error::Error + Send + Sync>),
+    /// The caller's `on_row` refused (the learner binary's launcher is gone).
+    #[error("{0}")]
+    Report(String),
+}
+
+impl TrainError {
+    fn file<'a>(
+        what: &'static str,
+        path: &'a Path,
+    ) -> impl FnOnce(std::io::Error) -> TrainError + 'a {
+        move |source| TrainError::File {
+            what,
+            path: path.to_path_buf(),
+            source,
+        }
+    }
+}
+
 /// Where a run's windows come from and where its versions go.
 pub trait Windows {
+    type Error: std::error::Error + Send + Sync + 'static;
     /// Hands out policy `version` (`last`: no window follows it).
     fn publish(
         &mut self,
@@ -27,15 +81,19 @@ pub trait Windows {
         version: u64,
         last: bool,
         params: &[f32],
-    ) -> Result<(), String>;
+    ) -> Result<(), Self::Error>;
     /// Every observation, action record, boundary observation and episode
     /// end of window `version`, once it is closed.
-    fn collect(&mut self, version: u64) -> Result<WindowData, String>;
+    fn collect(&mut self, version: u64) -> Result<WindowData, Self::Error>;
     /// A run that had nothing left to train published its last version
     /// without collecting: waits until its readers have taken it.
-    fn finish_unread(&mut self) -> Result<(), String> {
+    fn finish_unread(&mut self) -> Result<(), Self::Error> {
         Ok(())
     }
+}
+
+fn windows_error<E: std::error::Error + Send + Sync + 'static>(e: E) -> TrainError {
+    TrainError::Windows(Box::new(e))
 }
 
 /// What one training run is: the learner's command line.
@@ -92,11 +150,10 @@ pub fn train(
     world: &world::Config,
     windows: &mut impl Windows,
     mut on_row: impl FnMut(&MetricsRow) -> Result<(), String>,
-) -> Result<Outcome, String> {
-    let device = policy::device(&s.device)?;
+) -> Result<Outcome, TrainError> {
+    let device = policy::device(&s.device).map_err(TrainError::Device)?;
     let checkpoints = s.out.join("checkpoints");
-    std::fs::create_dir_all(&checkpoints)
-        .map_err(|e| format!("creating {}: {e}", s.out.display()))?;
+    std::fs::create_dir_all(&checkpoints).map_err(TrainError::file("creating", &s.out))?;
     let mut ppo = Ppo::new(s.policy, &device, s.config.clone(), s.init_seed, s.seed);
     let mut progress = begin(s, world, &mut ppo)?;
     let (mut files, redone) = MetricsFiles::open(s, &ppo, progress.outcome.updates as usize)?;
@@ -116,21 +173,25 @@ pub fn train(
     // its version goes out as the last, and its readers stop at once.
     let mut last = ppo.decisions >= s.decisions;
     let arch = s.policy.index();
-    windows.publish(arch, ppo.version, last, &policy::weights::flatten(&ppo.net))?;
+    windows
+        .publish(arch, ppo.version, last, &policy::weights::flatten(&ppo.net))
+        .map_err(windows_error)?;
     if last {
-        windows.finish_unread()?;
+        windows.finish_unread().map_err(windows_error)?;
     }
     while !last {
         let (mut row, flat) = update(&mut ppo, windows, &mut clocks, &mut out)?;
         last = ppo.decisions >= s.decisions;
         let t = Instant::now();
-        windows.publish(arch, ppo.version, last, &flat)?;
+        windows
+            .publish(arch, ppo.version, last, &flat)
+            .map_err(windows_error)?;
         clocks.publish_s += t.elapsed().as_secs_f64();
         row.update_s = clocks.update_s;
         row.publish_s = clocks.publish_s;
         let c = &s.config;
         if c.eval_every > 0 && (out.updates.is_multiple_of(c.eval_every) || last) {
-            let r = evaluate(s.policy, &flat, world, c.eval_episodes)?;
+            let r = evaluate(s.policy, &flat, world, c.eval_episodes).map_err(TrainError::Eval)?;
             row.eval_fleet_reward = Some(r.fleet_reward.mean);
             row.eval_fulfilment_pct = Some(r.fulfilment_pct.mean);
             if best.is_none_or(|b| r.fleet_reward.mean > b) {
@@ -151,16 +212,16 @@ pub fn train(
             };
             let progress = serde_json::to_value(&state).expect("progress serialises");
             crate::alive::beat();
-            checkpoint::save(&checkpoints, &ppo, progress)?;
+            checkpoint::save(&checkpoints, &ppo, progress).map_err(TrainError::Checkpoint)?;
         }
-        on_row(&row)?;
+        on_row(&row).map_err(TrainError::Report)?;
     }
     finish(s, &ppo, out, &clocks, best)
 }
 
 /// A fresh run writes its configs; a resumed one checks them and restores
 /// the checkpoint. Returns the loop's state to go on from.
-fn begin(s: &Settings, world: &world::Config, ppo: &mut Ppo) -> Result<Progress, String> {
+fn begin(s: &Settings, world: &world::Config, ppo: &mut Ppo) -> Result<Progress, TrainError> {
     let files = [
         ("train-config.toml", s.config.to_toml()),
         ("world.toml", world.to_toml()),
@@ -175,24 +236,23 @@ fn begin(s: &Settings, world: &world::Config, ppo: &mut Ppo) -> Result<Progress,
     match s.resume_version {
         None => {
             for (name, text) in &files {
-                std::fs::write(s.out.join(name), text)
-                    .map_err(|e| format!("writing {name}: {e}"))?;
+                let path = s.out.join(name);
+                std::fs::write(&path, text).map_err(TrainError::file("writing", &path))?;
             }
         }
         Some(v) => {
             // A resumed run is the same run: its configs must not change.
             for (name, text) in &files {
-                let before = std::fs::read_to_string(s.out.join(name))
-                    .map_err(|e| format!("resuming: {name}: {e}"))?;
+                let path = s.out.join(name);
+                let before = std::fs::read_to_string(&path)
+                    .map_err(TrainError::file("resuming: reading", &path))?;
                 if &before != text {
-                    return Err(format!(
-                        "resuming: {name} differs from the interrupted run's; resume with the same settings"
-                    ));
+                    return Err(TrainError::ResumeDiffers { name });
                 }
             }
-            let saved = checkpoint::restore(&s.out.join("checkpoints"), v, ppo)?;
-            progress = serde_json::from_value(saved)
-                .map_err(|e| format!("resuming: the checkpoint's progress: {e}"))?;
+            let saved = checkpoint::restore(&s.out.join("checkpoints"), v, ppo)
+                .map_err(TrainError::Checkpoint)?;
+            progress = serde_json::from_value(saved).map_err(TrainError::Progress)?;
         }
     }
     progress.outcome.resumed_from_version = s.resume_version;
@@ -206,9 +266,9 @@ fn update(
     windows: &mut impl Windows,
     clocks: &mut Clocks,
     out: &mut Outcome,
-) -> Result<(MetricsRow, Vec<f32>), String> {
+) -> Result<(MetricsRow, Vec<f32>), TrainError> {
     let t = Instant::now();
-    let data = windows.collect(ppo.version)?;
+    let data = windows.collect(ppo.version).map_err(windows_error)?;
     let end = data.end.expect("a collected window is closed");
     let not_received = end.decisions.saturating_sub(data.obs.len() as u64);
     let (gamma, lambda) = (ppo.config.gamma, ppo.config.gae_lambda);
@@ -277,7 +337,7 @@ fn finish(
     mut out: Outcome,
     clocks: &Clocks,
     best: Option<f64>,
-) -> Result<Outcome, String> {
+) -> Result<Outcome, TrainError> {
     let final_path = s.out.join("final.bpk");
     save(&ppo.net, &final_path)?;
     let wall = clocks.t0.elapsed().as_secs_f64();
@@ -292,7 +352,8 @@ fn finish(
     out.best_weights = best.map(|_| s.out.join("best.bpk").display().to_string());
     out.best_eval_fleet_reward = best;
     let text = serde_json::to_string(&out).expect("an outcome serialises");
-    std::fs::write(s.out.join("result.json"), &text).map_err(|e| e.to_string())?;
+    let path = s.out.join("result.json");
+    std::fs::write(&path, &text).map_err(TrainError::file("writing", &path))?;
     Ok(out)
 }
 
@@ -317,15 +378,15 @@ fn evaluate(
     ))
 }
 
-fn save(net: &policy::PolicyNet, path: &Path) -> Result<(), String> {
-    policy::save_weights(net, path).map_err(|e| e.to_string())
+fn save(net: &policy::PolicyNet, path: &Path) -> Result<(), TrainError> {
+    Ok(policy::save_weights(net, path)?)
 }
 
 impl MetricsFiles {
     /// New files, or (resuming) the first `kept` rows of the interrupted
     /// run's; also returns the decisions of the rows cut off after them,
     /// which are played again.
-    fn open(s: &Settings, ppo: &Ppo, kept: usize) -> Result<(MetricsFiles, u64), String> {
+    fn open(s: &Settings, ppo: &Ppo, kept: usize) -> Result<(MetricsFiles, u64), TrainError> {
         let resumed = s.resume_version.is_some();
         let (jsonl, lost) = open_metrics(&s.out.join("metrics.jsonl"), resumed, kept)?;
         let reached = lost
@@ -344,12 +405,10 @@ impl MetricsFiles {
         } else {
             tensorboard::EventWriter::create(&s.out)
         }
-        .map_err(|e| {
-            format!(
-                "opening the TensorBoard event file in {}: {e}",
-                s.out.display()
-            )
-        })?;
+        .map_err(TrainError::file(
+            "opening the TensorBoard event file in",
+            &s.out,
+        ))?;
         let files = MetricsFiles {
             jsonl,
             csv: csv::Writer::from_writer(csv_file),
@@ -360,25 +419,24 @@ impl MetricsFiles {
     }
 
     /// One update's row into all three.
-    fn write(&mut self, row: &MetricsRow) -> Result<(), String> {
+    fn write(&mut self, row: &MetricsRow) -> Result<(), TrainError> {
         let line = serde_json::to_string(row).expect("a row serialises");
-        writeln!(self.jsonl, "{line}").map_err(|e| e.to_string())?;
+        writeln!(self.jsonl, "{line}")
+            .map_err(TrainError::file("writing", Path::new("metrics.jsonl")))?;
         // One column per field, in the JSON's (sorted) key order.
         let value = serde_json::to_value(row).expect("a row serialises");
         let fields = value.as_object().expect("a row is an object");
         if !self.csv_header {
-            self.csv
-                .write_record(fields.keys())
-                .map_err(|e| e.to_string())?;
+            self.csv.write_record(fields.keys())?;
             self.csv_header = true;
         }
+        self.csv.write_record(fields.values().map(|v| match v {
+            serde_json::Value::Null => String::new(),
+            other => other.to_string(),
+        }))?;
         self.csv
-            .write_record(fields.values().map(|v| match v {
-                serde_json::Value::Null => String::new(),
-                other => other.to_string(),
-            }))
-            .map_err(|e| e.to_string())?;
-        self.csv.flush().map_err(|e| e.to_string())?;
+            .flush()
+            .map_err(TrainError::file("writing", Path::new("metrics.csv")))?;
         let st = &row.stats;
         let mut scalars = vec![
             ("train/fleet_reward", row.fleet_reward),
@@ -397,9 +455,10 @@ impl MetricsFiles {
             scalars.push(("eval/fleet_reward", r));
             scalars.push(("eval/fulfilment_pct", f));
         }
+        let path = self.events.path.clone();
         self.events
             .scalars(row.decisions as i64, &scalars)
-            .map_err(|e| format!("writing {}: {e}", self.events.path.display()))
+            .map_err(TrainError::file("writing", &path))
     }
 }
 
@@ -409,24 +468,23 @@ fn open_metrics(
     path: &Path,
     resumed: bool,
     keep: usize,
-) -> Result<(std::fs::File, String), String> {
-    let err = |e: std::io::Error| format!("{}: {e}", path.display());
+) -> Result<(std::fs::File, String), TrainError> {
     if !resumed {
-        return Ok((std::fs::File::create(path).map_err(err)?, String::new()));
+        let file = std::fs::File::create(path).map_err(TrainError::file("creating", path))?;
+        return Ok((file, String::new()));
     }
-    let text = std::fs::read_to_string(path).map_err(err)?;
+    let text = std::fs::read_to_string(path).map_err(TrainError::file("reading", path))?;
     let kept: String = text.split_inclusive('\n').take(keep).collect();
     if kept.split_inclusive('\n').count() < keep {
-        return Err(format!(
-            "resuming: {} holds fewer rows than the checkpoint's updates",
-            path.display()
-        ));
+        return Err(TrainError::FewerRows {
+            path: path.to_path_buf(),
+        });
     }
     let cut = text[kept.len()..].to_string();
-    std::fs::write(path, kept).map_err(err)?;
+    std::fs::write(path, kept).map_err(TrainError::file("writing", path))?;
     let file = std::fs::OpenOptions::new()
         .append(true)
         .open(path)
-        .map_err(err)?;
+        .map_err(TrainError::file("appending to", path))?;
     Ok((file, cut))
 }
