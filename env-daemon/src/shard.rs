@@ -28,6 +28,30 @@ struct Outstanding {
     answer: Option<NodeId>,
 }
 
+/// Where a world stands between the daemon and its agent.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum SlotState {
+    /// Fresh, or its decisions were just applied: it steps to its next
+    /// active timestep.
+    Ready,
+    /// Its deciders are known, their observations not yet sent.
+    Unsent,
+    /// Training: its share of window `w` is reached and its boundary
+    /// observations sent; its deciders wait for the next window.
+    Held(u64),
+    /// Its deciders' observations are out; their answers are awaited.
+    Awaiting,
+    /// No episode is left for it.
+    Done,
+}
+
+impl SlotState {
+    /// Deciders known, observations not yet sent (held or not).
+    fn unsent(self) -> bool {
+        matches!(self, SlotState::Unsent | SlotState::Held(_))
+    }
+}
+
 struct Slot {
     id: u32,
     world: World,
@@ -36,14 +60,7 @@ struct Slot {
     outstanding: Vec<Outstanding>,
     answered: usize,
     sent_at: Instant,
-    /// Needs `next_deciders` (fresh, or its decisions were just applied).
-    ready: bool,
-    /// Its deciders are known but their observations not yet sent
-    /// (training: the open window is full).
-    unsent: bool,
-    /// Training: the window at whose boundary this world waits (its
-    /// boundary observations sent).
-    held_in: Option<u64>,
+    state: SlotState,
     /// Training: episodes this world has started.
     played: u64,
     /// Training: (window, decisions this world published in it).
@@ -88,7 +105,7 @@ impl ShardPorts {
     fn awaits_answers(&self) -> bool {
         self.slots
             .iter()
-            .any(|s| s.episode.is_some() && !s.ready && !s.unsent && !s.outstanding.is_empty())
+            .any(|s| s.state == SlotState::Awaiting && !s.outstanding.is_empty())
     }
 
     /// Learns who reads the shard's streams.
@@ -434,14 +451,18 @@ fn step_worlds(
         for slot in &mut p.slots {
             alive(Activity::Playing);
             let why = |e: DaemonError| explain(&p.readers, &p.streams, p.shard, e);
-            if slot.ready {
-                slot.ready = false;
-                slot.unsent =
+            if slot.state == SlotState::Ready {
+                let deciders =
                     advance(plan, shared, slot, p.outcomes.as_ref(), result).map_err(why)?;
+                slot.state = if deciders {
+                    SlotState::Unsent
+                } else {
+                    SlotState::Done
+                };
             }
-            if slot.unsent && plan.batched {
+            if slot.state.unsent() && plan.batched {
                 pending += slot.outstanding.len();
-            } else if slot.unsent {
+            } else if slot.state.unsent() {
                 sent += offer(
                     plan,
                     shared,
@@ -454,8 +475,8 @@ fn step_worlds(
                 .map_err(why)?;
             }
             busy |= slot.episode.is_some();
-            all_held &= slot.episode.is_none()
-                || (slot.unsent && slot.held_in.is_some() && slot.held_in == window);
+            all_held &=
+                slot.episode.is_none() || window.is_some_and(|w| slot.state == SlotState::Held(w));
         }
         if pending > 0 {
             sent += offer_batch(plan, &mut p.slots, &p.obs, pending, scratch, alive)
@@ -549,7 +570,7 @@ fn take_answers(
         let mut timed_out = false;
         for slot in &mut p.slots {
             alive(Activity::Playing);
-            if slot.episode.is_none() || slot.ready || slot.unsent {
+            if slot.state != SlotState::Awaiting {
                 continue;
             }
             if slot.answered < slot.outstanding.len()
@@ -613,7 +634,7 @@ fn apply_answers(
     }
     slot.outstanding.clear();
     slot.answered = 0;
-    slot.ready = true;
+    slot.state = SlotState::Ready;
     Ok(())
 }
 
@@ -627,9 +648,7 @@ fn new_slot(plan: &RunPlan, id: u32) -> Result<Slot, DaemonError> {
         outstanding: Vec::new(),
         answered: 0,
         sent_at: Instant::now(),
-        ready: true,
-        unsent: false,
-        held_in: None,
+        state: SlotState::Ready,
         played: 0,
         in_window: (crate::NO_WINDOW, 0),
         recorder: plan.record.as_ref().map(|_| Recorder::default()),
@@ -656,8 +675,7 @@ fn new_slot(plan: &RunPlan, id: u32) -> Result<Slot, DaemonError> {
                 answer: None,
             })
             .collect();
-        slot.ready = false;
-        slot.unsent = true;
+        slot.state = SlotState::Unsent;
     }
     Ok(slot)
 }
@@ -780,8 +798,8 @@ fn offer(
                 slot.in_window = (w, 0);
             }
             if slot.in_window.1 >= quota {
-                if slot.held_in != Some(w) {
-                    slot.held_in = Some(w);
+                if slot.state != SlotState::Held(w) {
+                    slot.state = SlotState::Held(w);
                     let t = training.expect("a training run has its streams");
                     send_boundary(plan, slot, &t.boundary, w, scratch)?;
                     shared
@@ -806,8 +824,7 @@ fn offer(
     }
     slot.answered = 0;
     slot.sent_at = Instant::now();
-    slot.unsent = false;
-    slot.held_in = None;
+    slot.state = SlotState::Awaiting;
     Ok(slot.outstanding.len())
 }
 
@@ -828,7 +845,7 @@ fn offer_batch(
         .map_err(transport::ctx("loaning an observation batch"))?;
     let mut sample = sample.write_from_fn(|_| 0u64);
     let mut blocks = sample.payload_mut().chunks_exact_mut(words);
-    for slot in slots.iter_mut().filter(|s| s.unsent) {
+    for slot in slots.iter_mut().filter(|s| s.state.unsent()) {
         alive(Activity::Playing);
         if let Some(dir) = &plan.snapshot_dir {
             alive(Activity::WritingState);
@@ -844,7 +861,7 @@ fn offer_batch(
         }
         slot.answered = 0;
         slot.sent_at = Instant::now();
-        slot.unsent = false;
+        slot.state = SlotState::Awaiting;
     }
     sample
         .send()
@@ -997,7 +1014,7 @@ fn take_batch(
             continue;
         }
         // An observation not yet sent (a training window is full) is not awaited either.
-        let awaited = slot.episode == Some(r.episode) && !slot.ready && !slot.unsent;
+        let awaited = slot.episode == Some(r.episode) && slot.state == SlotState::Awaiting;
         let found = slot
             .outstanding
             .iter_mut()
@@ -1055,14 +1072,16 @@ mod tests {
         let mut result = ThreadResult::default();
         let mut slots: Vec<Slot> = (0..3).map(|id| new_slot(&plan, id).unwrap()).collect();
         for (i, slot) in slots.iter_mut().enumerate() {
-            slot.ready = false;
-            slot.unsent = advance(&plan, &shared, slot, None, &mut result).unwrap();
-            assert!(slot.unsent, "world {i} has deciders");
+            assert!(
+                advance(&plan, &shared, slot, None, &mut result).unwrap(),
+                "world {i} has deciders"
+            );
+            slot.state = SlotState::Unsent;
             if i < 2 {
                 for o in slot.outstanding.iter_mut() {
                     o.decision = slot.world.vehicles()[o.vehicle as usize].decisions;
                 }
-                slot.unsent = false;
+                slot.state = SlotState::Awaiting;
             }
         }
         (plan, slots)
@@ -1111,7 +1130,7 @@ mod tests {
                 let answers = slot.outstanding.iter().filter_map(|o| o.answer);
                 prop_assert_eq!(answers.clone().count(), slot.answered);
                 prop_assert!(answers.clone().all(|a| a < n_depots));
-                prop_assert!(!slot.unsent || slot.answered == 0);
+                prop_assert!(!slot.state.unsent() || slot.answered == 0);
             }
         }
     }
