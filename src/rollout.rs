@@ -392,9 +392,9 @@ impl HeartbeatWatch {
         })
     }
 
-    /// Looks (every 250 ms) at the heartbeat of the daemon `pid`.
+    /// Looks (every `LOOK_MS`) at the heartbeat of the daemon `pid`.
     pub(crate) fn check(&mut self, pid: u32) -> Result<(), RolloutError> {
-        if self.last_look.elapsed() < Duration::from_millis(250) {
+        if self.last_look.elapsed() < Duration::from_millis(shm_schemas::run::LOOK_MS) {
             return Ok(());
         }
         self.last_look = Instant::now();

@@ -8,6 +8,7 @@ use crate::rollout::{
 use indicatif::ProgressBar;
 use learner::report::{MetricsRow, Outcome};
 use serde::{Deserialize, Serialize};
+use shm_schemas::run::Silence;
 use std::io::BufRead;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -384,49 +385,47 @@ fn supervise(
 pub(crate) struct LearnerWatch {
     stall: Duration,
     timeout: Duration,
-    last_progress: Instant,
-    stopped_since: Option<Instant>,
+    /// A line came since the last look.
+    spoke: bool,
+    quiet: Silence,
+    /// Since the last look that found the learner running.
+    stopped: Silence,
     last_look: Instant,
 }
 
 impl LearnerWatch {
     pub(crate) fn new(stall: Duration, timeout: Duration) -> LearnerWatch {
+        let now = Instant::now();
         LearnerWatch {
             stall,
             timeout,
-            last_progress: Instant::now(),
-            stopped_since: None,
-            last_look: Instant::now(),
+            spoke: false,
+            quiet: Silence::new(now),
+            stopped: Silence::new(now),
+            last_look: now,
         }
     }
 
     fn progressed(&mut self) {
-        self.last_progress = Instant::now();
+        self.spoke = true;
     }
 
     /// Looks (every 100 ms) at the learner `pid`.
     fn check(&mut self, pid: u32) -> Result<(), String> {
-        let gap = self.last_look.elapsed();
-        if gap < Duration::from_millis(100) {
+        let now = Instant::now();
+        if now - self.last_look < Duration::from_millis(100) {
             return Ok(());
         }
-        self.last_look = Instant::now();
-        if gap > Duration::from_millis(shm_schemas::run::WATCHER_HELD_MS) {
-            self.last_progress = Instant::now();
-            self.stopped_since = None;
+        self.last_look = now;
+        let stopped = shm_schemas::transport::process_stopped(pid);
+        let stopped_for = self.stopped.look(now, !stopped);
+        if stopped && stopped_for >= self.stall {
+            return Err(format!(
+                "the learner (pid {pid}) has been stopped (SIGSTOP or a debugger) for {:.1} s: hung; the run was stopped",
+                stopped_for.as_secs_f64()
+            ));
         }
-        if shm_schemas::transport::process_stopped(pid) {
-            let since = *self.stopped_since.get_or_insert_with(Instant::now);
-            if since.elapsed() >= self.stall {
-                return Err(format!(
-                    "the learner (pid {pid}) has been stopped (SIGSTOP or a debugger) for {:.1} s: hung; the run was stopped",
-                    since.elapsed().as_secs_f64()
-                ));
-            }
-        } else {
-            self.stopped_since = None;
-        }
-        let quiet = self.last_progress.elapsed();
+        let quiet = self.quiet.look(now, std::mem::take(&mut self.spoke));
         if quiet >= self.timeout {
             return Err(format!(
                 "the learner (pid {pid}) showed no sign of life for {:.0} s (--learner-timeout-s): hung; the run was stopped",

@@ -86,7 +86,7 @@ impl WeightsFollower {
         let service = transport::open_bytes_waiting(
             node,
             &run::weights_service(run_id),
-            Duration::from_secs(60),
+            Duration::from_millis(run::PEER_START_MS),
             || transport::liveness(&learner)[0] == Liveness::Alive,
         )?;
         let sub = service
@@ -130,7 +130,7 @@ impl WeightsFollower {
                 }
                 continue;
             }
-            if last_look.elapsed() > Duration::from_millis(250) {
+            if last_look.elapsed() > Duration::from_millis(run::LOOK_MS) {
                 last_look = Instant::now();
                 if transport::liveness(&self.learner)[0] != Liveness::Alive {
                     return Err(format!(
@@ -138,8 +138,12 @@ impl WeightsFollower {
                     ));
                 }
             }
-            if t0.elapsed() > Duration::from_secs(120) {
-                return Err(format!("policy version {wanted} did not come within 120 s"));
+            let waited = Duration::from_millis(run::VERSION_WAIT_MS);
+            if t0.elapsed() > waited {
+                return Err(format!(
+                    "policy version {wanted} did not come within {} s",
+                    waited.as_secs()
+                ));
             }
             transport::pause(node, Duration::from_micros(200))?;
         }

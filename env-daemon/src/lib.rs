@@ -632,7 +632,7 @@ impl Conductor<'_> {
                     watched.push(run::learner_node(&plan.run_id));
                 }
             }
-            if last_check.elapsed() >= Duration::from_millis(200) {
+            if last_check.elapsed() >= Duration::from_millis(run::DAEMON_LOOK_MS) {
                 last_check = Instant::now();
                 self.stuck()?;
                 self.lost(&watched, &mut unseen)?;

@@ -3,6 +3,7 @@
 //! deadlock) would go unnoticed behind it: each thread beats its own pulse
 //! as it goes, and the conductor judges them.
 
+use shm_schemas::run::Silence;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
@@ -81,21 +82,17 @@ impl Pulses {
 /// whole daemon stopped with Ctrl-Z, a frozen container) starts every clock
 /// again: a pause of the whole process is nobody's silence.
 pub struct PulseWatch {
-    seen: Vec<(u64, Instant)>,
-    last_look: Instant,
+    /// Each thread's last pulse seen, and its silence.
+    seen: Vec<(u64, Silence)>,
 }
-
-/// Looks further apart than this mean the watcher itself was held.
-const HELD: Duration = Duration::from_millis(shm_schemas::run::WATCHER_HELD_MS);
 
 impl PulseWatch {
     pub fn new(pulses: &Pulses) -> PulseWatch {
         let now = Instant::now();
         PulseWatch {
             seen: (0..pulses.threads())
-                .map(|t| (pulses.read(t), now))
+                .map(|t| (pulses.read(t), Silence::new(now)))
                 .collect(),
-            last_look: now,
         }
     }
 
@@ -114,16 +111,12 @@ impl PulseWatch {
         bound: Duration,
         now: Instant,
     ) -> Option<(usize, Activity, Duration)> {
-        let held = now.saturating_duration_since(self.last_look) > HELD;
-        self.last_look = now;
         let mut worst = None;
-        for (t, (seen, since)) in self.seen.iter_mut().enumerate() {
+        for (t, (seen, silence)) in self.seen.iter_mut().enumerate() {
             let v = pulses.read(t);
-            if v != *seen || held {
-                (*seen, *since) = (v, now);
-            }
+            let quiet = silence.look(now, v != *seen);
+            *seen = v;
             let what = ACTIVITIES[((v & 0xff) as usize).min(ACTIVITIES.len() - 1)];
-            let quiet = now.saturating_duration_since(*since);
             if what != Activity::Done && quiet >= bound && worst.is_none_or(|(_, _, q)| quiet > q) {
                 worst = Some((t, what, quiet));
             }

@@ -67,9 +67,12 @@ impl Source {
         let node = transport::node(&run::learner_node(run_id))?;
         // Started after the daemon: its leaving ends the wait.
         let daemon = [run::daemon_node(run_id)];
-        let meta = transport::read_meta_while(&node, run_id, Duration::from_secs(60), || {
-            transport::liveness(&daemon)[0] == Liveness::Alive
-        })?;
+        let meta = transport::read_meta_while(
+            &node,
+            run_id,
+            Duration::from_millis(run::PEER_START_MS),
+            || transport::liveness(&daemon)[0] == Liveness::Alive,
+        )?;
         if let Some(why) = run::check_schema(
             SCHEMA_VERSION,
             LAYOUT_HASH,
@@ -219,7 +222,7 @@ impl Source {
                 data.end = Some(end);
                 return Ok(data);
             }
-            if last_look.elapsed() > Duration::from_millis(250) {
+            if last_look.elapsed() > Duration::from_millis(run::LOOK_MS) {
                 last_look = Instant::now();
                 self.offer_history();
                 if transport::liveness(&self.daemon)[0] != Liveness::Alive {

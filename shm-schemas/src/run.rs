@@ -38,6 +38,58 @@ pub const DAEMON_SILENCE_MS: u64 = 5_000;
 /// thread watch, the launcher's learner watch).
 pub const WATCHER_HELD_MS: u64 = 1_000;
 
+/// Every watcher of another process's node (an agent or the learner of
+/// the daemon's, the launcher of the daemon's heartbeat) looks this often;
+/// the daemon looks at its agents and its learner every
+/// [`DAEMON_LOOK_MS`], and takes one missing from two looks in a row for
+/// lost. Together with [`DAEMON_SILENCE_MS`] and [`WATCHER_HELD_MS`], the
+/// bounds every liveness watch of a run uses.
+pub const LOOK_MS: u64 = 250;
+/// How often the daemon looks at its agents' and learner's nodes.
+pub const DAEMON_LOOK_MS: u64 = 200;
+/// How long a process waits at its start for a peer's first sign (the
+/// run's metadata, the learner's weights service).
+pub const PEER_START_MS: u64 = 60_000;
+/// How long an agent of a training run waits for a version an
+/// observation asks for.
+pub const VERSION_WAIT_MS: u64 = 120_000;
+
+/// The one silence clock every liveness watch of a run keeps (an agent's
+/// and the launcher's on the daemon's heartbeat, the daemon's on its
+/// threads' pulses, the launcher's on the learner's lines and stopped
+/// state): how long since the last look that saw a sign of life. A look
+/// further than [`WATCHER_HELD_MS`] after the one before starts the clock
+/// again: the watcher itself was held (a long step, the machine paused,
+/// the whole run stopped with Ctrl-Z), and a pause of its own is nobody's
+/// silence.
+#[derive(Clone, Copy, Debug)]
+pub struct Silence {
+    since: std::time::Instant,
+    last_look: std::time::Instant,
+}
+
+impl Silence {
+    /// A clock that starts now.
+    pub fn new(now: std::time::Instant) -> Silence {
+        Silence {
+            since: now,
+            last_look: now,
+        }
+    }
+
+    /// One look at `now`; `sign`: a sign of life came since the last look.
+    /// Returns how long the watched has been silent.
+    pub fn look(&mut self, now: std::time::Instant, sign: bool) -> std::time::Duration {
+        let held = now.saturating_duration_since(self.last_look)
+            > std::time::Duration::from_millis(WATCHER_HELD_MS);
+        self.last_look = now;
+        if sign || held {
+            self.since = now;
+        }
+        now.saturating_duration_since(self.since)
+    }
+}
+
 /// The environment variable through which a launcher hands the daemon and
 /// each agent it starts the run's secret; an agent's hello carries it, and
 /// the daemon refuses (and counts) a hello without it.
@@ -287,6 +339,21 @@ pub fn check_schema(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_silence_restarts_with_a_sign_and_after_a_held_watcher() {
+        use std::time::{Duration, Instant};
+        let t0 = Instant::now();
+        let ms = |n| t0 + Duration::from_millis(n);
+        let mut s = Silence::new(t0);
+        assert_eq!(s.look(ms(200), false), Duration::from_millis(200));
+        assert_eq!(s.look(ms(400), true), Duration::ZERO);
+        assert_eq!(s.look(ms(600), false), Duration::from_millis(200));
+        assert_eq!(s.look(ms(800), false), Duration::from_millis(400));
+        // The watcher was held for 5 s: its own pause is no silence.
+        assert_eq!(s.look(ms(5800), false), Duration::ZERO);
+        assert_eq!(s.look(ms(6000), false), Duration::from_millis(200));
+    }
 
     #[test]
     fn run_ids_and_names() {

@@ -241,7 +241,7 @@ impl DaemonWatch {
         listener: &EventListener,
         stop: &mut bool,
     ) -> Result<(), TransportError> {
-        if self.last_look.elapsed() < std::time::Duration::from_millis(250) {
+        if self.last_look.elapsed() < std::time::Duration::from_millis(run::LOOK_MS) {
             return Ok(());
         }
         self.last_look = std::time::Instant::now();
@@ -583,9 +583,7 @@ pub fn create_heartbeat(
 pub struct Heartbeat {
     subscriber: WordsSubscriber,
     _service: WordsService,
-    /// The first look that found no new beat (since the last beat seen).
-    quiet_since: Option<std::time::Instant>,
-    last_look: std::time::Instant,
+    silence: run::Silence,
 }
 
 impl Heartbeat {
@@ -599,32 +597,18 @@ impl Heartbeat {
         Ok(Heartbeat {
             subscriber,
             _service: service,
-            quiet_since: None,
-            last_look: std::time::Instant::now(),
+            silence: run::Silence::new(std::time::Instant::now()),
         })
     }
 
-    /// How long this reader has looked and found no beat. The clock starts
-    /// at the first empty look, not at the last beat, and a look more than
-    /// a second after the one before starts it again: a reader that was
-    /// itself held up (a busy stretch, the machine paused, the whole run
-    /// stopped with Ctrl-Z) first looks again before it judges.
+    /// How long this reader has looked and found no beat ([`run::Silence`]:
+    /// a reader that was itself held up first looks again before it judges).
     pub fn silence(&mut self) -> std::time::Duration {
-        if self.last_look.elapsed() > std::time::Duration::from_millis(run::WATCHER_HELD_MS) {
-            self.quiet_since = None;
-        }
-        self.last_look = std::time::Instant::now();
         let mut beat = false;
         while let Ok(Some(_)) = self.subscriber.receive() {
             beat = true;
         }
-        if beat {
-            self.quiet_since = None;
-            return std::time::Duration::ZERO;
-        }
-        self.quiet_since
-            .get_or_insert_with(std::time::Instant::now)
-            .elapsed()
+        self.silence.look(std::time::Instant::now(), beat)
     }
 
     /// Whether the daemon has been silent for longer than
