@@ -214,15 +214,17 @@ pub fn episode_frames(
         + 1;
     let mut k = 0;
     let mut drawn = 0;
-    replay.play(episode, |w| {
-        let last = k + 1 == total;
-        if k % every.max(1) == 0 || last {
-            each(w, drawn)?;
-            drawn += 1;
-        }
-        k += 1;
-        Ok(())
-    })?;
+    replay
+        .play(episode, |w| {
+            let last = k + 1 == total;
+            if k % every.max(1) == 0 || last {
+                each(w, drawn)?;
+                drawn += 1;
+            }
+            k += 1;
+            Ok(())
+        })
+        .map_err(|e| e.to_string())?;
     Ok(drawn)
 }
 

@@ -110,8 +110,8 @@ pub enum DaemonError {
     )]
     TooManyWorlds { path: PathBuf, worlds: u32 },
     /// The replay could not be written at the end of the run.
-    #[error("{0}")]
-    Replay(String),
+    #[error(transparent)]
+    Replay(#[from] world::replay::ReplayError),
     #[error("a daemon thread panicked")]
     ThreadPanicked,
     #[error(

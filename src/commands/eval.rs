@@ -32,7 +32,7 @@ pub fn run(args: &EvalArgs) -> Result<(), String> {
     let mut controller = args.net.controller(args.policy)?;
     let label = args.net.label(args.policy);
     if let Some(path) = &args.record {
-        world::replay::Replay::check_target(path)?;
+        world::replay::Replay::check_target(path).map_err(|e| e.to_string())?;
     }
     let mut replay = args
         .record
@@ -49,7 +49,7 @@ pub fn run(args: &EvalArgs) -> Result<(), String> {
     );
     bar.finish_and_clear();
     if let (Some(path), Some(replay)) = (&args.record, &replay) {
-        replay.write(path)?;
+        replay.write(path).map_err(|e| e.to_string())?;
     }
     if args.json {
         println!(

@@ -53,7 +53,7 @@ pub struct RenderArgs {
 /// The replay to draw: the file, or one episode played now and kept in memory.
 pub fn replay_for(args: &RenderArgs) -> Result<world::replay::Replay, String> {
     if let Some(path) = &args.replay {
-        return world::replay::Replay::read(path);
+        return world::replay::Replay::read(path).map_err(|e| e.to_string());
     }
     let choice = WorldChoice {
         preset: args.preset.clone(),
@@ -82,7 +82,9 @@ pub fn run(args: &RenderArgs) -> Result<(), String> {
     }
     let replay = replay_for(args)?;
     // Played through once first: a replay that diverges draws nothing.
-    replay.play(args.episode, |_| Ok(()))?;
+    replay
+        .play(args.episode, |_| Ok(()))
+        .map_err(|e| e.to_string())?;
     let who = replay.policy.clone();
     let steps = replay
         .episode(args.episode)
@@ -92,12 +94,14 @@ pub fn run(args: &RenderArgs) -> Result<(), String> {
     let (written, drawn, frames) = if let Some(t) = args.time {
         let out = args.out.as_ref().expect("clap requires --out with --time");
         let mut drawn = None;
-        replay.play(args.episode, |w| {
-            if drawn.is_none() && (w.time() >= t || w.is_done()) {
-                drawn = Some(render::frame(w, &render::caption(w, &who), out)?);
-            }
-            Ok(())
-        })?;
+        replay
+            .play(args.episode, |w| {
+                if drawn.is_none() && (w.time() >= t || w.is_done()) {
+                    drawn = Some(render::frame(w, &render::caption(w, &who), out)?);
+                }
+                Ok(())
+            })
+            .map_err(|e| e.to_string())?;
         (out.clone(), drawn, 1)
     } else {
         let every = args.every.max(1);

@@ -65,7 +65,7 @@ pub fn run(args: &RolloutArgs) -> Result<(), String> {
         args.net.controller(args.policy)?;
     }
     if let Some(path) = &args.record {
-        world::replay::Replay::check_target(path)?;
+        world::replay::Replay::check_target(path).map_err(|e| e.to_string())?;
     }
     let world_args = args.world.as_args();
     // A plugged-in agent is reported (and recorded) as what it is.

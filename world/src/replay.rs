@@ -63,6 +63,35 @@ pub enum ReplayError {
     NoSuchEpisode(u64, String),
     #[error("episode {episode} does not play again as recorded: {what}")]
     Diverged { episode: u64, what: String },
+    /// The file could not be read, written or made.
+    #[error("{what} {}: {source}", path.display())]
+    Io {
+        what: &'static str,
+        path: std::path::PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// Replay file `path` is not one this skyfleet plays.
+    #[error("replay {}: {source}", path.display())]
+    In {
+        path: std::path::PathBuf,
+        #[source]
+        source: Box<ReplayError>,
+    },
+    /// What the caller's frame said stopped the replay.
+    #[error("{0}")]
+    Frame(String),
+}
+
+fn io<'a>(
+    what: &'static str,
+    path: &'a std::path::Path,
+) -> impl FnOnce(std::io::Error) -> ReplayError + 'a {
+    move |source| ReplayError::Io {
+        what,
+        path: path.to_path_buf(),
+        source,
+    }
 }
 
 fn bincode_config() -> bincode::config::Configuration {
@@ -136,7 +165,7 @@ impl Replay {
     }
 
     /// Writes beside the target, then renames: a reader never sees half.
-    pub fn write(&self, path: &std::path::Path) -> Result<(), String> {
+    pub fn write(&self, path: &std::path::Path) -> Result<(), ReplayError> {
         use std::io::Write as _;
         let mut aside = path.as_os_str().to_owned();
         aside.push(format!(".partial-{}", std::process::id()));
@@ -149,13 +178,13 @@ impl Replay {
             .and_then(|_| std::fs::rename(&aside, path));
         written.map_err(|e| {
             let _ = std::fs::remove_file(&aside);
-            format!("writing replay {}: {e}", path.display())
+            io("writing replay", path)(e)
         })
     }
 
     /// Refuses a target that cannot be written, before the run that fills
     /// it; an existing file is left as it is.
-    pub fn check_target(path: &std::path::Path) -> Result<(), String> {
+    pub fn check_target(path: &std::path::Path) -> Result<(), ReplayError> {
         let opened = if path.exists() {
             std::fs::OpenOptions::new()
                 .append(true)
@@ -164,13 +193,15 @@ impl Replay {
         } else {
             std::fs::File::create(path).and_then(|_| std::fs::remove_file(path))
         };
-        opened.map_err(|e| format!("replay {}: {e}", path.display()))
+        opened.map_err(io("replay", path))
     }
 
-    pub fn read(path: &std::path::Path) -> Result<Replay, String> {
-        let bytes =
-            std::fs::read(path).map_err(|e| format!("reading replay {}: {e}", path.display()))?;
-        Replay::from_bytes(&bytes).map_err(|e| format!("replay {}: {e}", path.display()))
+    pub fn read(path: &std::path::Path) -> Result<Replay, ReplayError> {
+        let bytes = std::fs::read(path).map_err(io("reading replay", path))?;
+        Replay::from_bytes(&bytes).map_err(|e| ReplayError::In {
+            path: path.to_path_buf(),
+            source: Box::new(e),
+        })
     }
 
     pub fn episode(&self, episode: u64) -> Result<&EpisodeRecord, ReplayError> {
@@ -193,10 +224,10 @@ impl Replay {
         &self,
         episode: u64,
         mut frame: impl FnMut(&World) -> Result<(), String>,
-    ) -> Result<EpisodeStats, String> {
-        let record = self.episode(episode).map_err(|e| e.to_string())?;
-        let diverged = |what: String| ReplayError::Diverged { episode, what }.to_string();
-        let mut world = World::new(self.config().map_err(|e| e.to_string())?);
+    ) -> Result<EpisodeStats, ReplayError> {
+        let record = self.episode(episode)?;
+        let diverged = |what: String| ReplayError::Diverged { episode, what };
+        let mut world = World::new(self.config()?);
         world.reset(self.seed, record.episode, record.world_slot);
         let mut steps = record.steps.iter();
         while world.next_deciders().is_some() {
@@ -213,7 +244,7 @@ impl Replay {
                     world.time()
                 )));
             }
-            frame(&world)?;
+            frame(&world).map_err(ReplayError::Frame)?;
             world
                 .apply(&step.decisions)
                 .map_err(|e| diverged(format!("t={}: {e}", step.time)))?;
@@ -221,7 +252,7 @@ impl Replay {
         if steps.next().is_some() {
             return Err(diverged("the episode ended before its last step".into()));
         }
-        frame(&world)?;
+        frame(&world).map_err(ReplayError::Frame)?;
         if world.stats() != &record.stats {
             return Err(diverged(format!(
                 "it ends {:?}, recorded {:?}",

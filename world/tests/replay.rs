@@ -91,6 +91,8 @@ fn another_format_a_damaged_file_or_another_kind_is_refused() {
     assert_eq!(Replay::read(&path).unwrap(), replay);
     std::fs::write(&path, &flipped).unwrap();
     let e = Replay::read(&path).unwrap_err();
+    assert!(matches!(e, ReplayError::In { .. }), "{e:?}");
+    let e = e.to_string();
     assert!(e.contains("one.replay") && e.contains("damaged"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -103,6 +105,8 @@ fn a_replay_the_world_does_not_follow_is_refused_not_played() {
     let mut lied = replay.clone();
     lied.episodes[0].stats.fleet_reward += 1.0;
     let e = lied.play(episode, |_| Ok(())).unwrap_err();
+    assert!(matches!(e, ReplayError::Diverged { .. }), "{e:?}");
+    let e = e.to_string();
     assert!(
         e.contains("does not play again") && e.contains("fleet_reward"),
         "{e}"
@@ -118,10 +122,11 @@ fn a_replay_the_world_does_not_follow_is_refused_not_played() {
         Decision::Depot(d) => Decision::Depot((d + 1) % n_depots),
         other => other,
     };
-    let e = replay.play(episode, |_| Ok(())).unwrap_err();
+    let e = replay.play(episode, |_| Ok(())).unwrap_err().to_string();
     assert!(e.contains("does not play again"), "{e}");
     let e = replay.play(99, |_| Ok(())).unwrap_err();
-    assert!(e.contains("no episode 99"), "{e}");
+    assert!(matches!(e, ReplayError::NoSuchEpisode(99, _)), "{e:?}");
+    assert!(e.to_string().contains("no episode 99"), "{e}");
 }
 
 /// A replay written by format 1 (regenerate with SKYFLEET_WRITE_GOLDEN=1
