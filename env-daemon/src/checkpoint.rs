@@ -18,6 +18,16 @@ pub struct CheckpointPlan {
     pub every: u64,
 }
 
+impl CheckpointPlan {
+    /// The version whose checkpoint pairs with the worlds as window
+    /// `window` closes, if one is due then (the learner checkpoints
+    /// version `window + 1` every `every` versions).
+    pub fn due_after(&self, window: u64) -> Option<u64> {
+        let version = window + 1;
+        (self.every > 0 && version.is_multiple_of(self.every)).then_some(version)
+    }
+}
+
 /// A training run continued from the checkpoint of version `version`.
 #[derive(Clone, Debug)]
 pub struct Resumed {
@@ -34,6 +44,23 @@ pub struct WorldState {
     /// Episodes of its series it has started.
     pub played: u64,
     pub snapshot: WorldSnapshot,
+}
+
+impl WorldState {
+    /// World `id` as it stands, its episode in play and its series' count.
+    pub fn of(id: u32, episode: Option<u64>, played: u64, world: &World) -> WorldState {
+        WorldState {
+            world: id,
+            episode,
+            played,
+            snapshot: world.snapshot(),
+        }
+    }
+
+    /// The world again, checked against the run's config.
+    pub fn restore(&self, config: &Config) -> Result<World, String> {
+        World::restore(config.clone(), self.snapshot.clone())
+    }
 }
 
 /// Writes one world's state (to a temporary name first, so a reader never
@@ -96,11 +123,9 @@ pub fn load(
                 world: state.world,
             });
         }
-        World::restore(config.clone(), state.snapshot.clone()).map_err(|e| {
-            DaemonError::BadState {
-                path: path.clone(),
-                why: e.to_string(),
-            }
+        state.restore(config).map_err(|e| DaemonError::BadState {
+            path: path.clone(),
+            why: e.to_string(),
         })?;
         states.insert(w, state);
     }

@@ -50,7 +50,7 @@ struct Args {
     busy_poll: bool,
     /// After answers arrive, look for the next ones this many microseconds
     /// before sleeping on the actions event (at most 10,000).
-    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u64).range(0..=10_000))]
+    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u64).range(0..=shm_schemas::run::MAX_SPIN_US))]
     spin_us: u64,
     /// A training run: decisions per synchronous PPO window. Episodes are
     /// then played until the learner publishes its last version.

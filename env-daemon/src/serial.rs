@@ -8,7 +8,7 @@
 use crate::checkpoint::{self, CheckpointPlan, Resumed, WorldState};
 use crate::window;
 use shm_schemas::training::{EpisodeEnd, WindowEnd};
-use shm_schemas::{ActionRecord, ObsHeader, ObsLayout, ObsReader, ObsWriter};
+use shm_schemas::{ActionRecord, ObsHeader, ObsLayout, ObsReader};
 use world::observation::ObsScratch;
 use world::world::{Decision, NodeId, VehicleId};
 use world::{ActionChoice, World, decision_key};
@@ -111,7 +111,7 @@ impl SerialWorlds {
                 .worlds
                 .get(&w.id)
                 .ok_or_else(|| restore("it has no state for this world".into()))?;
-            w.world = World::restore(config.clone(), state.snapshot.clone()).map_err(restore)?;
+            w.world = state.restore(config).map_err(restore)?;
             w.episode = state.episode;
             w.played = state.played;
             w.deciders.clear();
@@ -228,20 +228,16 @@ impl SerialWorlds {
     /// The learner's checkpoint of version `window + 1` pairs with the
     /// worlds as this window closes.
     fn save_states(&self, window: u64) -> Result<(), SerialError> {
-        let Some(c) = &self.checkpoints else {
+        let Some((c, version)) = self
+            .checkpoints
+            .as_ref()
+            .and_then(|c| Some((c, c.due_after(window)?)))
+        else {
             return Ok(());
         };
-        if c.every == 0 || !(window + 1).is_multiple_of(c.every) {
-            return Ok(());
-        }
         for w in &self.worlds {
-            let state = WorldState {
-                world: w.id,
-                episode: w.episode,
-                played: w.played,
-                snapshot: w.world.snapshot(),
-            };
-            checkpoint::save(&c.dir, window + 1, &state)?;
+            let state = WorldState::of(w.id, w.episode, w.played, &w.world);
+            checkpoint::save(&c.dir, version, &state)?;
         }
         Ok(())
     }
@@ -298,14 +294,12 @@ fn observe(
     stamp: impl FnOnce(&mut ObsHeader),
 ) -> Result<Vec<u64>, SerialError> {
     let mut block = vec![0u64; layout.words()];
-    let mut writer =
-        ObsWriter::new(layout, bytemuck::cast_slice_mut(&mut block)).map_err(|source| {
-            SerialError::Observation {
-                world: w.id,
-                source,
-            }
-        })?;
-    w.world.observe(v, &mut writer, scratch);
-    stamp(writer.sections().0);
+    let bytes = bytemuck::cast_slice_mut(&mut block);
+    window::write_observation(layout, &mut w.world, v, bytes, scratch, stamp).map_err(
+        |source| SerialError::Observation {
+            world: w.id,
+            source,
+        },
+    )?;
     Ok(block)
 }

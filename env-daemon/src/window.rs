@@ -4,8 +4,10 @@
 //! its boundary observations and episode ends say.
 
 use shm_schemas::training::EpisodeEnd;
-use shm_schemas::{FLAG_BOUNDARY, ObsHeader};
+use shm_schemas::{FLAG_BOUNDARY, ObsHeader, ObsLayout, ObsWriter, SchemaError};
 use world::World;
+use world::observation::ObsScratch;
+use world::world::VehicleId;
 
 /// Each world takes an equal share of a window of `batch` decisions, so
 /// which decisions fall in it does not depend on timing. A world whose
@@ -40,6 +42,21 @@ pub fn episode_ends(world: &World, episode: u64, slot: u32) -> Vec<EpisodeEnd> {
             n_vehicles: n,
         })
         .collect()
+}
+
+/// `vehicle`'s observation written into `block`, its header then stamped.
+pub fn write_observation(
+    layout: &ObsLayout,
+    world: &mut World,
+    vehicle: VehicleId,
+    block: &mut [u8],
+    scratch: &mut ObsScratch,
+    stamp: impl FnOnce(&mut ObsHeader),
+) -> Result<(), SchemaError> {
+    let mut writer = ObsWriter::new(layout, block)?;
+    world.observe(vehicle, &mut writer, scratch);
+    stamp(writer.sections().0);
+    Ok(())
 }
 
 /// A boundary observation's header: flagged, its `prev_reward` what the

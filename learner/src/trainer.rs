@@ -136,6 +136,8 @@ struct Clocks {
 
 /// metrics.jsonl, metrics.csv and TensorBoard's event file.
 struct MetricsFiles {
+    /// The run's folder, which holds them.
+    out: PathBuf,
     jsonl: std::fs::File,
     csv: csv::Writer<std::fs::File>,
     csv_header: bool,
@@ -410,6 +412,7 @@ impl MetricsFiles {
             &s.out,
         ))?;
         let files = MetricsFiles {
+            out: s.out.clone(),
             jsonl,
             csv: csv::Writer::from_writer(csv_file),
             csv_header: kept > 0,
@@ -422,7 +425,7 @@ impl MetricsFiles {
     fn write(&mut self, row: &MetricsRow) -> Result<(), TrainError> {
         let line = serde_json::to_string(row).expect("a row serialises");
         writeln!(self.jsonl, "{line}")
-            .map_err(TrainError::file("writing", Path::new("metrics.jsonl")))?;
+            .map_err(TrainError::file("writing", &self.out.join("metrics.jsonl")))?;
         // One column per field, in the JSON's (sorted) key order.
         let value = serde_json::to_value(row).expect("a row serialises");
         let fields = value.as_object().expect("a row is an object");
@@ -436,7 +439,7 @@ impl MetricsFiles {
         }))?;
         self.csv
             .flush()
-            .map_err(TrainError::file("writing", Path::new("metrics.csv")))?;
+            .map_err(TrainError::file("writing", &self.out.join("metrics.csv")))?;
         let st = &row.stats;
         let mut scalars = vec![
             ("train/fleet_reward", row.fleet_reward),

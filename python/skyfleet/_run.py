@@ -172,8 +172,8 @@ class Run:
             )
         self.daemon_timeout_s = daemon_timeout_s
         for name, value in (("spin_us", spin_us), ("daemon_spin_us", daemon_spin_us)):
-            if not is_integer(value) or not 0 <= value <= 10_000:
-                raise ConfigError(f"{name} = {value!r} is out of range: allowed integers 0..=10000")
+            if not is_integer(value) or not 0 <= value <= wire.MAX_SPIN_US:
+                raise ConfigError(f"{name} = {value!r} is out of range: allowed integers 0..={wire.MAX_SPIN_US}")
         self.spin_s = spin_us / 1e6
         self.daemon_spin_us = int(daemon_spin_us)
         self.run_id = f"py{os.getpid()}-{next(_runs)}-{os.urandom(3).hex()}"

@@ -108,6 +108,8 @@ RUN_TOKEN_ENV = "SKYFLEET_RUN_TOKEN"
 # The most shards (agent processes) and worlds a run may have.
 MAX_SHARDS = 256
 MAX_WORLDS = 65536
+# The longest a process polls before it sleeps (microseconds).
+MAX_SPIN_US = 10000
 
 # Liveness (milliseconds).
 HEARTBEAT_MS = 200

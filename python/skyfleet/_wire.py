@@ -32,6 +32,7 @@ from ._schema import (  # noqa: F401 (re-exported: the package reads the wire fa
     HELLO_SERVICE,
     LAYOUT_HASH,
     MAX_SHARDS,
+    MAX_SPIN_US,
     MAX_WORLDS,
     META_SERVICE,
     NORM_CAPACITY,

@@ -114,7 +114,6 @@ class SkyfleetParallelEnv(ParallelEnv):
         self._renderer: subprocess.Popen | None = None
         self.every_vehicle = bool(every_vehicle)
         self.masked_action = masked_action
-        self.copy = copy
         self._world = dict(preset=preset, config=config, episodes=episodes, daemon=daemon, spin_us=spin_us, render=render_mode == "svg", daemon_spin_us=daemon_spin_us, **run_options)
         self._run: Run | None = None
         self._start(seed, 0)

@@ -191,6 +191,12 @@ pub fn module() -> String {
     .unwrap();
     writeln!(w, "MAX_SHARDS = {}", run::MAX_SHARDS).unwrap();
     writeln!(w, "MAX_WORLDS = {}", run::MAX_WORLDS).unwrap();
+    writeln!(
+        w,
+        "# The longest a process polls before it sleeps (microseconds)."
+    )
+    .unwrap();
+    writeln!(w, "MAX_SPIN_US = {}", run::MAX_SPIN_US).unwrap();
     writeln!(w).unwrap();
     writeln!(w, "# Liveness (milliseconds).").unwrap();
     writeln!(w, "HEARTBEAT_MS = {}", run::HEARTBEAT_MS).unwrap();

@@ -117,6 +117,11 @@ pub const EVENT_STOP: usize = 2;
 /// Event id on `actions-ready`: new action batches wait in `actions`.
 pub const EVENT_ACTIONS_READY: usize = 1;
 
+/// The longest a process of a run polls for its peer's answer before it
+/// sleeps on the peer's event (`env-daemon --spin-us`, the Python envs'
+/// `spin_us` and `daemon_spin_us`), in microseconds.
+pub const MAX_SPIN_US: u64 = 10_000;
+
 /// The most shards (agent processes) a run may have, and worlds.
 pub const MAX_SHARDS: u32 = 256;
 pub const MAX_WORLDS: u32 = 65_536;

@@ -18,7 +18,7 @@ use shm_schemas::training::EPISODE_END_WORDS;
 use shm_schemas::transport::{
     self, EventListener, EventNotifier, ShardSizes, WordsPublisher, WordsService, WordsSubscriber,
 };
-use shm_schemas::{ActionRecord, ObsHeader, ObsLayout, ObsWriter};
+use shm_schemas::{ActionRecord, ObsHeader, ObsLayout};
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 use world::World;
@@ -480,21 +480,12 @@ fn close_window(
     w: u64,
 ) -> Result<(), DaemonError> {
     if let Some(c) = &plan.checkpoint
-        && c.every > 0
-        && (w + 1).is_multiple_of(c.every)
+        && let Some(version) = c.due_after(w)
     {
         for slot in ports.iter().flat_map(|p| &p.slots) {
             alive(Activity::WritingCheckpoint);
-            checkpoint::save(
-                &c.dir,
-                w + 1,
-                &WorldState {
-                    world: slot.id,
-                    episode: slot.episode,
-                    played: slot.played,
-                    snapshot: slot.world.snapshot(),
-                },
-            )?;
+            let state = WorldState::of(slot.id, slot.episode, slot.played, &slot.world);
+            checkpoint::save(&c.dir, version, &state)?;
         }
     }
     shared.threads_closed.fetch_add(1, Ordering::SeqCst);

@@ -87,7 +87,14 @@ pub(super) fn offer_batch(
                 .next()
                 .expect("the batch holds every pending decider");
             let block = bytemuck::cast_slice_mut(block);
-            write_observation(plan, &mut slot.world, o.vehicle, block, scratch, |_| {})?;
+            crate::window::write_observation(
+                &plan.layout,
+                &mut slot.world,
+                o.vehicle,
+                block,
+                scratch,
+                |_| {},
+            )?;
             o.decision = slot.world.vehicles()[o.vehicle as usize].decisions;
         }
         slot.answered = 0;
@@ -139,21 +146,6 @@ pub(super) fn send_boundary(
     Ok(())
 }
 
-/// `vehicle`'s observation written into `block`, its header then stamped.
-pub(super) fn write_observation(
-    plan: &RunPlan,
-    world: &mut World,
-    vehicle: VehicleId,
-    block: &mut [u8],
-    scratch: &mut ObsScratch,
-    stamp: impl FnOnce(&mut ObsHeader),
-) -> Result<(), DaemonError> {
-    let mut writer = ObsWriter::new(&plan.layout, block)?;
-    world.observe(vehicle, &mut writer, scratch);
-    stamp(writer.sections().0);
-    Ok(())
-}
-
 /// `vehicle`'s observation as one sample of `publisher`; `kind` names the
 /// loan and the send in an error.
 pub(super) fn send_observation(
@@ -170,7 +162,7 @@ pub(super) fn send_observation(
         .map_err(transport::ctx(kind.0))?;
     let mut sample = sample.write_from_fn(|_| 0u64);
     let block = bytemuck::cast_slice_mut(sample.payload_mut());
-    write_observation(plan, world, vehicle, block, scratch, stamp)?;
+    crate::window::write_observation(&plan.layout, world, vehicle, block, scratch, stamp)?;
     sample.send().map_err(transport::ctx(kind.1))?;
     Ok(())
 }

@@ -70,12 +70,12 @@ pub(super) fn new_slot(plan: &RunPlan, id: u32) -> Result<Slot, DaemonError> {
     let Some(state) = plan.resume.as_ref().and_then(|r| r.worlds.get(&id)) else {
         return Ok(slot);
     };
-    slot.world = World::restore(plan.config.clone(), state.snapshot.clone()).map_err(|e| {
-        DaemonError::World {
+    slot.world = state
+        .restore(&plan.config)
+        .map_err(|e| DaemonError::World {
             world: id,
             why: e.to_string(),
-        }
-    })?;
+        })?;
     slot.episode = state.episode;
     slot.played = state.played;
     if state.episode.is_some() {
