@@ -31,3 +31,12 @@ SKYFLEET_BIN_DIR="${CARGO_TARGET_DIR:-target}/debug" .venv/bin/python -m pytest 
 cargo build --workspace --features gpu --tests
 cargo test --workspace --features gpu --tests -- \
   cpu_and_wgpu_agree network_policies_with_weights_and_devices on_the_gpu
+# The GPU figures' script (docs/PERFORMANCE.md), short, on the build above
+# and Mesa's software device: it runs every step it would run on a GPU
+# but the criterion benches (a release build of the wgpu stack), and its
+# report must name the device and hold the figures.
+gpu_report="${TMPDIR:-/tmp}/skyfleet-gpu-bench/REPORT.md"
+./scripts/gpu-bench.sh --quick --profile dev --no-criterion --policy hetgat --out "$gpu_report" >/dev/null
+grep -q '^- card: ' "$gpu_report"
+grep -Eq '^\| [0-9.]+ \| [0-9.]+ \| [0-9.]+ \| [0-9.]+ \| [0-9.]+ % \| [0-9.]+ % \| [0-9.]+ % \| -?[0-9.]+ \|$' "$gpu_report"
+grep -Eq '^\| wgpu \| [0-9.]+ \|$' "$gpu_report"

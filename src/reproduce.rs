@@ -382,12 +382,14 @@ fn command(job: &Job, episodes: u64, out: &Path, quick: bool) -> String {
 
 fn evaluate(job: &Job, episodes: u64) -> Result<EvalReport, String> {
     let name = PolicyName::from_name(&job.who.policy).expect("a registered policy");
-    let mut controller = name.controller(
-        job.who.weights.as_deref(),
-        "cpu",
-        0,
-        policy::ActionRule::Sample,
-    )?;
+    let mut controller = name
+        .controller(
+            job.who.weights.as_deref(),
+            "cpu",
+            0,
+            policy::ActionRule::Sample,
+        )
+        .map_err(|e| e.to_string())?;
     Ok(policy::in_small_pool(|| {
         world::evaluate_with(
             &job.config,

@@ -4,7 +4,7 @@
 //! and on Ctrl-C).
 
 use indicatif::ProgressBar;
-use shm_schemas::transport;
+use shm_schemas::{run, transport};
 use std::io::BufRead;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
@@ -147,7 +147,7 @@ pub(crate) fn stop_all(children: &mut [(String, Child)]) {
         }
     }
     let t0 = Instant::now();
-    while t0.elapsed() < Duration::from_secs(3) {
+    while t0.elapsed() < Duration::from_millis(run::STOP_GRACE_MS) {
         if children
             .iter_mut()
             .all(|(_, c)| !matches!(c.try_wait(), Ok(None)))
@@ -353,7 +353,7 @@ fn supervise(
                 (true, Some(r)) => {
                     // Agents exit on the daemon's STOP; give them a moment.
                     let t0 = Instant::now();
-                    while t0.elapsed() < Duration::from_secs(3)
+                    while t0.elapsed() < Duration::from_millis(run::STOP_GRACE_MS)
                         && children[1..]
                             .iter_mut()
                             .any(|(_, c)| matches!(c.try_wait(), Ok(None)))

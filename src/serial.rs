@@ -26,7 +26,7 @@ enum SerialSourceError {
     Worlds(#[from] env_daemon::serial::SerialError),
     /// The acting network refused the learner's version.
     #[error("the acting network: {0}")]
-    Weights(String),
+    Weights(#[source] policy::weights::FlatError),
 }
 
 impl Windows for SerialSource {
@@ -79,8 +79,8 @@ pub fn run(t: &Training, mut on_progress: impl FnMut(&MetricsRow)) -> Result<Out
             env_daemon::checkpoint::load(&dir, v, t.envs, &t.world).map_err(|e| e.to_string())?;
         worlds.resume(&t.world, &from).map_err(|e| e.to_string())?;
     }
-    let acting =
-        policy::NetPolicy::new(arch, None, policy::device("cpu")?, 0).map_err(|e| e.to_string())?;
+    let cpu = policy::device("cpu").map_err(|e| e.to_string())?;
+    let acting = policy::NetPolicy::new(arch, None, cpu, 0).map_err(|e| e.to_string())?;
     let settings = Settings {
         policy: arch,
         device: t.device.clone(),

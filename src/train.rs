@@ -8,7 +8,7 @@ use crate::rollout::{
 use indicatif::ProgressBar;
 use learner::report::{MetricsRow, Outcome};
 use serde::{Deserialize, Serialize};
-use shm_schemas::run::Silence;
+use shm_schemas::run::{self, Silence};
 use std::io::BufRead;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -325,7 +325,7 @@ fn supervise(
         if let Ok(Some(status)) = children[learner].1.try_wait() {
             // Its reader ends with its stdout: take every last line.
             let t0 = Instant::now();
-            while result.is_none() && t0.elapsed() < Duration::from_secs(5) {
+            while result.is_none() && t0.elapsed() < Duration::from_millis(run::END_GRACE_MS) {
                 match rx.recv_timeout(Duration::from_millis(100)) {
                     Ok(LearnerLine::Result(r)) => result = Some(*r),
                     Ok(LearnerLine::Progress(p)) => on_progress(&p),
@@ -344,7 +344,7 @@ fn supervise(
             let result = result.ok_or("the learner ended without a result")?;
             // The daemon and the agents end on the learner's last version.
             let t0 = Instant::now();
-            while t0.elapsed() < Duration::from_secs(5)
+            while t0.elapsed() < Duration::from_millis(run::END_GRACE_MS)
                 && children[..learner]
                     .iter_mut()
                     .any(|(_, c)| matches!(c.try_wait(), Ok(None)))
@@ -410,10 +410,10 @@ impl LearnerWatch {
         self.spoke = true;
     }
 
-    /// Looks (every 100 ms) at the learner `pid`.
+    /// Looks (every [`run::LOOK_MS`], as every watcher of a run) at the learner `pid`.
     fn check(&mut self, pid: u32) -> Result<(), String> {
         let now = Instant::now();
-        if now - self.last_look < Duration::from_millis(100) {
+        if now - self.last_look < Duration::from_millis(run::LOOK_MS) {
             return Ok(());
         }
         self.last_look = now;

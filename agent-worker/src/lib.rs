@@ -58,10 +58,11 @@ enum Acting {
 
 impl Acting {
     fn new(args: &WorkerArgs) -> Result<Acting, String> {
-        match args.policy.architecture() {
+        let acting = match args.policy.architecture() {
             Some(arch) => args.net.network(arch).map(Acting::Net),
             None => args.net.posg(args.policy).map(Acting::Fixed),
-        }
+        };
+        acting.map_err(|e| e.to_string())
     }
     fn policy(&mut self) -> &mut dyn world::Policy {
         match self {
@@ -125,7 +126,7 @@ impl WeightsFollower {
                     ));
                 }
                 if h.version == wanted {
-                    net.load_flat(h.arch, &flat)?;
+                    net.load_flat(h.arch, &flat).map_err(|e| e.to_string())?;
                     self.version = Some(wanted);
                 }
                 continue;

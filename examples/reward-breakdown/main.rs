@@ -227,7 +227,9 @@ fn main() -> Result<(), String> {
     } else {
         PolicyName::from_name(&a.policy).ok_or(format!("unknown policy {}", a.policy))?
     };
-    let mut controller = name.controller(a.weights.as_deref(), "cpu", 0, a.actions)?;
+    let mut controller = name
+        .controller(a.weights.as_deref(), "cpu", 0, a.actions)
+        .map_err(|e| e.to_string())?;
     if a.explore.is_some() && !matches!(controller, Controller::Posg(_)) {
         return Err("--explore probes a POSG policy, not a planner".into());
     }

@@ -31,36 +31,86 @@ pub struct LearnerState {
 
 pub use shm_schemas::training::checkpoint_folder as folder;
 
+/// Why a checkpoint could not be saved or restored; each names its file.
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error(transparent)]
+    Weights(#[from] policy::WeightsError),
+    /// burn's optimizer record could not be written or read.
+    #[error("{}: {message}", path.display())]
+    Optimizer { path: PathBuf, message: String },
+    #[error("{} is not a learner state: {source}", path.display())]
+    NotAState {
+        path: PathBuf,
+        source: serde_json::Error,
+    },
+    #[error("{} is version {found_version} of {found_policy}, not version {version} of {policy}", path.display())]
+    Other {
+        path: PathBuf,
+        found_policy: String,
+        found_version: u64,
+        policy: &'static str,
+        version: u64,
+    },
+    #[error("value_norm differs from the checkpoint's training config")]
+    ValueNormDiffers,
+    #[error("{} predates checksummed checkpoints (no optim_crc32): refused", path.display())]
+    Unchecked { path: PathBuf },
+    #[error("{} is damaged: its checksum is not the one learner.json recorded", path.display())]
+    Damaged { path: PathBuf },
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
+    move |source| CheckpointError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
 /// Saves the trainer's state as version `ppo.version`'s checkpoint.
-pub fn save(dir: &Path, ppo: &Ppo, progress: serde_json::Value) -> Result<PathBuf, String> {
+pub fn save(
+    dir: &Path,
+    ppo: &Ppo,
+    progress: serde_json::Value,
+) -> Result<PathBuf, CheckpointError> {
     let f = folder(dir, ppo.version);
-    std::fs::create_dir_all(&f).map_err(|e| format!("creating {}: {e}", f.display()))?;
-    policy::save_weights(&ppo.net, &f.join(WEIGHTS)).map_err(|e| e.to_string())?;
+    std::fs::create_dir_all(&f).map_err(io(&f))?;
+    policy::save_weights(&ppo.net, &f.join(WEIGHTS))?;
+    let optim = f.join(OPTIM);
     ppo.optim
-        .save(f.join(OPTIM))
-        .map_err(|e| format!("writing {}: {e}", f.join(OPTIM).display()))?;
+        .save(&optim)
+        .map_err(|e| CheckpointError::Optimizer {
+            path: optim.clone(),
+            message: e.to_string(),
+        })?;
     let state = LearnerState {
         policy: ppo.arch.name().into(),
         version: ppo.version,
         decisions: ppo.decisions,
         value_norm: ppo.value_norm.clone(),
         progress,
-        optim_crc32: Some(file_crc(&f.join(OPTIM))?),
+        optim_crc32: Some(file_crc(&optim)?),
     };
     let tmp = f.join("learner.json.tmp");
     std::fs::write(
         &tmp,
         serde_json::to_string_pretty(&state).expect("a state serialises"),
     )
-    .map_err(|e| format!("writing {}: {e}", tmp.display()))?;
-    std::fs::rename(&tmp, f.join(STATE)).map_err(|e| format!("writing {STATE}: {e}"))?;
+    .map_err(io(&tmp))?;
+    let state = f.join(STATE);
+    std::fs::rename(&tmp, &state).map_err(io(&state))?;
     Ok(f)
 }
 
-fn file_crc(path: &Path) -> Result<u32, String> {
+fn file_crc(path: &Path) -> Result<u32, CheckpointError> {
     std::fs::read(path)
         .map(|b| crc32fast::hash(&b))
-        .map_err(|e| format!("{}: {e}", path.display()))
+        .map_err(io(path))
 }
 
 /// The versions in `dir` whose learner state is whole, oldest first.
@@ -87,45 +137,47 @@ pub fn latest(dir: &Path) -> Option<u64> {
 /// Puts version `version`'s checkpoint into `ppo` (weights, Adam's moments,
 /// the clock); returns the binary's progress. A checkpoint of another
 /// network is refused.
-pub fn restore(dir: &Path, version: u64, ppo: &mut Ppo) -> Result<serde_json::Value, String> {
+pub fn restore(
+    dir: &Path,
+    version: u64,
+    ppo: &mut Ppo,
+) -> Result<serde_json::Value, CheckpointError> {
     let f = folder(dir, version);
-    let text = std::fs::read_to_string(f.join(STATE))
-        .map_err(|e| format!("resuming: {}: {e}", f.join(STATE).display()))?;
+    let path = f.join(STATE);
+    let text = std::fs::read_to_string(&path).map_err(io(&path))?;
     let state: LearnerState = serde_json::from_str(&text)
-        .map_err(|e| format!("resuming: {} is not a learner state: {e}", f.display()))?;
+        .map_err(|source| CheckpointError::NotAState { path, source })?;
     if state.policy != ppo.arch.name() || state.version != version {
-        return Err(format!(
-            "resuming: {} is version {} of {}, not version {version} of {}",
-            f.display(),
-            state.version,
-            state.policy,
-            ppo.arch.name()
-        ));
+        return Err(CheckpointError::Other {
+            path: f,
+            found_policy: state.policy,
+            found_version: state.version,
+            policy: ppo.arch.name(),
+            version,
+        });
     }
     if state.value_norm.is_some() != ppo.value_norm.is_some() {
-        return Err(
-            "resuming: value_norm differs from the checkpoint's training config".to_string(),
-        );
+        return Err(CheckpointError::ValueNormDiffers);
     }
     // Every file is checked before any is loaded.
     let Some(recorded) = state.optim_crc32 else {
-        return Err(format!(
-            "resuming: {} predates checksummed checkpoints (no optim_crc32): refused",
-            f.join(STATE).display()
-        ));
+        return Err(CheckpointError::Unchecked {
+            path: f.join(STATE),
+        });
     };
-    if file_crc(&f.join(OPTIM))? != recorded {
-        return Err(format!(
-            "resuming: {} is damaged: its checksum is not the one learner.json recorded",
-            f.join(OPTIM).display()
-        ));
+    let optim_path = f.join(OPTIM);
+    if file_crc(&optim_path)? != recorded {
+        return Err(CheckpointError::Damaged { path: optim_path });
     }
     // The record restores each parameter's id, which Adam's state is keyed by.
-    let net = policy::load_weights(ppo.net.clone(), &f.join(WEIGHTS)).map_err(|e| e.to_string())?;
+    let net = policy::load_weights(ppo.net.clone(), &f.join(WEIGHTS))?;
     let optim = std::mem::replace(&mut ppo.optim, policy::optim::adam(Default::default()));
     ppo.optim = optim
-        .load(f.join(OPTIM))
-        .map_err(|e| format!("resuming: {}: {e}", f.join(OPTIM).display()))?;
+        .load(&optim_path)
+        .map_err(|e| CheckpointError::Optimizer {
+            path: optim_path.clone(),
+            message: e.to_string(),
+        })?;
     ppo.net = net;
     ppo.version = state.version;
     ppo.decisions = state.decisions;

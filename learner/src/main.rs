@@ -81,7 +81,7 @@ fn train(args: &Args) -> Result<(), String> {
     };
     let n_params = policy::weights::count(&policy::PolicyNet::seeded(
         args.policy,
-        &policy::device("cpu")?,
+        &policy::device("cpu").map_err(|e| e.to_string())?,
         0,
     ));
     let mut source = Source::join(&args.run_id, n_params).map_err(|e| e.to_string())?;

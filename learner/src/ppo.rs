@@ -30,6 +30,16 @@ pub struct Ppo {
     pub parts: usize,
 }
 
+/// One part of a minibatch, before its graph batch is built.
+#[derive(Clone, Copy)]
+struct PartOf<'a> {
+    samples: &'a [&'a Sample],
+    targets: &'a [f32],
+    advantages: &'a [f32],
+    /// 1 / samples in the whole minibatch.
+    scale: f32,
+}
+
 /// What one update did, averaged over its minibatches' samples.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct UpdateStats {
@@ -125,11 +135,16 @@ impl Ppo {
             .collect()
     }
 
-    fn part(&self, samples: &[&Sample], targets: &[f32], advantages: &[f32], scale: f32) -> Part {
+    fn part(arch: Architecture, d: &Device, of: &PartOf) -> Part {
+        let PartOf {
+            samples,
+            targets,
+            advantages,
+            scale,
+        } = *of;
         let readers: Vec<_> = samples.iter().map(|s| reader(&s.block)).collect();
-        let batch = GraphBatch::for_network(self.arch, &readers, &self.device);
+        let batch = GraphBatch::for_network(arch, &readers, d);
         let depots = batch.nodes[policy::batch::DEPOT];
-        let d = &self.device;
         Part {
             chosen: one_hot(
                 &samples.iter().map(|s| s.depot).collect::<Vec<_>>(),
@@ -217,16 +232,23 @@ impl Ppo {
                 let scale = 1.0 / mb.len() as f32;
                 let n_parts = self.parts.min(mb.len()).max(1);
                 let size = mb.len().div_ceil(n_parts);
-                let parts: Vec<Part> = (0..mb.len())
+                let parts: Vec<PartOf> = (0..mb.len())
                     .step_by(size)
                     .map(|a| {
                         let b = (a + size).min(mb.len());
-                        self.part(&refs[a..b], &tg[a..b], &adv[a..b], scale)
+                        PartOf {
+                            samples: &refs[a..b],
+                            targets: &tg[a..b],
+                            advantages: &adv[a..b],
+                            scale,
+                        }
                     })
                     .collect();
+                // Each part's graph batch is built on the thread that runs it.
+                let (arch, device) = (self.arch, &self.device);
                 let (mut grads, part_terms) =
-                    policy::train::minibatch_gradients_with(&self.net, &parts, |net, part| {
-                        ppo_loss(net, part, coefs)
+                    policy::train::minibatch_gradients_with(&self.net, &parts, |net, of| {
+                        ppo_loss(net, &Ppo::part(arch, device, of), coefs)
                     });
                 part_terms.iter().for_each(|t| terms.add(t));
                 grad_norm +=

@@ -282,6 +282,6 @@ impl crate::trainer::Windows for Source {
 
     fn finish_unread(&mut self) -> Result<(), SourceError> {
         // Nothing collected, so the daemon may not have read the version yet.
-        self.await_daemon_end(Duration::from_secs(30))
+        self.await_daemon_end(Duration::from_millis(run::DAEMON_END_MS))
     }
 }

@@ -22,8 +22,8 @@ pub const EVAL_SEED: u64 = 9_000_001;
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
     /// The device the update was to run on.
-    #[error("{0}")]
-    Device(String),
+    #[error(transparent)]
+    Device(#[from] policy::DeviceError),
     /// A file or folder of the run's could not be made, read or written.
     #[error("{what} {}: {source}", path.display())]
     File {
@@ -38,9 +38,10 @@ pub enum TrainError {
     /// The interrupted run's metrics end before its checkpoint.
     #[error("resuming: {} holds fewer rows than the checkpoint's updates", path.display())]
     FewerRows { path: PathBuf },
-    /// Saving or restoring a checkpoint.
-    #[error("{0}")]
-    Checkpoint(String),
+    #[error("saving a checkpoint: {0}")]
+    Save(#[source] checkpoint::CheckpointError),
+    #[error("resuming: {0}")]
+    Restore(#[source] checkpoint::CheckpointError),
     #[error("resuming: the checkpoint's progress: {0}")]
     Progress(#[source] serde_json::Error),
     #[error("writing metrics.csv: {0}")]
@@ -49,7 +50,7 @@ pub enum TrainError {
     Weights(#[from] policy::WeightsError),
     /// The periodic evaluation's network.
     #[error("the periodic evaluation: {0}")]
-    Eval(String),
+    Eval(#[source] EvalError),
     /// Where the windows come from (the daemon gone, the run interrupted, ...).
     #[error("{0}")]
     Windows(#[source] Box<dyn std::error::Error + Send + Sync>),
@@ -153,7 +154,7 @@ pub fn train(
     windows: &mut impl Windows,
     mut on_row: impl FnMut(&MetricsRow) -> Result<(), String>,
 ) -> Result<Outcome, TrainError> {
-    let device = policy::device(&s.device).map_err(TrainError::Device)?;
+    let device = policy::device(&s.device)?;
     let checkpoints = s.out.join("checkpoints");
     std::fs::create_dir_all(&checkpoints).map_err(TrainError::file("creating", &s.out))?;
     let mut ppo = Ppo::new(s.policy, &device, s.config.clone(), s.init_seed, s.seed);
@@ -214,7 +215,7 @@ pub fn train(
             };
             let progress = serde_json::to_value(&state).expect("progress serialises");
             crate::alive::beat();
-            checkpoint::save(&checkpoints, &ppo, progress).map_err(TrainError::Checkpoint)?;
+            checkpoint::save(&checkpoints, &ppo, progress).map_err(TrainError::Save)?;
         }
         on_row(&row).map_err(TrainError::Report)?;
     }
@@ -253,7 +254,7 @@ fn begin(s: &Settings, world: &world::Config, ppo: &mut Ppo) -> Result<Progress,
                 }
             }
             let saved = checkpoint::restore(&s.out.join("checkpoints"), v, ppo)
-                .map_err(TrainError::Checkpoint)?;
+                .map_err(TrainError::Restore)?;
             progress = serde_json::from_value(saved).map_err(TrainError::Progress)?;
         }
     }
@@ -359,15 +360,26 @@ fn finish(
     Ok(out)
 }
 
+/// Why the periodic evaluation's network could not be made.
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    #[error(transparent)]
+    Device(#[from] policy::DeviceError),
+    #[error(transparent)]
+    Weights(#[from] policy::WeightsError),
+    #[error(transparent)]
+    Flat(#[from] policy::weights::FlatError),
+}
+
 /// The periodic evaluation: version `flat` on fixed seeds, in-process.
 fn evaluate(
     arch: Architecture,
     flat: &[f32],
     world: &world::Config,
     episodes: u64,
-) -> Result<world::EvalReport, String> {
+) -> Result<world::EvalReport, EvalError> {
     let device = policy::device("cpu")?;
-    let mut p = policy::NetPolicy::new(arch, None, device, 0).map_err(|e| e.to_string())?;
+    let mut p = policy::NetPolicy::new(arch, None, device, 0)?;
     p.load_flat(arch.index(), flat)?;
     let mut c = world::Controller::Posg(Box::new(p));
     Ok(world::evaluate_with(

@@ -485,7 +485,9 @@ fn a_checkpoint_restores_the_trainer_bit_for_bit() {
 
     // Another network's checkpoint is refused.
     let mut c = Ppo::new(Architecture::HetGat, &device, config.clone(), 0, 0);
-    let err = learner::checkpoint::restore(&dir, 2, &mut c).unwrap_err();
+    let err = learner::checkpoint::restore(&dir, 2, &mut c)
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("hetgat-encdec-dself"), "{err}");
 
     // A damaged weights or optimizer file is refused before any of it loads.
@@ -499,7 +501,9 @@ fn a_checkpoint_restores_the_trainer_bit_for_bit() {
         std::fs::write(&path, &bad).unwrap();
         let mut d = new(7);
         let before = policy::weights::flatten(&d.net);
-        let err = learner::checkpoint::restore(&dir, 2, &mut d).unwrap_err();
+        let err = learner::checkpoint::restore(&dir, 2, &mut d)
+            .unwrap_err()
+            .to_string();
         assert!(
             err.contains("damaged") && err.contains(file),
             "{file}: {err}"

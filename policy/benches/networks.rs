@@ -103,23 +103,29 @@ fn update(c: &mut Criterion) {
             })
         });
     }
-    // The same minibatch in two halves on the two cores (CPU only).
+    // The same minibatch in two halves on the two cores (CPU only), for
+    // SPEC's network and README's main job's.
     let dev = policy::device("cpu").unwrap().autodiff();
-    let halves: Vec<GraphBatch> = obs
-        .chunks(obs.len() / 2)
-        .map(|part| GraphBatch::for_network(Architecture::EncDecMasked, part, &dev))
-        .collect();
-    let mut net = Some(PolicyNet::new(Architecture::EncDecMasked, &dev));
-    let mut adam = policy::optim::adam(Default::default());
-    group.bench_function("cpu/encdec-masked/minibatch-48-in-2-parts", |b| {
-        b.iter(|| {
-            policy::in_small_pool(|| {
-                let model = net.take().unwrap();
-                let grads = policy::train::minibatch_gradients(&model, &halves, loss);
-                net = Some(adam.step(1e-4, model, grads));
+    for (name, arch) in [
+        ("encdec-masked", Architecture::EncDecMasked),
+        ("encdec-masked-ego", Architecture::EncDecMaskedEgo),
+    ] {
+        let halves: Vec<GraphBatch> = obs
+            .chunks(obs.len() / 2)
+            .map(|part| GraphBatch::for_network(arch, part, &dev))
+            .collect();
+        let mut net = Some(PolicyNet::new(arch, &dev));
+        let mut adam = policy::optim::adam(Default::default());
+        group.bench_function(format!("cpu/{name}/minibatch-48-in-2-parts"), |b| {
+            b.iter(|| {
+                policy::in_small_pool(|| {
+                    let model = net.take().unwrap();
+                    let grads = policy::train::minibatch_gradients(&model, &halves, loss);
+                    net = Some(adam.step(1e-4, model, grads));
+                })
             })
-        })
-    });
+        });
+    }
     group.finish();
 }
 

@@ -28,17 +28,24 @@ use world::{ActionChoice, Policy, keyed};
 /// The command that builds skyfleet with the GPU backend.
 pub const GPU_BUILD: &str = "cargo build --release --workspace --features gpu";
 
+/// Why a device name gives no device.
+#[derive(Debug, thiserror::Error)]
+pub enum DeviceError {
+    #[error("this build has no GPU backend (wgpu); build it with `{GPU_BUILD}`")]
+    NoGpuBuild,
+    #[error("unknown device `{name}`; known: cpu, wgpu")]
+    Unknown { name: String },
+}
+
 /// `cpu` (burn's flex backend) or `wgpu` (in a build with the `gpu` feature).
-pub fn device(name: &str) -> Result<Device, String> {
+pub fn device(name: &str) -> Result<Device, DeviceError> {
     match name {
         "cpu" => Ok(Device::flex()),
         #[cfg(feature = "gpu")]
         "wgpu" => Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)),
         #[cfg(not(feature = "gpu"))]
-        "wgpu" => Err(format!(
-            "this build has no GPU backend (wgpu); build it with `{GPU_BUILD}`"
-        )),
-        other => Err(format!("unknown device `{other}`; known: cpu, wgpu")),
+        "wgpu" => Err(DeviceError::NoGpuBuild),
+        other => Err(DeviceError::Unknown { name: other.into() }),
     }
 }
 
@@ -115,13 +122,13 @@ impl NetPolicy {
 impl NetPolicy {
     /// Swaps in new parameters (a new policy version), refusing a vector
     /// of another network or length.
-    pub fn load_flat(&mut self, arch: u32, flat: &[f32]) -> Result<(), String> {
+    pub fn load_flat(&mut self, arch: u32, flat: &[f32]) -> Result<(), weights::FlatError> {
         let ours = self.net.architecture();
         if Architecture::from_index(arch) != Some(ours) {
-            return Err(format!(
-                "weights of network {arch} offered to a {} policy",
-                ours.name()
-            ));
+            return Err(weights::FlatError::OtherNetwork {
+                given: arch,
+                network: ours.name(),
+            });
         }
         self.net = weights::load_flat(self.net.clone(), flat)?;
         Ok(())

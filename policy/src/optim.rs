@@ -10,6 +10,7 @@ use burn::optim::{
     Adam, AdamConfig, AdamState, AdaptiveMomentumState, LearningRate, ModuleOptimizer, Optimizer,
 };
 use burn::tensor::{Device, Tensor, TensorData};
+use burn_flex::Flex;
 
 /// Adam's constants; the defaults are burn's `AdamConfig`'s.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -60,35 +61,49 @@ struct Step {
 }
 
 impl Step {
-    /// The moments and the parameter, in place, in burn's order of operations.
-    fn apply(self, theta: &mut [f32], g: &[f32], m1: &mut [f32], m2: &mut [f32]) {
+    /// The moments in place and the parameter into `out`, in burn's order
+    /// of operations. The parameter is read where it lies: the module the
+    /// caller keeps shares it, so taking it would copy it.
+    fn apply(self, theta: &[f32], g: &[f32], m1: &mut [f32], m2: &mut [f32]) -> Vec<f32> {
+        let mut out = Vec::with_capacity(theta.len());
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") {
             #[target_feature(enable = "avx2")]
-            unsafe fn wide(s: Step, theta: &mut [f32], g: &[f32], m1: &mut [f32], m2: &mut [f32]) {
-                s.pass(theta, g, m1, m2)
+            unsafe fn wide(
+                s: Step,
+                theta: &[f32],
+                g: &[f32],
+                m1: &mut [f32],
+                m2: &mut [f32],
+                out: &mut Vec<f32>,
+            ) {
+                s.pass(theta, g, m1, m2, out)
             }
             // SAFETY: the CPU has AVX2.
-            return unsafe { wide(self, theta, g, m1, m2) };
+            unsafe { wide(self, theta, g, m1, m2, &mut out) };
+            return out;
         }
-        self.pass(theta, g, m1, m2)
+        self.pass(theta, g, m1, m2, &mut out);
+        out
     }
 
     /// Plain loops that vectorise (AVX2 where the CPU has it; no FMA
     /// contraction, so the same bits either way).
     #[inline(always)]
-    fn pass(self, theta: &mut [f32], g: &[f32], m1: &mut [f32], m2: &mut [f32]) {
+    fn pass(self, theta: &[f32], g: &[f32], m1: &mut [f32], m2: &mut [f32], out: &mut Vec<f32>) {
         let (f1, f2) = (1.0 - self.beta_1, 1.0 - self.beta_2);
-        for (((theta, g), m1), m2) in theta
-            .iter_mut()
-            .zip(g)
-            .zip(m1.iter_mut())
-            .zip(m2.iter_mut())
-        {
-            *m1 = *m1 * self.beta_1 + g * f1;
-            *m2 = *m2 * self.beta_2 + g * g * f2;
-            *theta -= *m1 * self.factor / (m2.sqrt() + self.eps) * self.lr;
-        }
+        let moments = m1.iter_mut().zip(m2.iter_mut());
+        out.extend(
+            theta
+                .iter()
+                .zip(g)
+                .zip(moments)
+                .map(|((theta, g), (m1, m2))| {
+                    *m1 = *m1 * self.beta_1 + g * f1;
+                    *m2 = *m2 * self.beta_2 + g * g * f2;
+                    theta - *m1 * self.factor / (m2.sqrt() + self.eps) * self.lr
+                }),
+        );
     }
 }
 
@@ -126,7 +141,16 @@ impl Optimizer for HostAdam {
             epsilon,
         } = self.settings;
         let shape = tensor.shape();
-        let mut theta = host(tensor);
+        let theta = tensor
+            .try_into_primitive::<Flex>()
+            .expect("a tensor of burn's CPU backend");
+        let theta = match theta.as_slice::<f32>() {
+            Some(_) => theta,
+            None => theta.to_contiguous(),
+        };
+        let theta = theta
+            .as_slice::<f32>()
+            .expect("the policy's parameters are f32");
         let g = host(grad);
         // The first step's moments start from zeros: 0 * beta + g * (1 - beta)
         // is burn's first step, g * (1 - beta).
@@ -150,7 +174,7 @@ impl Optimizer for HostAdam {
             eps: epsilon * bias_correction_2,
             lr: lr as f32,
         };
-        step.apply(&mut theta, &g, &mut m1, &mut m2);
+        let theta = step.apply(theta, &g, &mut m1, &mut m2);
         let tensor_of =
             |v: Vec<f32>| Tensor::<D>::from_data(TensorData::new(v, shape.clone()), &device);
         let state = AdamState::new(AdaptiveMomentumState::new(

@@ -2,7 +2,7 @@
 //! baselines, then the networks of [`Architecture`]. Adding a network is a
 //! line there; every binary's parsing and help follow from this one list.
 
-use crate::{ActionRule, Architecture, NetPolicy, device};
+use crate::{ActionRule, Architecture, DeviceError, NetPolicy, WeightsError, device};
 use clap::builder::PossibleValue;
 use std::path::{Path, PathBuf};
 use std::sync::LazyLock;
@@ -61,20 +61,15 @@ impl PolicyName {
         device_name: &str,
         init_seed: u64,
         rule: ActionRule,
-    ) -> Result<Box<dyn Policy>, String> {
+    ) -> Result<Box<dyn Policy>, PolicyError> {
         self.check_rule(rule)?;
         match self {
             PolicyName::Random => Ok(Box::new(world::baselines::RandomPolicy)),
             PolicyName::Greedy => Ok(Box::new(world::baselines::Greedy)),
-            PolicyName::Odla => Err(
-                "odla is a centralised planner (it reads the whole state): it plays in \
-                 `skyfleet eval`, not through agents"
-                    .into(),
-            ),
+            PolicyName::Odla => Err(PolicyError::OdlaAsAgent),
             PolicyName::Net(arch) => {
                 let dev = device(device_name)?;
-                let net =
-                    NetPolicy::new(arch, weights, dev, init_seed).map_err(|e| e.to_string())?;
+                let net = NetPolicy::new(arch, weights, dev, init_seed)?;
                 Ok(Box::new(net.deciding_by(rule)))
             }
         }
@@ -87,7 +82,7 @@ impl PolicyName {
         device_name: &str,
         init_seed: u64,
         rule: ActionRule,
-    ) -> Result<world::Controller, String> {
+    ) -> Result<world::Controller, PolicyError> {
         self.check_rule(rule)?;
         match self {
             PolicyName::Odla => Ok(world::Controller::of(Baseline::Odla)),
@@ -98,14 +93,28 @@ impl PolicyName {
     }
 
     /// A baseline has no distribution to take the mode of: refused, not ignored.
-    fn check_rule(self, rule: ActionRule) -> Result<(), String> {
+    fn check_rule(self, rule: ActionRule) -> Result<(), PolicyError> {
         if rule == ActionRule::Sample || self.architecture().is_some() {
             return Ok(());
         }
-        Err(format!(
-            "--actions mode applies to a network policy; {self} decides by its own rule"
-        ))
+        Err(PolicyError::ModeOfBaseline { policy: self })
     }
+}
+
+/// Why a named policy could not be made.
+#[derive(Debug, thiserror::Error)]
+pub enum PolicyError {
+    #[error(
+        "odla is a centralised planner (it reads the whole state): it plays in \
+         `skyfleet eval`, not through agents"
+    )]
+    OdlaAsAgent,
+    #[error("--actions mode applies to a network policy; {policy} decides by its own rule")]
+    ModeOfBaseline { policy: PolicyName },
+    #[error(transparent)]
+    Device(#[from] DeviceError),
+    #[error(transparent)]
+    Weights(#[from] WeightsError),
 }
 
 /// How a network policy is made, as every binary's command line says it
@@ -129,7 +138,7 @@ pub struct NetArgs {
 
 impl NetArgs {
     /// The controller for `name`: ODLA, a baseline, or a network.
-    pub fn controller(&self, name: PolicyName) -> Result<world::Controller, String> {
+    pub fn controller(&self, name: PolicyName) -> Result<world::Controller, PolicyError> {
         name.controller(
             self.weights.as_deref(),
             &self.device,
@@ -139,7 +148,7 @@ impl NetArgs {
     }
 
     /// The policy `name` as an agent plays it.
-    pub fn posg(&self, name: PolicyName) -> Result<Box<dyn Policy>, String> {
+    pub fn posg(&self, name: PolicyName) -> Result<Box<dyn Policy>, PolicyError> {
         name.posg(
             self.weights.as_deref(),
             &self.device,
@@ -158,15 +167,14 @@ impl NetArgs {
     }
 
     /// The network `arch` itself (its weights can be swapped later).
-    pub fn network(&self, arch: Architecture) -> Result<NetPolicy, String> {
-        NetPolicy::new(
+    pub fn network(&self, arch: Architecture) -> Result<NetPolicy, PolicyError> {
+        let net = NetPolicy::new(
             arch,
             self.weights.as_deref(),
             device(&self.device)?,
             self.init_seed,
-        )
-        .map(|n| n.deciding_by(self.actions))
-        .map_err(|e| e.to_string())
+        )?;
+        Ok(net.deciding_by(self.actions))
     }
 
     /// The same arguments for another binary (agent-worker).

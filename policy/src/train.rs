@@ -1,6 +1,7 @@
 //! The gradient of one minibatch computed on all cores: the minibatch in
 //! parts, each part's forward and backward pass on its own core against its
-//! own copy of the parameters, the parts' gradients summed.
+//! own leaves of the parameters (part 0 the network's, the others fresh
+//! ones), the parts' gradients summed.
 //!
 //! Separate copies matter: burn's autodiff merges the graphs of passes that
 //! share a parameter tensor and runs a graph's backward pass under one lock,
@@ -78,10 +79,13 @@ where
     L: Fn(&PolicyNet, &P) -> (Tensor<1>, X) + Sync,
 {
     let part_gradients = |k: usize| {
-        let own = net.clone().map(&mut OwnLeaves);
-        let (l, extra) = loss(&own, &parts[k]);
+        // Part 0 runs on the network's own leaves: only the others need
+        // graphs of their own, so one copy fewer per parameter.
+        let own = (k > 0).then(|| net.clone().map(&mut OwnLeaves));
+        let own = own.as_ref().unwrap_or(net);
+        let (l, extra) = loss(own, &parts[k]);
         let grads = l.backward();
-        (GradientsParams::from_grads(grads, &own), extra)
+        (GradientsParams::from_grads(grads, own), extra)
     };
     // The calling thread runs every `threads`-th part itself and the helper
     // threads the others; with two cores, part 1 is always the helper's,
@@ -125,17 +129,20 @@ where
 /// (CleanRL's `clip_grad_norm_`); returns the norm before.
 pub fn clip_global_norm(net: &PolicyNet, grads: &mut GradientsParams, max_norm: f32) -> f32 {
     struct SumSquares<'a> {
-        grads: &'a GradientsParams,
+        grads: &'a mut GradientsParams,
         sum: f64,
     }
     impl ModuleVisitor for SumSquares<'_> {
         fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-            if let Some(g) = self.grads.get::<D>(param.id) {
-                // Read back and summed on the host: one copy instead of three
-                // small tensor operations per parameter.
+            // Taken out and put back: a gradient held only here is read in
+            // place (a tensor shared with the map would be copied).
+            if let Some(g) = self.grads.remove::<D>(param.id) {
+                let device = g.device();
                 let data = g.into_data();
                 let v = data.as_slice::<f32>().expect("f32 gradients");
                 self.sum += v.iter().map(|&x| (x as f64) * (x as f64)).sum::<f64>();
+                self.grads
+                    .register(param.id, Tensor::<D>::from_data(data, &device));
             }
         }
     }

@@ -55,16 +55,29 @@ impl ModuleMapper for Unflatten<'_> {
     }
 }
 
+/// Why a flat parameter vector does not fit a network.
+#[derive(Debug, thiserror::Error)]
+pub enum FlatError {
+    #[error("weights of network {given} offered to a {network} policy")]
+    OtherNetwork { given: u32, network: &'static str },
+    #[error("{given} parameters given, but a {network} network has {expected}")]
+    Length {
+        given: usize,
+        expected: usize,
+        network: &'static str,
+    },
+}
+
 /// `net` with its parameters taken from `flat` (ids kept), refusing a
 /// vector of another length.
-pub fn load_flat(net: PolicyNet, flat: &[f32]) -> Result<PolicyNet, String> {
+pub fn load_flat(net: PolicyNet, flat: &[f32]) -> Result<PolicyNet, FlatError> {
     let expected = count(&net);
     if flat.len() != expected {
-        return Err(format!(
-            "{} parameters given, but a {} network has {expected}",
-            flat.len(),
-            net.architecture().name()
-        ));
+        return Err(FlatError::Length {
+            given: flat.len(),
+            expected,
+            network: net.architecture().name(),
+        });
     }
     Ok(net.map(&mut Unflatten { flat, at: 0 }))
 }

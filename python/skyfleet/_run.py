@@ -113,12 +113,12 @@ def _keep_result(stream, found):
 
 
 def _end(proc, files, tmp):
-    """Stops the daemon (SIGINT, then SIGKILL after 3 s) and removes the
-    run's temporary files; safe to call twice."""
+    """Stops the daemon (SIGINT, then SIGKILL after the launchers' grace)
+    and removes the run's temporary files; safe to call twice."""
     if proc.poll() is None:
         proc.send_signal(signal.SIGINT)
         try:
-            proc.wait(3)
+            proc.wait(wire.STOP_GRACE_MS / 1000)
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
@@ -263,7 +263,7 @@ class Run:
     def _join(self):
         iox2.set_log_level_from_env_or(iox2.LogLevel.Fatal)
         self.node = _private.node(wire.AGENT_NODE.format(run=self.run_id, shard=0))
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + wire.HELLO_TIMEOUT_MS / 1000
         while True:
             self._check_daemon("stopped before publishing the run's metadata")
             try:
@@ -271,7 +271,10 @@ class Run:
                 break
             except iox2.PublishSubscribeOpenError:  # not made yet
                 if time.monotonic() > deadline:
-                    raise DaemonError(f"env-daemon published no metadata for run {self.run_id} within 30 s") from None
+                    raise DaemonError(
+                        f"env-daemon published no metadata for run {self.run_id} "
+                        f"within {wire.HELLO_TIMEOUT_MS / 1000:.0f} s"
+                    ) from None
                 time.sleep(0.005)
         meta_sub = meta_service.subscriber_builder().create()
         while True:
@@ -296,7 +299,7 @@ class Run:
         # The daemon beats every 0.2 s; silence means hung or stopped.
         heartbeat = self._pubsub(wire.HEARTBEAT_SERVICE.format(run=self.run_id), ctypes.c_uint64)
         self._heartbeat_sub = heartbeat.subscriber_builder().create()
-        self._quiet_since = None
+        self._silence = wire.Silence(time.monotonic())
         self._services = [meta_service, heartbeat]
         self._meta_sub = meta_sub
         self._shards = [_Shard(self, s, self.node if s == 0 else None) for s in range(self.shards)]
@@ -373,8 +376,9 @@ class Run:
                 )
 
     def _check_heartbeat(self):
-        """Silence counts from the first look that found no beat, so a pause
-        of this process (a long step) is not taken for the daemon's."""
+        """The daemon's silence by the clock every skyfleet process watches
+        with (`wire.Silence`), so a pause of this process (a long step) is
+        not taken for the daemon's."""
         beat = False
         while True:
             sample = self._heartbeat_sub.receive()
@@ -382,14 +386,7 @@ class Run:
                 break
             sample.delete()
             beat = True
-        now = time.monotonic()
-        # A look long after the last one (this process was held: a long
-        # step, Ctrl-Z of the whole run) starts the clock again.
-        held, self._last_look = now - getattr(self, "_last_look", now) > wire.WATCHER_HELD_S, now
-        if beat or held or self._quiet_since is None:
-            self._quiet_since = None if beat else now
-            return
-        quiet = now - self._quiet_since
+        quiet = self._silence.look(time.monotonic(), beat)
         if quiet > wire.DAEMON_SILENCE_S:
             raise DaemonError(
                 f"env-daemon (pid {self.proc.pid}) is alive but has not beaten for {quiet:.1f} s: hung or stopped"

@@ -30,6 +30,7 @@ from ._schema import (  # noqa: F401 (re-exported: the package reads the wire fa
     HEADER_BYTES,
     HEARTBEAT_SERVICE,
     HELLO_SERVICE,
+    HELLO_TIMEOUT_MS,
     LAYOUT_HASH,
     MAX_SHARDS,
     MAX_SPIN_US,
@@ -42,11 +43,32 @@ from ._schema import (  # noqa: F401 (re-exported: the package reads the wire fa
     RUN_TOKEN_ENV,
     SCHEMA_VERSION,
     SECTIONS,
+    STOP_GRACE_MS,
     WATCHER_HELD_MS,
 )
 
 DAEMON_SILENCE_S = DAEMON_SILENCE_MS / 1000
 WATCHER_HELD_S = WATCHER_HELD_MS / 1000
+
+
+class Silence:
+    """How long a watched process has given no sign of life: Rust's
+    `shm_schemas::run::Silence`, look for look. The clock restarts at a
+    sign, and at a look long after the last one (the watcher itself was
+    held: a long step, Ctrl-Z), so the watcher's own pause is no silence."""
+
+    def __init__(self, now: float):
+        self._since = now
+        self._last_look = now
+
+    def look(self, now: float, sign: bool) -> float:
+        """One look at `now` (seconds, monotonic); `sign`: a sign of life
+        came since the last look. Returns the silence in seconds."""
+        held = now - self._last_look > WATCHER_HELD_S
+        self._last_look = now
+        if sign or held:
+            self._since = now
+        return max(0.0, now - self._since)
 
 # The masks are u8 on the wire and int8 here: the same bytes (0 or 1), and
 # the type gymnasium's `Discrete.sample(mask)` and PettingZoo's tests take.

@@ -202,6 +202,8 @@ pub fn module() -> String {
     writeln!(w, "HEARTBEAT_MS = {}", run::HEARTBEAT_MS).unwrap();
     writeln!(w, "DAEMON_SILENCE_MS = {}", run::DAEMON_SILENCE_MS).unwrap();
     writeln!(w, "WATCHER_HELD_MS = {}", run::WATCHER_HELD_MS).unwrap();
+    writeln!(w, "HELLO_TIMEOUT_MS = {}", run::HELLO_TIMEOUT_MS).unwrap();
+    writeln!(w, "STOP_GRACE_MS = {}", run::STOP_GRACE_MS).unwrap();
     writeln!(w).unwrap();
     writeln!(
         w,

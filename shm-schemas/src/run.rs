@@ -53,6 +53,16 @@ pub const PEER_START_MS: u64 = 60_000;
 /// How long an agent of a training run waits for a version an
 /// observation asks for.
 pub const VERSION_WAIT_MS: u64 = 120_000;
+/// How long a launcher gives the processes it started to end once told to
+/// (SIGINT, SIGTERM, or the daemon's STOP to its agents) before it kills
+/// them or goes on without them.
+pub const STOP_GRACE_MS: u64 = 3_000;
+/// How long the training launcher reads an ended learner's last lines, and
+/// then waits for the daemon and the agents to end on its last version.
+pub const END_GRACE_MS: u64 = 5_000;
+/// How long a learner that has nothing more to collect waits for the daemon
+/// to read its last version and end.
+pub const DAEMON_END_MS: u64 = 30_000;
 
 /// The one silence clock every liveness watch of a run keeps (an agent's
 /// and the launcher's on the daemon's heartbeat, the daemon's on its

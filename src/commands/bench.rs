@@ -37,7 +37,10 @@ pub struct BenchArgs {
 /// Plays whole episodes until `seconds` have passed; one core.
 pub fn run(args: &BenchArgs) -> Result<(), String> {
     let cfg = load(&args.world)?;
-    let mut controller = args.net.controller(args.policy)?;
+    let mut controller = args
+        .net
+        .controller(args.policy)
+        .map_err(|e| e.to_string())?;
     let mut runner = world::Runner::new(&cfg, args.seed);
     let bar = progress_bar((args.seconds * 10.0) as u64, "bench", args.json);
     let start = std::time::Instant::now();

@@ -29,7 +29,10 @@ pub struct EvalArgs {
 pub fn run(args: &EvalArgs) -> Result<(), String> {
     let cfg = load(&args.world)?;
     let bar = progress_bar(args.episodes, "episodes", args.json);
-    let mut controller = args.net.controller(args.policy)?;
+    let mut controller = args
+        .net
+        .controller(args.policy)
+        .map_err(|e| e.to_string())?;
     let label = args.net.label(args.policy);
     if let Some(path) = &args.record {
         world::replay::Replay::check_target(path).map_err(|e| e.to_string())?;

@@ -65,7 +65,7 @@ pub fn replay_for(args: &RenderArgs) -> Result<world::replay::Replay, String> {
     let cfg = load(&choice)?;
     let policy = args.policy.unwrap_or(PolicyName::Greedy);
     let seed = args.seed.unwrap_or(0);
-    let mut controller = args.net.controller(policy)?;
+    let mut controller = args.net.controller(policy).map_err(|e| e.to_string())?;
     let mut replay = world::replay::Replay::new(&cfg, seed, policy.name());
     let mut runner = world::Runner::new(&cfg, seed);
     runner.recorder = Some(Default::default());

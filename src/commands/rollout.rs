@@ -62,7 +62,9 @@ pub fn run(args: &RolloutArgs) -> Result<(), String> {
     }
     if args.agent_cmd.is_none() {
         // Refuse an unknown policy or a bad weights file before any process starts.
-        args.net.controller(args.policy)?;
+        args.net
+            .controller(args.policy)
+            .map_err(|e| e.to_string())?;
     }
     if let Some(path) = &args.record {
         world::replay::Replay::check_target(path).map_err(|e| e.to_string())?;

@@ -91,7 +91,8 @@ pub fn run(args: &SnapshotArgs) -> Result<(), String> {
     }
     let mut controller = args
         .policy
-        .controller(None, "cpu", 0, policy::ActionRule::Sample)?;
+        .controller(None, "cpu", 0, policy::ActionRule::Sample)
+        .map_err(|e| e.to_string())?;
     let mut runner = world::Runner::new(&cfg, args.seed);
     if !runner.play_until(&mut controller, args.episode, args.time) {
         return Err(format!(

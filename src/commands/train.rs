@@ -150,7 +150,7 @@ fn plan(args: &TrainArgs) -> Result<(train::Training, learner::TrainConfig), Str
 /// The flags' ranges, each refused by name.
 fn check(args: &TrainArgs) -> Result<(), String> {
     use shm_schemas::run::{MAX_SHARDS, MAX_WORLDS};
-    policy::device(&args.device)?;
+    policy::device(&args.device).map_err(|e| e.to_string())?;
     shm_schemas::run::check_stall_timeout(
         args.stall_timeout_ms,
         shm_schemas::run::ACTION_TIMEOUT_MS,

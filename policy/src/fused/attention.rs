@@ -277,14 +277,21 @@ fn exp(x: f32) -> f32 {
 }
 
 /// W [F, heads*C] with a [heads, C] gives [F, heads]: (W_h a_h) per head.
+/// Each sum runs over k in order from zero, as `Iterator::sum` does; the
+/// heads are the inner loop so that it is vector code, inlined into the
+/// kernels' AVX2 build.
+#[inline(always)]
 fn fold(w: &[f32], a: &[f32], f: usize, heads: usize, c: usize) -> Vec<f32> {
-    let mut out = vec![0.0; f * heads];
-    for i in 0..f {
-        for h in 0..heads {
-            out[i * heads + h] = (0..c)
-                .map(|k| w[i * heads * c + h * c + k] * a[h * c + k])
-                .sum();
+    let width = heads * c;
+    let mut out = Vec::with_capacity(f * heads);
+    for w in w.chunks_exact(width).take(f) {
+        let mut acc = [-0.0f32; MAX_HEADS];
+        for k in 0..c {
+            for h in 0..heads {
+                acc[h] += w[h * c + k] * a[h * c + k];
+            }
         }
+        out.extend_from_slice(&acc[..heads]);
     }
     out
 }
