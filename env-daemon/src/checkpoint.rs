@@ -58,7 +58,7 @@ impl WorldState {
     }
 
     /// The world again, checked against the run's config.
-    pub fn restore(&self, config: &Config) -> Result<World, String> {
+    pub fn restore(&self, config: &Config) -> Result<World, world::RestoreError> {
         World::restore(config.clone(), self.snapshot.clone())
     }
 }

@@ -55,17 +55,13 @@ pub struct RunPlan {
     /// sleeping on the actions event: an agent that answers within it (one
     /// world's Python env) is caught without the wake-up's latency.
     pub spin: Duration,
-    /// A training run: decisions per window (synchronous PPO's batch). The
-    /// daemon then plays episodes until the learner's last version.
-    pub train_batch: Option<u64>,
+    /// What the run serves, and so what each shard publishes and when a
+    /// world holds (shard/offer.rs).
+    pub mode: Mode,
     /// Training: where world states are checkpointed.
     pub checkpoint: Option<checkpoint::CheckpointPlan>,
     /// Training: the checkpoint this run continues from.
     pub resume: Option<checkpoint::Resumed>,
-    /// One `obs` sample per shard and pass, holding every observation of
-    /// the pass back to back, and `outcomes` for every ended episode: what
-    /// a batched agent (the Python `vector_env`) reads in one call.
-    pub batched: bool,
     /// The index of the first episode played (episodes first..first + episodes).
     pub first_episode: u64,
     /// Writes each world's state (`world-W.json`) here before its
@@ -73,6 +69,47 @@ pub struct RunPlan {
     pub snapshot_dir: Option<std::path::PathBuf>,
     /// Records every episode's decisions into this replay file.
     pub record: Option<std::path::PathBuf>,
+}
+
+/// The daemon's three ways of serving a run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Mode {
+    /// A sample a world's observation to its shard's agent, the next
+    /// episode to whichever world asks (`skyfleet rollout`, an agent
+    /// binary).
+    Rollout,
+    /// One `obs` sample per shard and pass, holding every observation of
+    /// the pass back to back, and `outcomes` for every ended episode: what
+    /// a batched agent (the Python `vector_env`) reads in one call.
+    Batched,
+    /// Windows of `batch` decisions (synchronous PPO's batch) for a
+    /// learner beside the agents; episodes until the learner's last
+    /// version.
+    Training { batch: u64 },
+}
+
+impl Mode {
+    /// The window's decisions, in a training run.
+    pub fn train_batch(self) -> Option<u64> {
+        match self {
+            Mode::Training { batch } => Some(batch),
+            Mode::Rollout | Mode::Batched => None,
+        }
+    }
+
+    pub fn trains(self) -> bool {
+        matches!(self, Mode::Training { .. })
+    }
+
+    pub fn batched(self) -> bool {
+        self == Mode::Batched
+    }
+
+    /// Each world plays a fixed series of episodes, and ended episodes go
+    /// out on `outcomes` (training and batched runs).
+    pub fn keyed_series(self) -> bool {
+        self != Mode::Rollout
+    }
 }
 
 /// An action timeout this long or longer never fires in practice: the run
@@ -120,8 +157,8 @@ impl RunPlan {
             seed: self.seed,
             episodes: self.episodes,
             config_toml: self.config.to_toml(),
-            trains: self.train_batch.is_some(),
-            batched: self.batched,
+            trains: self.mode.trains(),
+            batched: self.mode.batched(),
             first_episode: self.first_episode,
         }
     }
@@ -270,10 +307,9 @@ impl RunPlan {
             token: String::new(),
             busy_poll: false,
             spin: Duration::ZERO,
-            train_batch: None,
+            mode: Mode::Rollout,
             checkpoint: None,
             resume: None,
-            batched: false,
             first_episode: 0,
             snapshot_dir: None,
             record: None,
@@ -422,13 +458,13 @@ fn conduct(
         .allocation_strategy(iceoryx2::prelude::AllocationStrategy::PowerOfTwo)
         .create()
         .map_err(transport::ctx("creating the metadata publisher"))?;
-    let window_service = match plan.train_batch {
-        Some(_) => Some(transport::create_stream(
+    let window_service = match plan.mode {
+        Mode::Training { .. } => Some(transport::create_stream(
             node,
             &run::window_service(&plan.run_id),
             4,
         )?),
-        None => None,
+        Mode::Rollout | Mode::Batched => None,
     };
     // The hello timeout counts from here, the services' creation included.
     let t0 = Instant::now();
@@ -591,7 +627,7 @@ impl Conductor<'_> {
     ) -> Result<(), DaemonError> {
         let (plan, shared) = (self.plan, self.shared);
         let agents = plan.shards as usize;
-        let mut trainer = plan.train_batch.map(|_| Trainer::new());
+        let mut trainer = plan.mode.trains().then(Trainer::new);
         let readers = backpressure::Readers::new(&plan.run_id, shared.abort_flag(), plan.bounds());
         let window_pub = match window_service {
             Some(w) => Some(transport::stream_publisher(

@@ -118,7 +118,9 @@ fn main() -> ExitCode {
     plan.token = shm_schemas::run::run_token_from_env();
     plan.busy_poll = a.busy_poll;
     plan.spin = Duration::from_micros(a.spin_us);
-    plan.batched = a.batched;
+    if a.batched {
+        plan.mode = env_daemon::Mode::Batched;
+    }
     if a.batched && plan.threads < plan.shards {
         // A thread of a batched run owning two shards waits on both while
         // its agent, answering one, waits for the other: refused, not hung.
@@ -143,7 +145,7 @@ fn main() -> ExitCode {
             eprintln!("env-daemon: --train-batch = 0 is out of range: allowed 1..");
             return ExitCode::from(2);
         }
-        plan.train_batch = Some(batch);
+        plan.mode = env_daemon::Mode::Training { batch };
         plan.episodes = u64::MAX;
     }
     if let Some(dir) = &a.checkpoint_dir {

@@ -111,7 +111,7 @@ impl SerialWorlds {
                 .worlds
                 .get(&w.id)
                 .ok_or_else(|| restore("it has no state for this world".into()))?;
-            w.world = state.restore(config).map_err(restore)?;
+            w.world = state.restore(config).map_err(|e| restore(e.to_string()))?;
             w.episode = state.episode;
             w.played = state.played;
             w.deciders.clear();

@@ -16,15 +16,19 @@ pub enum Controller {
     Odla(Odla),
 }
 
+/// A name that is no reference policy.
+#[derive(Debug, thiserror::Error)]
+#[error("unknown policy `{name}`; known: {}", Baseline::ALL.map(Baseline::name).join(", "))]
+pub struct UnknownBaseline {
+    pub name: String,
+}
+
 impl Controller {
     /// A reference policy by its name.
-    pub fn baseline(name: &str) -> Result<Controller, String> {
+    pub fn baseline(name: &str) -> Result<Controller, UnknownBaseline> {
         match Baseline::from_name(name) {
             Some(b) => Ok(Controller::of(b)),
-            None => Err(format!(
-                "unknown policy `{name}`; known: {}",
-                Baseline::ALL.map(Baseline::name).join(", ")
-            )),
+            None => Err(UnknownBaseline { name: name.into() }),
         }
     }
 
@@ -321,7 +325,7 @@ pub fn evaluate(
     episodes: u64,
     seed: u64,
     progress: impl FnMut(u64),
-) -> Result<EvalReport, String> {
+) -> Result<EvalReport, UnknownBaseline> {
     let mut controller = Controller::baseline(policy)?;
     Ok(evaluate_with(
         cfg,

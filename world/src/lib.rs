@@ -18,8 +18,8 @@ pub mod world;
 
 pub use config::{Config, ConfigError, Mode, Yield};
 pub use eval::{
-    Controller, EvalReport, MeanStd, ReportBuilder, Runner, evaluate, evaluate_recording,
-    evaluate_with,
+    Controller, EvalReport, MeanStd, ReportBuilder, Runner, UnknownBaseline, evaluate,
+    evaluate_recording, evaluate_with,
 };
 pub use policy::{ActionChoice, Policy, decision_key};
-pub use world::{Decision, EpisodeStats, World, WorldSnapshot};
+pub use world::{Decision, EpisodeStats, RestoreError, StateError, World, WorldSnapshot};

@@ -194,6 +194,28 @@ pub const ALPHA_CLASS_WEIGHTS: [f64; 3] = [0.498, 0.356, 0.146];
 pub const ALPHA_SPREAD: f64 = 0.2;
 
 /// Everything of a [`World`] that an episode changes: what
+/// Why a snapshot cannot be restored.
+#[derive(Debug, thiserror::Error)]
+pub enum RestoreError {
+    #[error("the snapshot holds {got} {what}, the world's config {want}")]
+    Sizes {
+        what: &'static str,
+        got: usize,
+        want: usize,
+    },
+    #[error("the snapshot names a vehicle or node the world does not have")]
+    UnknownIndex,
+    #[error("the snapshot is not a state of play: {0}")]
+    NotAState(#[source] StateError),
+}
+
+/// An invariant of play a state breaks ([`World::check_state`]), in words.
+#[derive(Debug, thiserror::Error)]
+#[error("{why}")]
+pub struct StateError {
+    pub why: String,
+}
+
 /// [`World::snapshot`] takes and [`World::restore`] puts back (the caches
 /// are rebuilt from it).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -357,15 +379,13 @@ impl World {
     /// A world for `cfg` in the state `snap` was taken in; it plays on
     /// exactly as the world it was taken from would have. Refused when the
     /// snapshot's sizes are not `cfg`'s.
-    pub fn restore(cfg: Config, snap: WorldSnapshot) -> Result<World, String> {
+    pub fn restore(cfg: Config, snap: WorldSnapshot) -> Result<World, RestoreError> {
         let mut w = World::new(cfg);
-        let sizes = |what: &str, got: usize, want: usize| -> Result<(), String> {
+        let sizes = |what: &'static str, got: usize, want: usize| {
             if got == want {
                 Ok(())
             } else {
-                Err(format!(
-                    "the snapshot holds {got} {what}, the world's config {want}"
-                ))
+                Err(RestoreError::Sizes { what, got, want })
             }
         };
         sizes("nodes", snap.nodes.len(), w.nodes.len())?;
@@ -376,7 +396,7 @@ impl World {
         if snap.deciders.iter().any(|&v| v as usize >= n_vehicles)
             || snap.vehicles.iter().any(|v| v.node as usize >= n_nodes)
         {
-            return Err("the snapshot names a vehicle or node the world does not have".into());
+            return Err(RestoreError::UnknownIndex);
         }
         w.episode = snap.episode;
         w.episode_seed = snap.episode_seed;
@@ -392,8 +412,7 @@ impl World {
         w.stats = snap.stats;
         w.deciders = snap.deciders;
         w.positions = snap.positions;
-        w.check_state()
-            .map_err(|why| format!("the snapshot is not a state of play: {why}"))?;
+        w.check_state().map_err(RestoreError::NotAState)?;
         Ok(w)
     }
 
@@ -402,11 +421,11 @@ impl World {
     /// a buggy build) is refused rather than played, and nothing a world
     /// does later (an index, a subtraction, a Poisson draw) can fail on it.
     /// The daemon also asks it of every ended episode (its books balance).
-    pub fn check_state(&self) -> Result<(), String> {
+    pub fn check_state(&self) -> Result<(), StateError> {
         let cfg = &self.cfg;
         let n_nodes = self.nodes.len();
         let (t, horizon) = (self.t, cfg.episode.horizon);
-        let fail = |what: String| Err::<(), String>(what);
+        let fail = |why: String| Err::<(), StateError>(StateError { why });
         let finite = |p: Pos| p.x.is_finite() && p.y.is_finite();
         if t > horizon {
             return fail(format!("time {t} is past the horizon {horizon}"));
@@ -539,7 +558,7 @@ impl World {
 
     /// A request as the world draws it: its own depot, another node, a size,
     /// its payoff for that trip, an arrival in the past.
-    fn check_request(&self, r: &Request, t: u32) -> Result<(), String> {
+    fn check_request(&self, r: &Request, t: u32) -> Result<(), StateError> {
         let (d, dest) = (r.depot as usize, r.destination as usize);
         let ok = d < self.depots.len()
             && dest < self.nodes.len()
@@ -551,10 +570,9 @@ impl World {
         if ok {
             Ok(())
         } else {
-            Err(format!(
-                "request {} is not one the world could have drawn",
-                r.id
-            ))
+            Err(StateError {
+                why: format!("request {} is not one the world could have drawn", r.id),
+            })
         }
     }
 

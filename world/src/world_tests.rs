@@ -575,7 +575,16 @@ fn a_restored_snapshot_plays_on_as_the_world_it_was_taken_from() {
     let mut small = c.clone();
     small.world.depots -= 1;
     let err = World::restore(small, snap).err().unwrap();
-    assert!(err.contains("depots") || err.contains("nodes"), "{err}");
+    assert!(
+        matches!(
+            err,
+            RestoreError::Sizes {
+                what: "depots" | "nodes",
+                ..
+            }
+        ),
+        "{err}"
+    );
 }
 
 /// Plays `w` on with a fixed rule for at most `steps` active timesteps.
@@ -721,7 +730,7 @@ fn a_crafted_state_is_refused_or_plays_on_with_balanced_books() {
                 match World::restore(c.clone(), snap) {
                     Err(e) => {
                         assert!(
-                            e.contains("not a state of play") || e.contains("names a"),
+                            matches!(e, RestoreError::NotAState(_) | RestoreError::UnknownIndex),
                             "{e}"
                         );
                         refused += 1;

@@ -10,7 +10,7 @@
 use crate::DaemonError;
 use crate::backpressure::Readers;
 use crate::checkpoint::{self, WorldState};
-use crate::{Activity, Refusal, Rejections, RunPlan, SharedRun};
+use crate::{Activity, Mode, Refusal, Rejections, RunPlan, SharedRun};
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use shm_schemas::run::{self, ACTION_WORDS, EVENT_OBS_READY, EVENT_STOP};
@@ -147,7 +147,7 @@ pub fn run_thread(
     // sent one empty `outcomes` sample first: a reader maps a stream's
     // memory at its first sample, and one whose first end came just before
     // the daemon exited could no longer map it and lost that end.
-    if plan.batched {
+    if plan.mode.batched() {
         for p in &ports {
             if let Some(o) = &p.outcomes {
                 transport::send_words(o, &[])?;
@@ -200,10 +200,11 @@ fn open_shard(
     };
     let readers = Readers::new(&plan.run_id, shared.abort_flag(), plan.bounds())
         .of_thread(shared.pulses.clone(), thread);
-    let obs = if plan.batched {
+    let obs = if plan.mode.batched() {
         transport::create_obs_batched(node, &plan.run_id, shard)?
     } else {
-        let readers = if plan.train_batch.is_some() { 2 } else { 1 };
+        // A training run's learner reads the observations beside the agent.
+        let readers = if plan.mode.trains() { 2 } else { 1 };
         transport::create_obs(node, &plan.run_id, shard, sizes, readers)?
     };
     let actions = transport::create_actions(node, &plan.run_id, shard, sizes)?;
@@ -211,14 +212,14 @@ fn open_shard(
     let actions_ready =
         transport::create_event(node, &run::actions_ready_event(&plan.run_id, shard))?;
     let on_full = |what: &str, drops| readers.on_full(format!("shard {shard}'s {what}"), drops);
-    let obs_publisher = if plan.batched {
+    let obs_publisher = if plan.mode.batched() {
         transport::obs_batch_publisher(&obs, sizes, on_full("observations", true))?
     } else {
         transport::obs_publisher(&obs, sizes, on_full("observations", true))?
     };
     let mut streams = vec![obs];
-    let training = match plan.train_batch {
-        Some(_) => {
+    let training = match plan.mode {
+        Mode::Training { .. } => {
             let boundary = transport::create_stream(
                 node,
                 &run::boundary_service(&plan.run_id, shard),
@@ -234,9 +235,9 @@ fn open_shard(
             streams.push(boundary);
             Some(ports)
         }
-        None => None,
+        Mode::Rollout | Mode::Batched => None,
     };
-    let outcomes = if plan.train_batch.is_some() || plan.batched {
+    let outcomes = if plan.mode.keyed_series() {
         // A pass ends at most one episode a world: room for two passes.
         let service = transport::create_stream(
             node,
@@ -325,8 +326,9 @@ fn play(
             break;
         }
         let window = plan
-            .train_batch
-            .map(|_| shared.window.load(Ordering::SeqCst));
+            .mode
+            .trains()
+            .then(|| shared.window.load(Ordering::SeqCst));
         if window.is_some() && window != learnt_for && window != Some(crate::NO_WINDOW) {
             learnt_for = window;
             // A new window: the learner's update was no agent's silence.
@@ -425,7 +427,7 @@ fn step_worlds(
                     SlotState::Done
                 };
             }
-            if slot.state.unsent() && plan.batched {
+            if slot.state.unsent() && plan.mode.batched() {
                 pending += slot.outstanding.len();
             } else if slot.state.unsent() {
                 sent += offer(

@@ -18,7 +18,7 @@ pub(super) fn offer(
     window: Option<u64>,
     scratch: &mut ObsScratch,
 ) -> Result<usize, DaemonError> {
-    let version = match (window, plan.train_batch) {
+    let version = match (window, plan.mode.train_batch()) {
         (None, _) | (_, None) => 0,
         (Some(crate::NO_WINDOW), _) => return Ok(0),
         (Some(w), Some(batch)) => {

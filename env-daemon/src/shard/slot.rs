@@ -164,7 +164,7 @@ pub(super) fn advance(
 /// contents, do not depend on how its threads are timed: the world's next
 /// one. Rollouts hand the next episode to whichever world asks.
 pub(super) fn series_next(plan: &RunPlan, slot: &Slot) -> Option<u64> {
-    (plan.train_batch.is_some() || plan.batched).then(|| {
+    plan.mode.keyed_series().then(|| {
         crate::window::series_episode(plan.first_episode, plan.worlds, slot.id, slot.played)
     })
 }
