@@ -79,8 +79,7 @@ pub fn run(t: &Training, mut on_progress: impl FnMut(&MetricsRow)) -> Result<Out
             env_daemon::checkpoint::load(&dir, v, t.envs, &t.world).map_err(|e| e.to_string())?;
         worlds.resume(&t.world, &from).map_err(|e| e.to_string())?;
     }
-    let cpu = policy::device("cpu").map_err(|e| e.to_string())?;
-    let acting = policy::NetPolicy::new(arch, None, cpu, 0).map_err(|e| e.to_string())?;
+    let acting = policy::NetPolicy::new(arch, None, policy::cpu(), 0).map_err(|e| e.to_string())?;
     let settings = Settings {
         policy: arch,
         device: t.device.clone(),

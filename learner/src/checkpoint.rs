@@ -49,8 +49,9 @@ pub enum CheckpointError {
         path: PathBuf,
         source: serde_json::Error,
     },
+    /// A checkpoint of another network or version.
     #[error("{} is version {found_version} of {found_policy}, not version {version} of {policy}", path.display())]
-    Other {
+    OtherRun {
         path: PathBuf,
         found_policy: String,
         found_version: u64,
@@ -72,6 +73,14 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
     }
 }
 
+/// burn's recorder errors are kept as their message.
+fn optimizer<E: std::fmt::Display>(path: &Path) -> impl FnOnce(E) -> CheckpointError + '_ {
+    move |e| CheckpointError::Optimizer {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    }
+}
+
 /// Saves the trainer's state as version `ppo.version`'s checkpoint.
 pub fn save(
     dir: &Path,
@@ -82,12 +91,7 @@ pub fn save(
     std::fs::create_dir_all(&f).map_err(io(&f))?;
     policy::save_weights(&ppo.net, &f.join(WEIGHTS))?;
     let optim = f.join(OPTIM);
-    ppo.optim
-        .save(&optim)
-        .map_err(|e| CheckpointError::Optimizer {
-            path: optim.clone(),
-            message: e.to_string(),
-        })?;
+    ppo.optim.save(&optim).map_err(optimizer(&optim))?;
     let state = LearnerState {
         policy: ppo.arch.name().into(),
         version: ppo.version,
@@ -148,7 +152,7 @@ pub fn restore(
     let state: LearnerState = serde_json::from_str(&text)
         .map_err(|source| CheckpointError::NotAState { path, source })?;
     if state.policy != ppo.arch.name() || state.version != version {
-        return Err(CheckpointError::Other {
+        return Err(CheckpointError::OtherRun {
             path: f,
             found_policy: state.policy,
             found_version: state.version,
@@ -172,12 +176,7 @@ pub fn restore(
     // The record restores each parameter's id, which Adam's state is keyed by.
     let net = policy::load_weights(ppo.net.clone(), &f.join(WEIGHTS))?;
     let optim = std::mem::replace(&mut ppo.optim, policy::optim::adam(Default::default()));
-    ppo.optim = optim
-        .load(&optim_path)
-        .map_err(|e| CheckpointError::Optimizer {
-            path: optim_path.clone(),
-            message: e.to_string(),
-        })?;
+    ppo.optim = optim.load(&optim_path).map_err(optimizer(&optim_path))?;
     ppo.net = net;
     ppo.version = state.version;
     ppo.decisions = state.decisions;

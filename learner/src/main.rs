@@ -79,11 +79,8 @@ fn train(args: &Args) -> Result<(), String> {
         out: args.out.clone(),
         resume_version: args.resume_version,
     };
-    let n_params = policy::weights::count(&policy::PolicyNet::seeded(
-        args.policy,
-        &policy::device("cpu").map_err(|e| e.to_string())?,
-        0,
-    ));
+    let n_params =
+        policy::weights::count(&policy::PolicyNet::seeded(args.policy, &policy::cpu(), 0));
     let mut source = Source::join(&args.run_id, n_params).map_err(|e| e.to_string())?;
     if source.meta.n_depots as usize > u16::MAX as usize {
         return Err("too many depots".into());

@@ -364,8 +364,6 @@ fn finish(
 #[derive(Debug, thiserror::Error)]
 pub enum EvalError {
     #[error(transparent)]
-    Device(#[from] policy::DeviceError),
-    #[error(transparent)]
     Weights(#[from] policy::WeightsError),
     #[error(transparent)]
     Flat(#[from] policy::weights::FlatError),
@@ -378,8 +376,7 @@ fn evaluate(
     world: &world::Config,
     episodes: u64,
 ) -> Result<world::EvalReport, EvalError> {
-    let device = policy::device("cpu")?;
-    let mut p = policy::NetPolicy::new(arch, None, device, 0)?;
+    let mut p = policy::NetPolicy::new(arch, None, policy::cpu(), 0)?;
     p.load_flat(arch.index(), flat)?;
     let mut c = world::Controller::Posg(Box::new(p));
     Ok(world::evaluate_with(

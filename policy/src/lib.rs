@@ -37,10 +37,15 @@ pub enum DeviceError {
     Unknown { name: String },
 }
 
+/// burn's CPU backend, which every build has.
+pub fn cpu() -> Device {
+    Device::flex()
+}
+
 /// `cpu` (burn's flex backend) or `wgpu` (in a build with the `gpu` feature).
 pub fn device(name: &str) -> Result<Device, DeviceError> {
     match name {
-        "cpu" => Ok(Device::flex()),
+        "cpu" => Ok(cpu()),
         #[cfg(feature = "gpu")]
         "wgpu" => Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)),
         #[cfg(not(feature = "gpu"))]

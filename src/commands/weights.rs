@@ -16,13 +16,8 @@ pub struct InitWeightsArgs {
 
 pub fn init(args: &InitWeightsArgs) -> Result<(), String> {
     let arch = args.policy;
-    let net = policy::NetPolicy::new(
-        arch,
-        None,
-        policy::device("cpu").map_err(|e| e.to_string())?,
-        args.init_seed,
-    )
-    .map_err(|e| e.to_string())?;
+    let net = policy::NetPolicy::new(arch, None, policy::cpu(), args.init_seed)
+        .map_err(|e| e.to_string())?;
     policy::save_weights(&net.net, &args.out).map_err(|e| e.to_string())?;
     println!(
         "wrote {} ({}, init seed {})",
@@ -43,7 +38,7 @@ pub struct SealWeightsArgs {
 }
 
 pub fn seal(args: &SealWeightsArgs) -> Result<(), String> {
-    let device = policy::device("cpu").map_err(|e| e.to_string())?;
+    let device = policy::cpu();
     let net = policy::PolicyNet::new(args.policy, &device);
     policy::seal_legacy_weights(net, &args.file).map_err(|e| e.to_string())?;
     println!("sealed {} ({})", args.file.display(), args.policy);
