@@ -1,6 +1,7 @@
 //! Training curves (fleet reward against decisions, as the paper's Fig. 6)
 //! drawn from one or more runs' metrics.jsonl.
 
+use crate::error::CommandError;
 use plotters::prelude::*;
 use std::path::Path;
 
@@ -8,14 +9,13 @@ use std::path::Path;
 pub type Curve = Vec<(f64, f64, Option<f64>)>;
 
 /// A run's curve from its metrics.jsonl.
-pub fn read_metrics(path: &Path) -> Result<Curve, String> {
-    let text =
-        std::fs::read_to_string(path).map_err(|e| format!("reading {}: {e}", path.display()))?;
+pub fn read_metrics(path: &Path) -> Result<Curve, CommandError> {
+    let text = std::fs::read_to_string(path).map_err(crate::error::io("reading", path))?;
     text.lines()
         .enumerate()
         .map(|(i, line)| {
             let row: learner::report::MetricsRow = serde_json::from_str(line)
-                .map_err(|e| format!("{} line {}: {e}", path.display(), i + 1))?;
+                .map_err(crate::error::parse(path, format_args!("line {}", i + 1)))?;
             Ok((
                 row.decisions as f64,
                 row.fleet_reward,
@@ -41,7 +41,7 @@ pub const COLOURS: [RGBColor; 9] = [
 /// The plots' text face: plotters draws bitmap text with ab_glyph from a
 /// TrueType file (Debian's fonts-dejavu-core, which scripts/setup.sh
 /// installs, or `SKYFLEET_FONT`), read once.
-pub fn register_font() -> Result<(), String> {
+pub fn register_font() -> Result<(), CommandError> {
     static DONE: std::sync::OnceLock<Result<(), String>> = std::sync::OnceLock::new();
     DONE.get_or_init(|| {
         let candidates = std::env::var_os("SKYFLEET_FONT")
@@ -70,12 +70,13 @@ pub fn register_font() -> Result<(), String> {
         )
     })
     .clone()
+    .map_err(CommandError::Refused)
 }
 
 /// Draws each named run's training-window reward (thin) and evaluation
 /// reward (points joined) on one chart: PNG when `out` ends in `.png`,
 /// SVG otherwise.
-pub fn draw(runs: &[(String, Curve)], out: &Path) -> Result<(), String> {
+pub fn draw(runs: &[(String, Curve)], out: &Path) -> Result<(), CommandError> {
     register_font()?;
     let size = (900, 560);
     if out
@@ -92,7 +93,7 @@ fn plot<DB: DrawingBackend>(
     root: DrawingArea<DB, plotters::coord::Shift>,
     runs: &[(String, Curve)],
     out: &Path,
-) -> Result<(), String>
+) -> Result<(), CommandError>
 where
     DB::ErrorType: 'static,
 {

@@ -1,6 +1,8 @@
 //! `skyfleet`: the launcher and command line of the simulator-and-trainer.
 //! Each subcommand lives in `commands/`; the modules beside it do the work.
 
+#[macro_use]
+mod error;
 mod commands;
 mod curve;
 mod render;

@@ -3,6 +3,7 @@
 //! their current legs, and the time, deliveries and fleet reward. One frame
 //! as SVG or PNG, an episode as an animated GIF or a frame sequence.
 
+use crate::error::CommandError;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use std::path::Path;
@@ -54,8 +55,9 @@ fn draw<DB: DrawingBackend>(
     root: &DrawingArea<DB, Shift>,
     world: &World,
     title: &str,
-) -> Result<Drawn, String> {
-    let err = |e: DrawingAreaErrorKind<DB::ErrorType>| format!("drawing: {e}");
+    path: &Path,
+) -> Result<Drawn, CommandError> {
+    let err = |e: DrawingAreaErrorKind<DB::ErrorType>| crate::error::draw(path)(e);
     let g = world.config().world.grid_size as f64;
     let (w, _) = root.dim_in_pixel();
     let font = |px: u32| ("sans-serif", (px * w / SIZE.0).max(8) as f64);
@@ -176,23 +178,22 @@ pub fn extension(path: &Path) -> String {
 }
 
 /// One frame, as the file's extension says (svg or png).
-pub fn frame(world: &World, title: &str, path: &Path) -> Result<Drawn, String> {
+pub fn frame(world: &World, title: &str, path: &Path) -> Result<Drawn, CommandError> {
     crate::curve::register_font()?;
-    let at = |e: String| format!("rendering {}: {e}", path.display());
     match extension(path).as_str() {
         "svg" => draw(
             &SVGBackend::new(path, SIZE).into_drawing_area(),
             world,
             title,
-        )
-        .map_err(at),
+            path,
+        ),
         "png" => draw(
             &BitMapBackend::new(path, SIZE).into_drawing_area(),
             world,
             title,
-        )
-        .map_err(at),
-        other => Err(format!(
+            path,
+        ),
+        other => Err(refused!(
             "{}: a frame is drawn as .svg or .png, not `.{other}`",
             path.display()
         )),
@@ -204,27 +205,20 @@ pub fn episode_frames(
     replay: &Replay,
     episode: u64,
     every: usize,
-    mut each: impl FnMut(&World, usize) -> Result<(), String>,
-) -> Result<usize, String> {
-    let total = replay
-        .episode(episode)
-        .map_err(|e| e.to_string())?
-        .steps
-        .len()
-        + 1;
+    mut each: impl FnMut(&World, usize) -> Result<(), CommandError>,
+) -> Result<usize, CommandError> {
+    let total = replay.episode(episode)?.steps.len() + 1;
     let mut k = 0;
     let mut drawn = 0;
-    replay
-        .play(episode, |w| {
-            let last = k + 1 == total;
-            if k % every.max(1) == 0 || last {
-                each(w, drawn)?;
-                drawn += 1;
-            }
-            k += 1;
-            Ok(())
-        })
-        .map_err(|e| e.to_string())?;
+    replay.play(episode, |w| {
+        let last = k + 1 == total;
+        if k % every.max(1) == 0 || last {
+            each(w, drawn)?;
+            drawn += 1;
+        }
+        k += 1;
+        Ok(())
+    })?;
     Ok(drawn)
 }
 
@@ -235,15 +229,14 @@ pub fn animate_gif(
     every: usize,
     path: &Path,
     mut tick: impl FnMut(),
-) -> Result<usize, String> {
+) -> Result<usize, CommandError> {
     crate::curve::register_font()?;
     let who = replay.policy.clone();
-    let at = |e: &dyn std::fmt::Display| format!("rendering {}: {e}", path.display());
     let root = BitMapBackend::gif(path, GIF_SIZE, 120)
-        .map_err(|e| at(&e))?
+        .map_err(crate::error::draw(path))?
         .into_drawing_area();
     episode_frames(replay, episode, every, |w, _| {
-        draw(&root, w, &caption(w, &who)).map_err(|e| at(&e))?;
+        draw(&root, w, &caption(w, &who), path)?;
         tick();
         Ok(())
     })
@@ -257,11 +250,11 @@ pub fn write_frames(
     dir: &Path,
     ext: &str,
     mut tick: impl FnMut(),
-) -> Result<usize, String> {
+) -> Result<usize, CommandError> {
     if !matches!(ext, "svg" | "png") {
-        return Err(format!("frames are drawn as svg or png, not `{ext}`"));
+        return Err(refused!("frames are drawn as svg or png, not `{ext}`"));
     }
-    std::fs::create_dir_all(dir).map_err(|e| format!("creating {}: {e}", dir.display()))?;
+    std::fs::create_dir_all(dir).map_err(crate::error::io("creating", dir))?;
     let who = replay.policy.clone();
     episode_frames(replay, episode, every, |w, i| {
         frame(

@@ -4,6 +4,7 @@
 //! Every point is one in-process evaluation (`skyfleet eval`) of one policy
 //! on one world; the report names the command that gives it again.
 
+use crate::error::CommandError;
 use indicatif::ProgressBar;
 use plotters::prelude::*;
 use policy::{Architecture, PolicyName};
@@ -144,13 +145,13 @@ struct Job {
     config: Config,
 }
 
-fn learned(models: &Path) -> Result<Vec<Who>, String> {
+fn learned(models: &Path) -> Result<Vec<Who>, CommandError> {
     LEARNED
         .iter()
         .map(|(arch, file, label)| {
             let path = models.join(file);
             if !path.is_file() {
-                return Err(format!(
+                return Err(refused!(
                     "{}: no such model (models/README.md says how each is trained; --models DIR points elsewhere)",
                     path.display()
                 ));
@@ -183,8 +184,8 @@ fn quick_cut(cfg: &mut Config, quick: bool) {
     }
 }
 
-fn preset(name: &str, quick: bool) -> Result<Config, String> {
-    let mut c = Config::preset(name).map_err(|e| e.to_string())?;
+fn preset(name: &str, quick: bool) -> Result<Config, CommandError> {
+    let mut c = Config::preset(name)?;
     quick_cut(&mut c, quick);
     Ok(c)
 }
@@ -226,7 +227,7 @@ impl Plan {
     }
 }
 
-fn plan(o: &Options) -> Result<(Vec<Figure>, Vec<Job>), String> {
+fn plan(o: &Options) -> Result<(Vec<Figure>, Vec<Job>), CommandError> {
     let nets = learned(&o.models)?;
     let everyone: Vec<Who> = nets.iter().cloned().chain(baselines()).collect();
     let mut p = Plan {
@@ -283,7 +284,7 @@ fn plan(o: &Options) -> Result<(Vec<Figure>, Vec<Job>), String> {
 
 /// Figs. 10 and 11: fleet size (1:1:1) at 10 depots k_d 5, 15 depots k_d 8,
 /// and low-yielding at k_d 5 and 8.
-fn fleet_sizes(p: &mut Plan, everyone: &[Who], quick: bool) -> Result<(), String> {
+fn fleet_sizes(p: &mut Plan, everyone: &[Who], quick: bool) -> Result<(), CommandError> {
     let sizes: &[u32] = if quick { &[3, 9] } else { &[3, 6, 9, 12, 15] };
     for (id, title, base, k_d) in [
         (
@@ -316,7 +317,10 @@ fn fleet_sizes(p: &mut Plan, everyone: &[Who], quick: bool) -> Result<(), String
             let mut c = preset(base, quick)?;
             c.world.fleet = [n / 3; 3];
             c.observation.k_d = k_d;
-            c.validate().map_err(|e| format!("{id}: {e}"))?;
+            c.validate().map_err(|source| CommandError::Figure {
+                figure: id.to_string(),
+                source,
+            })?;
             p.point(f, everyone, n as f64, &format!("{id}-n{n}"), &c);
         }
     }
@@ -325,7 +329,7 @@ fn fleet_sizes(p: &mut Plan, everyone: &[Who], quick: bool) -> Result<(), String
 
 /// Fig. 12: fleet reward against the share of depots observed; 15
 /// vehicles, 15 depots, 12 clients.
-fn observability(p: &mut Plan, everyone: &[Who], quick: bool) -> Result<(), String> {
+fn observability(p: &mut Plan, everyone: &[Who], quick: bool) -> Result<(), CommandError> {
     let kds: &[u32] = if quick {
         &[3, 15]
     } else {
@@ -341,7 +345,10 @@ fn observability(p: &mut Plan, everyone: &[Who], quick: bool) -> Result<(), Stri
         let mut c = preset("table1-row4", quick)?;
         c.world.fleet = [5, 5, 5];
         c.observation.k_d = k;
-        c.validate().map_err(|e| format!("fig12: {e}"))?;
+        c.validate().map_err(|source| CommandError::Figure {
+            figure: "fig12".into(),
+            source,
+        })?;
         p.point(
             f,
             everyone,
@@ -380,16 +387,14 @@ fn command(job: &Job, episodes: u64, out: &Path, quick: bool) -> String {
     )
 }
 
-fn evaluate(job: &Job, episodes: u64) -> Result<EvalReport, String> {
+fn evaluate(job: &Job, episodes: u64) -> Result<EvalReport, CommandError> {
     let name = PolicyName::from_name(&job.who.policy).expect("a registered policy");
-    let mut controller = name
-        .controller(
-            job.who.weights.as_deref(),
-            "cpu",
-            0,
-            policy::ActionRule::Sample,
-        )
-        .map_err(|e| e.to_string())?;
+    let mut controller = name.controller(
+        job.who.weights.as_deref(),
+        "cpu",
+        0,
+        policy::ActionRule::Sample,
+    )?;
     Ok(policy::in_small_pool(|| {
         world::evaluate_with(
             &job.config,
@@ -402,24 +407,22 @@ fn evaluate(job: &Job, episodes: u64) -> Result<EvalReport, String> {
     }))
 }
 
-pub fn run(o: &Options, bar: &ProgressBar) -> Result<PathBuf, String> {
+pub fn run(o: &Options, bar: &ProgressBar) -> Result<PathBuf, CommandError> {
     let (mut figures, jobs) = plan(o)?;
     let episodes = figures[0].episodes;
     let configs = o.out.join("configs");
-    std::fs::create_dir_all(&configs)
-        .map_err(|e| format!("creating {}: {e}", configs.display()))?;
+    std::fs::create_dir_all(&configs).map_err(crate::error::io("creating", &configs))?;
     // Written afresh (an earlier run's, say a --quick one's, would make
     // the commands name other worlds), each once.
     let mut written = std::collections::HashSet::new();
     for job in jobs.iter().filter(|j| written.insert(j.world.clone())) {
         let path = configs.join(format!("{}.toml", job.world));
-        std::fs::write(&path, job.config.to_toml())
-            .map_err(|e| format!("writing {}: {e}", path.display()))?;
+        std::fs::write(&path, job.config.to_toml()).map_err(crate::error::io("writing", &path))?;
     }
     bar.set_length(jobs.len() as u64);
     // Jobs taken in turn by `threads` workers; results land by index.
     let next = std::sync::atomic::AtomicUsize::new(0);
-    let results: Vec<std::sync::Mutex<Option<Result<EvalReport, String>>>> =
+    let results: Vec<std::sync::Mutex<Option<Result<EvalReport, CommandError>>>> =
         jobs.iter().map(|_| std::sync::Mutex::new(None)).collect();
     std::thread::scope(|s| {
         for _ in 0..o.threads.max(1) {
@@ -459,13 +462,10 @@ fn ms(m: &world::MeanStd) -> String {
     format!("{:.1} ± {:.1}", m.mean, m.std)
 }
 
-fn write_report(o: &Options, figures: &[Figure]) -> Result<PathBuf, String> {
+fn write_report(o: &Options, figures: &[Figure]) -> Result<PathBuf, CommandError> {
     let json = o.out.join("figures.json");
-    std::fs::write(
-        &json,
-        serde_json::to_string_pretty(&figures).map_err(|e| e.to_string())?,
-    )
-    .map_err(|e| format!("writing {}: {e}", json.display()))?;
+    std::fs::write(&json, serde_json::to_string_pretty(&figures)?)
+        .map_err(crate::error::io("writing", &json))?;
     let mut md = String::new();
     let episodes = figures[0].episodes;
     let _ = writeln!(md, "# skyfleet reproduces the paper\n");
@@ -522,7 +522,7 @@ fn write_report(o: &Options, figures: &[Figure]) -> Result<PathBuf, String> {
         );
     }
     let path = o.out.join("report.md");
-    std::fs::write(&path, md).map_err(|e| format!("writing {}: {e}", path.display()))?;
+    std::fs::write(&path, md).map_err(crate::error::io("writing", &path))?;
     Ok(path)
 }
 
@@ -602,7 +602,7 @@ fn points_table(md: &mut String, f: &Figure) {
 type Metric = fn(&EvalReport) -> &world::MeanStd;
 
 /// Two panels: fleet reward and fulfilment, mean ± std, bars or lines.
-fn plot(path: &Path, f: &Figure) -> Result<(), String> {
+fn plot(path: &Path, f: &Figure) -> Result<(), CommandError> {
     crate::curve::register_font()?;
     let err = |e: &dyn std::fmt::Display| format!("plotting {}: {e}", path.display());
     let root = BitMapBackend::new(path, (1100, 480)).into_drawing_area();

@@ -44,8 +44,8 @@ pub enum RolloutError {
     NoBinary(PathBuf),
     #[error("run id `{0}` must be 1 to 32 characters of [A-Za-z0-9_-]")]
     RunId(String),
-    #[error("{0}")]
-    Token(String),
+    #[error(transparent)]
+    Token(#[from] shm_schemas::run::TokenError),
     #[error("starting {who}: {source}")]
     Spawn { who: String, source: std::io::Error },
     #[error(transparent)]
@@ -72,13 +72,6 @@ pub enum RolloutError {
         silent.as_secs_f64()
     )]
     DaemonSilent { pid: u32, silent: Duration },
-}
-
-/// The binaries report errors as sentences.
-impl From<RolloutError> for String {
-    fn from(e: RolloutError) -> String {
-        e.to_string()
-    }
 }
 
 /// Where env-daemon and agent-worker are: `SKYFLEET_BIN_DIR`, else beside this executable.
@@ -199,7 +192,7 @@ pub fn run(r: &Rollout, bar: &ProgressBar) -> Result<DaemonResult, RolloutError>
     // This user's private iceoryx2 exists before any agent looks for it.
     transport::config()?;
     // Only the agents started here may greet the daemon (docs/protocol.md).
-    let token = shm_schemas::run::fresh_run_token().map_err(RolloutError::Token)?;
+    let token = shm_schemas::run::fresh_run_token()?;
     let _ = ctrlc::set_handler(|| INTERRUPTED.store(true, Ordering::SeqCst));
     let mut daemon_cmd = Command::new(binary("env-daemon")?);
     daemon_cmd

@@ -6,6 +6,7 @@
 //! loop is the learner binary's (`learner::trainer`): the same command
 //! gives the same metrics rows and final weights either way.
 
+use crate::error::CommandError;
 use crate::train::Training;
 use env_daemon::checkpoint::CheckpointPlan;
 use env_daemon::serial::SerialWorlds;
@@ -60,10 +61,13 @@ impl Windows for SerialSource {
 }
 
 /// Trains as [`crate::train::run`] does, in this process.
-pub fn run(t: &Training, mut on_progress: impl FnMut(&MetricsRow)) -> Result<Outcome, String> {
+pub fn run(
+    t: &Training,
+    mut on_progress: impl FnMut(&MetricsRow),
+) -> Result<Outcome, CommandError> {
     let arch = t.arch;
     let config = match &t.train_config {
-        Some(p) => learner::TrainConfig::from_file(p).map_err(|e| e.to_string())?,
+        Some(p) => learner::TrainConfig::from_file(p)?,
         None => learner::TrainConfig::default(),
     };
     let dir = t.out.join("checkpoints");
@@ -75,11 +79,10 @@ pub fn run(t: &Training, mut on_progress: impl FnMut(&MetricsRow)) -> Result<Out
         });
     }
     if let Some(v) = t.resume {
-        let from =
-            env_daemon::checkpoint::load(&dir, v, t.envs, &t.world).map_err(|e| e.to_string())?;
-        worlds.resume(&t.world, &from).map_err(|e| e.to_string())?;
+        let from = env_daemon::checkpoint::load(&dir, v, t.envs, &t.world)?;
+        worlds.resume(&t.world, &from)?;
     }
-    let acting = policy::NetPolicy::new(arch, None, policy::cpu(), 0).map_err(|e| e.to_string())?;
+    let acting = policy::NetPolicy::new(arch, None, policy::cpu(), 0)?;
     let settings = Settings {
         policy: arch,
         device: t.device.clone(),
@@ -95,5 +98,5 @@ pub fn run(t: &Training, mut on_progress: impl FnMut(&MetricsRow)) -> Result<Out
         on_progress(row);
         Ok(())
     })
-    .map_err(|e| e.to_string())
+    .map_err(CommandError::from)
 }

@@ -2,6 +2,7 @@
 //! per shard and the learner as separate processes, shows the learner's
 //! progress, and leaves no process and no shared memory behind.
 
+use crate::error::CommandError;
 use crate::rollout::{
     HeartbeatWatch, INTERRUPTED, binary, describe, end_run, first_failed, fresh_run_id,
 };
@@ -78,52 +79,94 @@ const RUN_FILES: [&str; 11] = [
 /// checkpoints, so a later `--resume` cannot mix two runs; its weights,
 /// metrics and event files, so none is taken for this run's). Nothing else
 /// in the folder is touched.
-pub fn fresh_out(out: &Path, launch: &Launch) -> Result<(), String> {
+pub fn fresh_out(out: &Path, launch: &Launch) -> Result<(), CommandError> {
     let checkpoints = out.join("checkpoints");
     if checkpoints.exists() {
         std::fs::remove_dir_all(&checkpoints)
-            .map_err(|e| format!("removing {}: {e}", checkpoints.display()))?;
+            .map_err(crate::error::io("removing", &checkpoints))?;
     }
     if let Ok(entries) = std::fs::read_dir(out) {
         for e in entries.flatten() {
             let name = e.file_name().to_string_lossy().into_owned();
             if RUN_FILES.contains(&name.as_str()) || name.starts_with("events.out.tfevents.") {
-                std::fs::remove_file(e.path())
-                    .map_err(|err| format!("removing {}: {err}", e.path().display()))?;
+                std::fs::remove_file(e.path()).map_err(crate::error::io("removing", &e.path()))?;
             }
         }
     }
-    std::fs::create_dir_all(out).map_err(|e| format!("creating {}: {e}", out.display()))?;
+    std::fs::create_dir_all(out).map_err(crate::error::io("creating", out))?;
     std::fs::write(
         out.join(LAUNCH),
         serde_json::to_string_pretty(launch).expect("a launch serialises"),
     )
-    .map_err(|e| format!("writing {}: {e}", out.join(LAUNCH).display()))
+    .map_err(crate::error::io("writing", &out.join(LAUNCH)))
+}
+
+/// Why a training run could not start, resume or end well (the launcher's
+/// own causes; a process's start and the transport are `RolloutError`s).
+#[derive(Debug, thiserror::Error)]
+pub enum TrainRunError {
+    #[error("--resume: {}: {source}; is {} a training run's folder?", path.display(), out.display())]
+    NotARun {
+        out: PathBuf,
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error(
+        "--resume: {flag} differs from the interrupted run's ({}); resume with the same settings",
+        path.display()
+    )]
+    Differs { flag: String, path: PathBuf },
+    #[error("--resume: no whole checkpoint in {}", .0.display())]
+    NoCheckpoint(PathBuf),
+    #[error("interrupted; the run was stopped (its last checkpoint is kept)")]
+    Interrupted,
+    #[error("the learner (pid {pid}) stopped with {status}; the run was stopped")]
+    LearnerFailed { pid: u32, status: String },
+    #[error("the learner ended without a result")]
+    NoResult,
+    #[error("{who} stopped with {status} after the last update")]
+    FailedAtEnd { who: String, status: String },
+    #[error("{who} (pid {pid}) stopped with {status} during training; the run was stopped")]
+    Failed {
+        who: String,
+        pid: u32,
+        status: String,
+    },
+    #[error(
+        "the learner (pid {pid}) has been stopped (SIGSTOP or a debugger) for {:.1} s: hung; the run was stopped",
+        .stopped.as_secs_f64()
+    )]
+    LearnerStopped { pid: u32, stopped: Duration },
+    #[error(
+        "the learner (pid {pid}) showed no sign of life for {:.0} s (--learner-timeout-s): hung; the run was stopped",
+        .quiet.as_secs_f64()
+    )]
+    LearnerSilent { pid: u32, quiet: Duration },
 }
 
 /// A file of the interrupted run in `out`, for `--resume`: its path and text.
-fn run_file(out: &Path, name: &str) -> Result<(std::path::PathBuf, String), String> {
+fn run_file(out: &Path, name: &str) -> Result<(std::path::PathBuf, String), CommandError> {
     let path = out.join(name);
-    let text = std::fs::read_to_string(&path).map_err(|e| {
-        format!(
-            "--resume: {}: {e}; is {} a training run's folder?",
-            path.display(),
-            out.display()
-        )
+    let text = std::fs::read_to_string(&path).map_err(|source| TrainRunError::NotARun {
+        out: out.to_path_buf(),
+        path: path.clone(),
+        source,
     })?;
     Ok((path, text))
 }
 
 /// Refuses a resume whose settings files would differ from the interrupted
 /// run's: (flag, file in `out`, what this command resolves it to).
-pub fn same_files(out: &Path, files: &[(&str, &str, String)]) -> Result<(), String> {
+pub fn same_files(out: &Path, files: &[(&str, &str, String)]) -> Result<(), CommandError> {
     for (flag, name, now) in files {
         let (path, before) = run_file(out, name)?;
         if &before != now {
-            return Err(format!(
-                "--resume: {flag} differs from the interrupted run's ({}); resume with the same settings",
-                path.display()
-            ));
+            return Err(TrainRunError::Differs {
+                flag: flag.to_string(),
+                path,
+            }
+            .into());
         }
     }
     Ok(())
@@ -131,10 +174,10 @@ pub fn same_files(out: &Path, files: &[(&str, &str, String)]) -> Result<(), Stri
 
 /// The newest whole checkpoint of the run in `out` (the learner's state and
 /// every world's), after checking that `launch` is that run's.
-pub fn resume_point(out: &Path, launch: &Launch) -> Result<u64, String> {
+pub fn resume_point(out: &Path, launch: &Launch) -> Result<u64, CommandError> {
     let (path, text) = run_file(out, LAUNCH)?;
     let before: Launch = serde_json::from_str(&text)
-        .map_err(|e| format!("--resume: {} is not a launch record: {e}", path.display()))?;
+        .map_err(crate::error::parse(&path, "not a launch record (--resume)"))?;
     let differs = [
         ("--policy", before.policy != launch.policy),
         ("--preset/--world", before.world_args != launch.world_args),
@@ -143,10 +186,11 @@ pub fn resume_point(out: &Path, launch: &Launch) -> Result<u64, String> {
         ("--init-seed", before.init_seed != launch.init_seed),
     ];
     if let Some((flag, _)) = differs.iter().find(|(_, d)| *d) {
-        return Err(format!(
-            "--resume: {flag} differs from the interrupted run's ({}); resume with the same settings",
-            path.display()
-        ));
+        return Err(TrainRunError::Differs {
+            flag: flag.to_string(),
+            path,
+        }
+        .into());
     }
     // The learner writes its state last, after the daemon wrote the worlds;
     // a folder with it but not every world is a run that ended there.
@@ -158,7 +202,7 @@ pub fn resume_point(out: &Path, launch: &Launch) -> Result<u64, String> {
             (0..launch.envs)
                 .all(|w| shm_schemas::training::checkpoint_world_file(&dir, v, w).is_file())
         })
-        .ok_or_else(|| format!("--resume: no whole checkpoint in {}", dir.display()))
+        .ok_or_else(|| TrainRunError::NoCheckpoint(dir.clone()).into())
 }
 
 /// A line of the learner's stdout, as the launcher reads it.
@@ -169,15 +213,24 @@ pub enum LearnerLine {
     Alive,
 }
 
-fn spawn(cmd: &mut Command, name: &str) -> Result<Child, String> {
+fn spawn(cmd: &mut Command, name: &str) -> Result<Child, CommandError> {
     crate::rollout::dies_with_launcher(cmd)
         .stdin(Stdio::null())
         .spawn()
-        .map_err(|e| format!("starting {name}: {e}"))
+        .map_err(|source| {
+            crate::rollout::RolloutError::Spawn {
+                who: name.to_string(),
+                source,
+            }
+            .into()
+        })
 }
 
 /// Runs the training; returns the learner's result object.
-pub fn run(t: &Training, mut on_progress: impl FnMut(&MetricsRow)) -> Result<Outcome, String> {
+pub fn run(
+    t: &Training,
+    mut on_progress: impl FnMut(&MetricsRow),
+) -> Result<Outcome, CommandError> {
     let run_id = fresh_run_id();
     // This user's private iceoryx2 exists before any agent looks for it.
     shm_schemas::transport::config()?;
@@ -213,7 +266,7 @@ pub fn run(t: &Training, mut on_progress: impl FnMut(&MetricsRow)) -> Result<Out
         daemon.args(["--resume-version", &v.to_string()]);
     }
     children.push(("env-daemon".into(), spawn(&mut daemon, "env-daemon")?));
-    let started = (|| -> Result<mpsc::Receiver<LearnerLine>, String> {
+    let started = (|| -> Result<mpsc::Receiver<LearnerLine>, CommandError> {
         let worker = binary("agent-worker")?;
         for shard in 0..t.workers {
             let mut c = Command::new(&worker);
@@ -305,7 +358,7 @@ fn supervise(
     on_progress: &mut impl FnMut(&MetricsRow),
     run_id: &str,
     mut learner_watch: LearnerWatch,
-) -> Result<Outcome, String> {
+) -> Result<Outcome, CommandError> {
     let learner = children.len() - 1;
     let mut watch = HeartbeatWatch::new(run_id)?;
     let mut result = None;
@@ -319,7 +372,7 @@ fn supervise(
             }
         }
         if INTERRUPTED.load(Ordering::SeqCst) {
-            return Err("interrupted; the run was stopped (its last checkpoint is kept)".into());
+            return Err(TrainRunError::Interrupted.into());
         }
         // The learner's end decides; before it, any other exit is a failure.
         if let Ok(Some(status)) = children[learner].1.try_wait() {
@@ -335,13 +388,13 @@ fn supervise(
                 }
             }
             if !status.success() {
-                return Err(format!(
-                    "the learner (pid {}) stopped with {}; the run was stopped",
-                    children[learner].1.id(),
-                    describe(status)
-                ));
+                return Err(TrainRunError::LearnerFailed {
+                    pid: children[learner].1.id(),
+                    status: describe(status),
+                }
+                .into());
             }
-            let result = result.ok_or("the learner ended without a result")?;
+            let result = result.ok_or(TrainRunError::NoResult)?;
             // The daemon and the agents end on the learner's last version.
             let t0 = Instant::now();
             while t0.elapsed() < Duration::from_millis(run::END_GRACE_MS)
@@ -352,9 +405,7 @@ fn supervise(
                 std::thread::sleep(Duration::from_millis(10));
             }
             if let Some((name, _, status)) = first_failed(&mut children[..learner]) {
-                return Err(format!(
-                    "{name} stopped with {status} after the last update"
-                ));
+                return Err(TrainRunError::FailedAtEnd { who: name, status }.into());
             }
             return Ok(result);
         }
@@ -362,9 +413,12 @@ fn supervise(
         // maybe before the learner has written its result; a failure is a
         // failure at once.
         if let Some((name, pid, status)) = first_failed(&mut children[..learner]) {
-            return Err(format!(
-                "{name} (pid {pid}) stopped with {status} during training; the run was stopped"
-            ));
+            return Err(TrainRunError::Failed {
+                who: name,
+                pid,
+                status,
+            }
+            .into());
         }
         if matches!(children[0].1.try_wait(), Ok(None)) {
             watch.check(children[0].1.id())?;
@@ -411,7 +465,7 @@ impl LearnerWatch {
     }
 
     /// Looks (every [`run::LOOK_MS`], as every watcher of a run) at the learner `pid`.
-    fn check(&mut self, pid: u32) -> Result<(), String> {
+    fn check(&mut self, pid: u32) -> Result<(), CommandError> {
         let now = Instant::now();
         if now - self.last_look < Duration::from_millis(run::LOOK_MS) {
             return Ok(());
@@ -420,17 +474,15 @@ impl LearnerWatch {
         let stopped = shm_schemas::transport::process_stopped(pid);
         let stopped_for = self.stopped.look(now, !stopped);
         if stopped && stopped_for >= self.stall {
-            return Err(format!(
-                "the learner (pid {pid}) has been stopped (SIGSTOP or a debugger) for {:.1} s: hung; the run was stopped",
-                stopped_for.as_secs_f64()
-            ));
+            return Err(TrainRunError::LearnerStopped {
+                pid,
+                stopped: stopped_for,
+            }
+            .into());
         }
         let quiet = self.quiet.look(now, std::mem::take(&mut self.spoke));
         if quiet >= self.timeout {
-            return Err(format!(
-                "the learner (pid {pid}) showed no sign of life for {:.0} s (--learner-timeout-s): hung; the run was stopped",
-                quiet.as_secs_f64()
-            ));
+            return Err(TrainRunError::LearnerSilent { pid, quiet }.into());
         }
         Ok(())
     }

@@ -14,6 +14,38 @@ use shm_schemas::{ActionRecord, LAYOUT_HASH, ObsReader, SCHEMA_VERSION};
 use std::time::{Duration, Instant};
 use world::{ActionChoice, decision_key};
 
+/// Why an agent-worker stopped serving its shard.
+#[derive(Debug, thiserror::Error)]
+pub enum WorkerError {
+    /// The policy named cannot be made (unknown device, weights that do not load, ...).
+    #[error(transparent)]
+    Policy(#[from] policy::registry::PolicyError),
+    #[error(transparent)]
+    Transport(#[from] transport::TransportError),
+    /// The daemon went away or fell silent while the agent waited for work.
+    #[error("{0}; exiting")]
+    DaemonLost(#[source] transport::TransportError),
+    #[error("refused to join run {run_id}: {why}")]
+    Schema { run_id: String, why: String },
+    #[error("run {run_id} trains a network, but this agent plays `{policy}`")]
+    NotANetwork { run_id: String, policy: String },
+    #[error("shard {shard} does not exist: the run has {shards} shards")]
+    NoShard { shard: u32, shards: u32 },
+    #[error("the learner's weights: {0}")]
+    Weights(#[from] shm_schemas::training::WeightsMessageError),
+    #[error(transparent)]
+    Load(#[from] policy::weights::FlatError),
+    #[error("observations ask for policy version {wanted}, the learner is at {at}")]
+    VersionAhead { wanted: u64, at: u64 },
+    #[error("the learner is gone while version {wanted} was awaited")]
+    LearnerGone { wanted: u64 },
+    #[error("policy version {wanted} did not come within {} s", .waited.as_secs())]
+    VersionLate { wanted: u64, waited: Duration },
+    /// A wrapping agent's own hook failed ([`Tamper::greeted`]).
+    #[error("{0}")]
+    Hook(#[source] Box<dyn std::error::Error + Send + Sync>),
+}
+
 /// Which shard of which run, and the policy that plays it.
 #[derive(clap::Args, Clone, Debug)]
 pub struct WorkerArgs {
@@ -36,7 +68,10 @@ pub trait Tamper {
     /// The hello, before it is sent.
     fn hello(&mut self, _hello: &mut Hello) {}
     /// Called once the hello is out, before the first observation is read.
-    fn greeted(&mut self, _node: &Node<transport::Ipc>) -> Result<(), String> {
+    fn greeted(
+        &mut self,
+        _node: &Node<transport::Ipc>,
+    ) -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
         Ok(())
     }
     /// A batch of actions, before it is sent.
@@ -57,12 +92,11 @@ enum Acting {
 }
 
 impl Acting {
-    fn new(args: &WorkerArgs) -> Result<Acting, String> {
-        let acting = match args.policy.architecture() {
-            Some(arch) => args.net.network(arch).map(Acting::Net),
-            None => args.net.posg(args.policy).map(Acting::Fixed),
-        };
-        acting.map_err(|e| e.to_string())
+    fn new(args: &WorkerArgs) -> Result<Acting, WorkerError> {
+        Ok(match args.policy.architecture() {
+            Some(arch) => Acting::Net(args.net.network(arch)?),
+            None => Acting::Fixed(args.net.posg(args.policy)?),
+        })
     }
     fn policy(&mut self) -> &mut dyn world::Policy {
         match self {
@@ -82,7 +116,7 @@ struct WeightsFollower {
 }
 
 impl WeightsFollower {
-    fn open(node: &Node<transport::Ipc>, run_id: &str) -> Result<WeightsFollower, String> {
+    fn open(node: &Node<transport::Ipc>, run_id: &str) -> Result<WeightsFollower, WorkerError> {
         let learner = [run::learner_node(run_id)];
         let service = transport::open_bytes_waiting(
             node,
@@ -108,7 +142,7 @@ impl WeightsFollower {
         node: &Node<transport::Ipc>,
         net: &mut policy::NetPolicy,
         wanted: u64,
-    ) -> Result<(), String> {
+    ) -> Result<(), WorkerError> {
         let t0 = Instant::now();
         let mut last_look = Instant::now();
         while self.version != Some(wanted) {
@@ -117,16 +151,15 @@ impl WeightsFollower {
                 .receive()
                 .map_err(transport::ctx("receiving weights"))?
             {
-                let (h, flat) = shm_schemas::training::decode_weights(sample.payload())
-                    .map_err(|e| format!("the learner's weights: {e}"))?;
+                let (h, flat) = shm_schemas::training::decode_weights(sample.payload())?;
                 if h.version > wanted {
-                    return Err(format!(
-                        "observations ask for policy version {wanted}, the learner is at {}",
-                        h.version
-                    ));
+                    return Err(WorkerError::VersionAhead {
+                        wanted,
+                        at: h.version,
+                    });
                 }
                 if h.version == wanted {
-                    net.load_flat(h.arch, &flat).map_err(|e| e.to_string())?;
+                    net.load_flat(h.arch, &flat)?;
                     self.version = Some(wanted);
                 }
                 continue;
@@ -134,17 +167,12 @@ impl WeightsFollower {
             if last_look.elapsed() > Duration::from_millis(run::LOOK_MS) {
                 last_look = Instant::now();
                 if transport::liveness(&self.learner)[0] != Liveness::Alive {
-                    return Err(format!(
-                        "the learner is gone while version {wanted} was awaited"
-                    ));
+                    return Err(WorkerError::LearnerGone { wanted });
                 }
             }
             let waited = Duration::from_millis(run::VERSION_WAIT_MS);
             if t0.elapsed() > waited {
-                return Err(format!(
-                    "policy version {wanted} did not come within {} s",
-                    waited.as_secs()
-                ));
+                return Err(WorkerError::VersionLate { wanted, waited });
             }
             transport::pause(node, Duration::from_micros(200))?;
         }
@@ -170,7 +198,11 @@ struct ShardPorts {
 }
 
 impl ShardPorts {
-    fn open(node: &Node<transport::Ipc>, run_id: &str, shard: u32) -> Result<ShardPorts, String> {
+    fn open(
+        node: &Node<transport::Ipc>,
+        run_id: &str,
+        shard: u32,
+    ) -> Result<ShardPorts, WorkerError> {
         let obs = transport::open_words(node, &run::obs_service(run_id, shard))?;
         let actions = transport::open_words(node, &run::actions_service(run_id, shard))?;
         let obs_ready = transport::open_event(node, &run::obs_ready_event(run_id, shard))?;
@@ -205,7 +237,7 @@ impl ShardPorts {
     }
 
     /// One batch of action records, and the event that says so.
-    fn send(&self, records: &[ActionRecord]) -> Result<(), String> {
+    fn send(&self, records: &[ActionRecord]) -> Result<(), WorkerError> {
         let words: &[u64] = bytemuck::cast_slice(records);
         let sample = self
             .publisher
@@ -226,7 +258,7 @@ fn join(
     args: &WorkerArgs,
     node: &Node<transport::Ipc>,
     acting: &Acting,
-) -> Result<(RunMeta, Option<WeightsFollower>), String> {
+) -> Result<(RunMeta, Option<WeightsFollower>), WorkerError> {
     let meta = transport::read_meta(
         node,
         &args.run_id,
@@ -234,10 +266,10 @@ fn join(
     )?;
     let follower = if meta.trains {
         if !matches!(acting, Acting::Net(_)) {
-            return Err(format!(
-                "run {} trains a network, but this agent plays `{}`",
-                meta.run_id, args.policy
-            ));
+            return Err(WorkerError::NotANetwork {
+                run_id: meta.run_id,
+                policy: args.policy.to_string(),
+            });
         }
         Some(WeightsFollower::open(node, &args.run_id)?)
     } else {
@@ -249,20 +281,23 @@ fn join(
         meta.schema_version,
         meta.layout_hash,
     ) {
-        return Err(format!("refused to join run {}: {why}", meta.run_id));
+        return Err(WorkerError::Schema {
+            run_id: meta.run_id,
+            why,
+        });
     }
     if args.shard >= meta.shards {
-        return Err(format!(
-            "shard {} does not exist: the run has {} shards",
-            args.shard, meta.shards
-        ));
+        return Err(WorkerError::NoShard {
+            shard: args.shard,
+            shards: meta.shards,
+        });
     }
     Ok((meta, follower))
 }
 
 /// Plays `args.shard` of run `args.run_id` until the daemon says stop;
 /// returns the decisions answered.
-pub fn serve(args: &WorkerArgs, tamper: &mut impl Tamper) -> Result<u64, String> {
+pub fn serve(args: &WorkerArgs, tamper: &mut impl Tamper) -> Result<u64, WorkerError> {
     let mut acting = Acting::new(args)?;
     let node = transport::node(&run::agent_node(&args.run_id, args.shard))?;
     let (meta, mut follower) = join(args, &node, &acting)?;
@@ -273,7 +308,7 @@ pub fn serve(args: &WorkerArgs, tamper: &mut impl Tamper) -> Result<u64, String>
     let mut hello = Hello::new(&args.run_id, args.shard, &agent);
     tamper.hello(&mut hello);
     let _hello = transport::send_hello(&node, &hello)?;
-    tamper.greeted(&node)?;
+    tamper.greeted(&node).map_err(WorkerError::Hook)?;
 
     let mut daemon = transport::DaemonWatch::open(&node, &args.run_id)?;
     let mut decisions = 0u64;
@@ -305,7 +340,7 @@ pub fn serve(args: &WorkerArgs, tamper: &mut impl Tamper) -> Result<u64, String>
         if samples.is_empty() {
             daemon
                 .check(&ports.listener, &mut stop)
-                .map_err(|e| format!("{e}; exiting"))?;
+                .map_err(WorkerError::DaemonLost)?;
             continue;
         }
         let mut readers = Vec::with_capacity(samples.len());

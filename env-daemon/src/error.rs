@@ -59,9 +59,20 @@ pub enum DaemonError {
     /// The learner died, or broke the weights protocol.
     #[error("the learner {0}")]
     Learner(String),
-    /// A world refused what it was given.
-    #[error("world {world}: {why}")]
-    World { world: u32, why: String },
+    /// A world refused the decisions it was given.
+    #[error("world {world}: {source}")]
+    World {
+        world: u32,
+        #[source]
+        source: world::world::DecisionError,
+    },
+    /// A world refused the state a checkpoint holds for it.
+    #[error("world {world}: {source}")]
+    WorldState {
+        world: u32,
+        #[source]
+        source: world::RestoreError,
+    },
     /// An observation block could not be written.
     #[error("{0}")]
     Observation(#[from] shm_schemas::SchemaError),
@@ -126,11 +137,4 @@ pub enum DaemonError {
     },
     #[error("a daemon thread did not end after the run stopped")]
     ThreadsHung,
-}
-
-/// The binaries report errors as sentences.
-impl From<DaemonError> for String {
-    fn from(e: DaemonError) -> String {
-        e.to_string()
-    }
 }

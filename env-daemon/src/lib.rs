@@ -208,6 +208,9 @@ pub const NO_WINDOW: u64 = u64::MAX;
 /// every pass of its loop (which waits 20 ms at most for actions), and
 /// its waits inside sends and its file writes beat as they go.
 pub const THREAD_STUCK: Duration = Duration::from_millis(run::DAEMON_SILENCE_MS);
+/// What a thread found stuck once gets to end after the stop, before the
+/// daemon exits without it.
+pub const STUCK_AGAIN: Duration = Duration::from_millis(500);
 
 impl SharedRun {
     pub fn new(threads: usize) -> SharedRun {
@@ -354,7 +357,7 @@ pub fn run(plan: &RunPlan, mut progress: impl FnMut(u64)) -> Result<RunResult, D
         // for it for ever: the daemon says why and exits, and the next run
         // removes what it leaves. One already found stuck gets no more time.
         let patience = match &conducted {
-            Err(DaemonError::ThreadStuck { .. }) => Duration::from_millis(500),
+            Err(DaemonError::ThreadStuck { .. }) => STUCK_AGAIN,
             _ => THREAD_STUCK,
         };
         if let Err(e) = conducted {

@@ -30,9 +30,16 @@ pub enum SerialError {
         #[source]
         source: world::world::DecisionError,
     },
+    /// A checkpoint holds no state for a world of the run.
+    #[error("world {world}: the checkpoint has no state for this world")]
+    NoState { world: u32 },
     /// A checkpoint's world could not be restored.
-    #[error("world {world}: the checkpoint: {why}")]
-    Restore { world: u32, why: String },
+    #[error("world {world}: the checkpoint: {source}")]
+    Restore {
+        world: u32,
+        #[source]
+        source: world::RestoreError,
+    },
     /// Writing the worlds' states beside the learner's checkpoint.
     #[error(transparent)]
     Checkpoint(#[from] crate::DaemonError),
@@ -106,12 +113,16 @@ impl SerialWorlds {
     /// deciders not yet answered).
     pub fn resume(&mut self, config: &world::Config, from: &Resumed) -> Result<(), SerialError> {
         for w in &mut self.worlds {
-            let restore = |why: String| SerialError::Restore { world: w.id, why };
             let state = from
                 .worlds
                 .get(&w.id)
-                .ok_or_else(|| restore("it has no state for this world".into()))?;
-            w.world = state.restore(config).map_err(|e| restore(e.to_string()))?;
+                .ok_or(SerialError::NoState { world: w.id })?;
+            w.world = state
+                .restore(config)
+                .map_err(|source| SerialError::Restore {
+                    world: w.id,
+                    source,
+                })?;
             w.episode = state.episode;
             w.played = state.played;
             w.deciders.clear();

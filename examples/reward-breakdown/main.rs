@@ -214,9 +214,20 @@ impl Seen {
     }
 }
 
-fn main() -> Result<(), String> {
+/// Errors as sentences (their Display), as the other binaries print them.
+fn main() -> std::process::ExitCode {
+    match run() {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("reward-breakdown: {e}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn run() -> Result<(), Box<dyn std::error::Error>> {
     let a = Args::parse();
-    let cfg = Config::preset(&a.preset).map_err(|e| e.to_string())?;
+    let cfg = Config::preset(&a.preset)?;
     let odla_as = match a.policy.as_str() {
         "odla-posg" => Some(false),
         "odla-masked" => Some(true),
@@ -227,9 +238,7 @@ fn main() -> Result<(), String> {
     } else {
         PolicyName::from_name(&a.policy).ok_or(format!("unknown policy {}", a.policy))?
     };
-    let mut controller = name
-        .controller(a.weights.as_deref(), "cpu", 0, a.actions)
-        .map_err(|e| e.to_string())?;
+    let mut controller = name.controller(a.weights.as_deref(), "cpu", 0, a.actions)?;
     if a.explore.is_some() && !matches!(controller, Controller::Posg(_)) {
         return Err("--explore probes a POSG policy, not a planner".into());
     }

@@ -11,11 +11,11 @@ use shm_schemas::{ActionRecord, LAYOUT_HASH, ObsReader, SCHEMA_VERSION};
 use std::time::Duration;
 
 /// The value after `name` (the launcher appends `--run-id R --shard S`).
-fn flag(name: &str) -> Result<String, String> {
+fn flag(name: &str) -> Result<String, Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().collect();
     let i = args.iter().position(|a| a == name);
     i.and_then(|i| args.get(i + 1).cloned())
-        .ok_or(format!("{name} VALUE missing"))
+        .ok_or_else(|| format!("{name} VALUE missing").into())
 }
 
 /// The random baseline: uniform over the depots the mask leaves open.
@@ -30,7 +30,18 @@ fn choose(obs: &ObsReader<'_>, seed: u64) -> u32 {
     open[world::keyed::index(key, open.len())] as u32
 }
 
-fn main() -> Result<(), String> {
+/// Errors as sentences (their Display), as the other binaries print them.
+fn main() -> std::process::ExitCode {
+    match run() {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("rust-agent: {e}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn run() -> Result<(), Box<dyn std::error::Error>> {
     let run_id = flag("--run-id")?;
     let shard: u32 = flag("--shard")?
         .parse()
@@ -40,7 +51,7 @@ fn main() -> Result<(), String> {
     let meta = transport::read_meta(&node, &run_id, Duration::from_millis(run::HELLO_TIMEOUT_MS))?;
     let (theirs, hash) = (meta.schema_version, meta.layout_hash);
     if let Some(why) = run::check_schema(SCHEMA_VERSION, LAYOUT_HASH, theirs, hash) {
-        return Err(format!("refused to join: {why}"));
+        return Err(format!("refused to join: {why}").into());
     }
     // 2. The shard's four services and their ports, then the hello.
     let obs = transport::open_words(&node, &run::obs_service(&run_id, shard))?;
@@ -66,8 +77,7 @@ fn main() -> Result<(), String> {
         transport::wait_events(&listener, Duration::from_millis(100), wake)?;
         let mut records = Vec::new();
         while let Some(sample) = sub.receive().map_err(e("obs"))? {
-            let obs = ObsReader::new(bytemuck::cast_slice(sample.payload()))
-                .map_err(|e| e.to_string())?;
+            let obs = ObsReader::new(bytemuck::cast_slice(sample.payload()))?;
             records.push(ActionRecord::answering(
                 obs.header(),
                 choose(&obs, meta.seed),

@@ -64,9 +64,24 @@ fn main() -> ExitCode {
     }
 }
 
-fn train(args: &Args) -> Result<(), String> {
+/// Why the learner binary stopped: the library's errors, passed through.
+#[derive(Debug, thiserror::Error)]
+enum LearnerError {
+    #[error(transparent)]
+    Config(#[from] learner::config::TrainConfigError),
+    #[error(transparent)]
+    Join(#[from] learner::source::SourceError),
+    #[error("the run has {0} depots; a graph holds at most {max}", max = u16::MAX)]
+    TooManyDepots(u32),
+    #[error(transparent)]
+    World(#[from] world::ConfigError),
+    #[error(transparent)]
+    Train(#[from] learner::trainer::TrainError),
+}
+
+fn train(args: &Args) -> Result<(), LearnerError> {
     let config = match &args.config {
-        Some(p) => TrainConfig::from_file(p).map_err(|e| e.to_string())?,
+        Some(p) => TrainConfig::from_file(p)?,
         None => TrainConfig::default(),
     };
     let settings = Settings {
@@ -81,25 +96,22 @@ fn train(args: &Args) -> Result<(), String> {
     };
     let n_params =
         policy::weights::count(&policy::PolicyNet::seeded(args.policy, &policy::cpu(), 0));
-    let mut source = Source::join(&args.run_id, n_params).map_err(|e| e.to_string())?;
+    let mut source = Source::join(&args.run_id, n_params)?;
     if source.meta.n_depots as usize > u16::MAX as usize {
-        return Err("too many depots".into());
+        return Err(LearnerError::TooManyDepots(source.meta.n_depots));
     }
-    let world = world::Config::from_toml(&source.meta.config_toml).map_err(|e| e.to_string())?;
+    let world = world::Config::from_toml(&source.meta.config_toml)?;
     let outcome = learner::trainer::train(&settings, &world, &mut source, |row| {
         let line = serde_json::to_string(row).expect("a row serialises");
         say(&format!("progress {line}"))
-    })
-    .map_err(|e| e.to_string())?;
+    })?;
     let text = serde_json::to_string(&outcome).expect("an outcome serialises");
-    say(&format!("result {text}"))
+    say(&format!("result {text}")).map_err(|e| learner::trainer::TrainError::Report(e).into())
 }
 
 /// A line for the launcher; an error, not a panic, once it is gone (its
 /// pipe closed: killed, the learner follows on its own SIGTERM).
-fn say(line: &str) -> Result<(), String> {
+fn say(line: &str) -> std::io::Result<()> {
     let mut out = std::io::stdout().lock();
-    writeln!(out, "{line}")
-        .and_then(|_| out.flush())
-        .map_err(|e| format!("the launcher is gone (stdout: {e})"))
+    writeln!(out, "{line}").and_then(|_| out.flush())
 }

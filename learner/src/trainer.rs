@@ -54,9 +54,10 @@ pub enum TrainError {
     /// Where the windows come from (the daemon gone, the run interrupted, ...).
     #[error("{0}")]
     Windows(#[source] Box<dyn std::error::Error + Send + Sync>),
-    /// The caller's `on_row` refused (the learner binary's launcher is gone).
-    #[error("{0}")]
-    Report(String),
+    /// The caller's `on_row` could not pass a row on (the learner
+    /// binary's launcher is gone: its stdout closed).
+    #[error("the launcher is gone (stdout: {0})")]
+    Report(#[source] std::io::Error),
 }
 
 impl TrainError {
@@ -152,7 +153,7 @@ pub fn train(
     s: &Settings,
     world: &world::Config,
     windows: &mut impl Windows,
-    mut on_row: impl FnMut(&MetricsRow) -> Result<(), String>,
+    mut on_row: impl FnMut(&MetricsRow) -> std::io::Result<()>,
 ) -> Result<Outcome, TrainError> {
     let device = policy::device(&s.device)?;
     let checkpoints = s.out.join("checkpoints");

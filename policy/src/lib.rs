@@ -85,11 +85,19 @@ pub enum WeightsError {
         source: std::io::Error,
     },
     /// Its trailer is missing or does not match its bytes.
-    #[error("weights file {path}: {why}")]
-    Damaged { path: String, why: String },
+    #[error("weights file {path}: {source}")]
+    Damaged {
+        path: String,
+        #[source]
+        source: record_file::TrailerError,
+    },
     /// It is whole but holds another network's parameters (or none burn reads).
-    #[error("weights file {path}: {why}")]
-    OtherNetwork { path: String, why: String },
+    #[error("weights file {path}: {source}")]
+    OtherNetwork {
+        path: String,
+        #[source]
+        source: RecordError,
+    },
     /// burn could not encode the network's record.
     #[error("weights file {path}: {why}")]
     Encode { path: String, why: String },
@@ -151,18 +159,41 @@ fn io(path: &Path) -> impl Fn(std::io::Error) -> WeightsError + '_ {
     }
 }
 
-fn damaged(path: &Path) -> impl Fn(String) -> WeightsError + '_ {
-    move |why| WeightsError::Damaged {
+fn damaged(path: &Path) -> impl Fn(record_file::TrailerError) -> WeightsError + '_ {
+    move |source| WeightsError::Damaged {
         path: shown(path),
-        why,
+        source,
     }
 }
 
-fn other_network(path: &Path) -> impl Fn(String) -> WeightsError + '_ {
-    move |why| WeightsError::OtherNetwork {
+fn other_network(path: &Path) -> impl Fn(RecordError) -> WeightsError + '_ {
+    move |source| WeightsError::OtherNetwork {
         path: shown(path),
-        why,
+        source,
     }
+}
+
+/// Why a whole record does not load into a network.
+#[derive(Debug, thiserror::Error)]
+pub enum RecordError {
+    /// burn cannot read the bytes as a record at all.
+    #[error("{0}")]
+    Decode(#[source] burn::store::RecordError),
+    #[error(
+        "holds {holds} tensors, but a {network} network has {expected}: it is not this network's"
+    )]
+    Count {
+        holds: usize,
+        network: &'static str,
+        expected: usize,
+    },
+    /// burn refuses a tensor (a shape or name of another network).
+    #[error("does not fit a {network} network: {source}")]
+    Fit {
+        network: &'static str,
+        #[source]
+        source: burn::store::RecordError,
+    },
 }
 
 /// Loads `path` into `net`, refusing a damaged file or one of another network.
@@ -173,19 +204,20 @@ pub fn load_weights(net: PolicyNet, path: &Path) -> Result<PolicyNet, WeightsErr
 }
 
 /// `net` with the parameters of burn's record bytes `record`.
-fn load_record(net: PolicyNet, record: &[u8]) -> Result<PolicyNet, String> {
+fn load_record(net: PolicyNet, record: &[u8]) -> Result<PolicyNet, RecordError> {
     let bytes = burn::tensor::Bytes::from_bytes_vec(record.to_vec());
-    let record = burn::store::ModuleRecord::from_bytes(bytes).map_err(|e| e.to_string())?;
+    let record = burn::store::ModuleRecord::from_bytes(bytes).map_err(RecordError::Decode)?;
     let expected = net.clone().into_record().len();
-    let name = net.architecture().name();
+    let network = net.architecture().name();
     if record.len() != expected {
-        return Err(format!(
-            "holds {} tensors, but a {name} network has {expected}: it is not this network's",
-            record.len(),
-        ));
+        return Err(RecordError::Count {
+            holds: record.len(),
+            network,
+            expected,
+        });
     }
     net.try_load_record(record.validate(true))
-        .map_err(|e| format!("does not fit a {name} network: {e}"))
+        .map_err(|source| RecordError::Fit { network, source })
 }
 
 /// Writes `net`'s weights, sealed (see [`record_file`]), whole or not at all.

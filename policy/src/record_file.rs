@@ -29,38 +29,46 @@ pub fn has_trailer(bytes: &[u8]) -> bool {
         .is_some_and(|at| bytes[at..].starts_with(&MAGIC))
 }
 
+/// Why a file's bytes hold no whole record.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum TrailerError {
+    #[error("is {len} bytes, shorter than a skyfleet weights file's trailer")]
+    Short { len: usize },
+    #[error(
+        "has no skyfleet trailer: truncated, or not written by skyfleet \
+         (an older skyfleet's file: `skyfleet seal-weights FILE`)"
+    )]
+    NoTrailer,
+    #[error("is of weights file format {found}, this build reads {FORMAT}")]
+    Format { found: u32 },
+    #[error("is damaged: its trailer says {said} bytes of weights, it holds {holds}")]
+    Length { said: u64, holds: usize },
+    #[error("is damaged: its checksum does not match its contents")]
+    Checksum,
+}
+
 /// The record inside a sealed file's bytes, or why there is none.
-pub fn open(bytes: &[u8]) -> Result<&[u8], String> {
+pub fn open(bytes: &[u8]) -> Result<&[u8], TrailerError> {
     let Some(split) = bytes.len().checked_sub(TRAILER) else {
-        return Err(format!(
-            "is {} bytes, shorter than a skyfleet weights file's trailer",
-            bytes.len()
-        ));
+        return Err(TrailerError::Short { len: bytes.len() });
     };
     let (record, trailer) = bytes.split_at(split);
     if trailer[..8] != MAGIC {
-        return Err(
-            "has no skyfleet trailer: truncated, or not written by skyfleet \
-                    (an older skyfleet's file: `skyfleet seal-weights FILE`)"
-                .into(),
-        );
+        return Err(TrailerError::NoTrailer);
     }
     let word = |at: usize| u32::from_le_bytes(trailer[at..at + 4].try_into().expect("4 bytes"));
     if word(8) != FORMAT {
-        return Err(format!(
-            "is of weights file format {}, this build reads {FORMAT}",
-            word(8)
-        ));
+        return Err(TrailerError::Format { found: word(8) });
     }
     let length = u64::from_le_bytes(trailer[16..24].try_into().expect("8 bytes"));
     if length != record.len() as u64 {
-        return Err(format!(
-            "is damaged: its trailer says {length} bytes of weights, it holds {}",
-            record.len()
-        ));
+        return Err(TrailerError::Length {
+            said: length,
+            holds: record.len(),
+        });
     }
     if crc32fast::hash(record) != word(12) {
-        return Err("is damaged: its checksum does not match its contents".into());
+        return Err(TrailerError::Checksum);
     }
     Ok(record)
 }
@@ -89,6 +97,10 @@ mod tests {
             bad[at] ^= 0x10;
             assert!(open(&bad).is_err(), "flip at {at}");
         }
-        assert!(open(&record).unwrap_err().contains("no skyfleet trailer"));
+        assert_eq!(open(&record).unwrap_err(), TrailerError::NoTrailer);
+        assert_eq!(
+            open(&sealed[..23]).unwrap_err(),
+            TrailerError::Short { len: 23 }
+        );
     }
 }

@@ -7,7 +7,7 @@
 use iceoryx2::prelude::*;
 use std::os::unix::fs::{DirBuilderExt, MetadataExt, PermissionsExt};
 use std::path::{Path as FsPath, PathBuf};
-use std::sync::LazyLock;
+use std::sync::{Arc, LazyLock};
 
 /// Overrides where the private directory is.
 pub const RUNTIME_DIR_ENV: &str = "SKYFLEET_RUNTIME_DIR";
@@ -15,6 +15,49 @@ pub const RUNTIME_DIR_ENV: &str = "SKYFLEET_RUNTIME_DIR";
 pub const PREFIX_FILE: &str = "iox2-prefix";
 /// Where the shared-memory files are (POSIX shm_open on Linux).
 pub const SHM_DIR: &str = "/dev/shm";
+
+/// Why this user's private iceoryx2 cannot be set up. Clone (the io
+/// errors shared) because the set-up is made once and asked for often.
+#[derive(Clone, Debug, thiserror::Error)]
+pub enum PrivateError {
+    /// A file operation failed: what was being done, on which path.
+    #[error("{what} {}: {source}", path.display())]
+    Io {
+        what: &'static str,
+        path: PathBuf,
+        #[source]
+        source: Arc<std::io::Error>,
+    },
+    #[error(
+        "{} is not a directory of uid {uid} (it belongs to uid {owner}): another user could \
+         read or block skyfleet's runs there; remove it, or set {RUNTIME_DIR_ENV} to a \
+         directory of your own",
+        dir.display()
+    )]
+    NotOurs { dir: PathBuf, uid: u32, owner: u32 },
+    #[error("{} holds `{text}`, not a prefix sf_<16 hex digits>_; remove it", file.display())]
+    BadPrefix { file: PathBuf, text: String },
+    /// A shared-memory file of our prefix that another user owns: planted.
+    #[error("{SHM_DIR}/{name} has this user's prefix but belongs to uid {owner}: refused")]
+    Planted { name: String, owner: u32 },
+    /// iceoryx2 refuses the root path or the prefix as a name.
+    #[error("{what} cannot be iceoryx2's {role}: {source:?}")]
+    Name {
+        what: String,
+        role: &'static str,
+        #[source]
+        source: SemanticStringError,
+    },
+}
+
+fn io(what: &'static str, path: &FsPath) -> impl FnOnce(std::io::Error) -> PrivateError {
+    let path = path.to_path_buf();
+    move |e| PrivateError::Io {
+        what,
+        path,
+        source: Arc::new(e),
+    }
+}
 
 /// The private directory: `$SKYFLEET_RUNTIME_DIR`, else
 /// `$XDG_RUNTIME_DIR/skyfleet`, else `/tmp/skyfleet-<uid>`.
@@ -35,66 +78,70 @@ pub fn euid() -> u32 {
 }
 
 /// This user's iceoryx2 config (root path and prefix), made once.
-pub fn config() -> Result<&'static Config, String> {
-    static CONFIG: LazyLock<Result<Config, String>> = LazyLock::new(make);
+pub fn config() -> Result<&'static Config, PrivateError> {
+    static CONFIG: LazyLock<Result<Config, PrivateError>> = LazyLock::new(make);
     CONFIG.as_ref().map_err(Clone::clone)
 }
 
 /// This user's shared-memory file prefix.
-pub fn prefix() -> Result<&'static str, String> {
-    static PREFIX: LazyLock<Result<String, String>> =
+pub fn prefix() -> Result<&'static str, PrivateError> {
+    static PREFIX: LazyLock<Result<String, PrivateError>> =
         LazyLock::new(|| prefix_in(&runtime_dir(euid())));
     PREFIX.as_deref().map_err(Clone::clone)
 }
 
-fn make() -> Result<Config, String> {
+fn make() -> Result<Config, PrivateError> {
     let prefix = prefix()?;
     let root = runtime_dir(euid()).join("iceoryx2");
     private_dir(&root)?;
     let mut config = Config::default();
     let root_text = format!("{}/", root.display());
-    let path = Path::new(root_text.as_bytes())
-        .map_err(|e| format!("{} cannot be iceoryx2's root: {e:?}", root.display()))?;
+    let path = Path::new(root_text.as_bytes()).map_err(|source| PrivateError::Name {
+        what: root.display().to_string(),
+        role: "root",
+        source,
+    })?;
     config.global.set_root_path(&path);
-    config.global.prefix = FileName::new(prefix.as_bytes())
-        .map_err(|e| format!("{prefix} cannot be a file prefix: {e:?}"))?;
+    config.global.prefix =
+        FileName::new(prefix.as_bytes()).map_err(|source| PrivateError::Name {
+            what: prefix.to_string(),
+            role: "file prefix",
+            source,
+        })?;
     Ok(config)
 }
 
 /// `dir` exists, is a directory (not a link), is ours, and only we may enter it.
-pub fn private_dir(dir: &FsPath) -> Result<(), String> {
+pub fn private_dir(dir: &FsPath) -> Result<(), PrivateError> {
     let uid = euid();
     if let Some(parent) = dir.parent()
         && !parent.exists()
     {
-        std::fs::create_dir_all(parent)
-            .map_err(|e| format!("creating {}: {e}", parent.display()))?;
+        std::fs::create_dir_all(parent).map_err(io("creating", parent))?;
     }
     match std::fs::DirBuilder::new().mode(0o700).create(dir) {
         Ok(()) => {}
         Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
-        Err(e) => return Err(format!("creating {}: {e}", dir.display())),
+        Err(e) => return Err(io("creating", dir)(e)),
     }
-    let m = std::fs::symlink_metadata(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    let m = std::fs::symlink_metadata(dir).map_err(io("looking at", dir))?;
     if !m.is_dir() || m.uid() != uid {
-        return Err(format!(
-            "{} is not a directory of uid {uid} (it belongs to uid {}): another user could \
-             read or block skyfleet's runs there; remove it, or set {RUNTIME_DIR_ENV} to a \
-             directory of your own",
-            dir.display(),
-            m.uid()
-        ));
+        return Err(PrivateError::NotOurs {
+            dir: dir.to_path_buf(),
+            uid,
+            owner: m.uid(),
+        });
     }
     if m.mode() & 0o077 != 0 {
         std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o700))
-            .map_err(|e| format!("making {} private: {e}", dir.display()))?;
+            .map_err(io("making private", dir))?;
     }
     Ok(())
 }
 
 /// The prefix kept in `dir`: made once, at random, so another user cannot
 /// guess the names of a run's files before they exist.
-fn prefix_in(dir: &FsPath) -> Result<String, String> {
+fn prefix_in(dir: &FsPath) -> Result<String, PrivateError> {
     private_dir(dir)?;
     let file = dir.join(PREFIX_FILE);
     if !file.exists() {
@@ -102,32 +149,27 @@ fn prefix_in(dir: &FsPath) -> Result<String, String> {
         use std::io::Read;
         std::fs::File::open("/dev/urandom")
             .and_then(|mut f| f.read_exact(&mut bytes))
-            .map_err(|e| format!("reading /dev/urandom: {e}"))?;
+            .map_err(io("reading", FsPath::new("/dev/urandom")))?;
         let hex: String = bytes.iter().map(|b| format!("{b:02x}")).collect();
         // Written aside, then linked: a process racing us reads a whole file.
         let aside = dir.join(format!(".{PREFIX_FILE}.{}", std::process::id()));
-        std::fs::write(&aside, format!("sf_{hex}_\n"))
-            .map_err(|e| format!("writing {}: {e}", aside.display()))?;
+        std::fs::write(&aside, format!("sf_{hex}_\n")).map_err(io("writing", &aside))?;
         let linked = std::fs::hard_link(&aside, &file);
         let _ = std::fs::remove_file(&aside);
         if let Err(e) = linked
             && e.kind() != std::io::ErrorKind::AlreadyExists
         {
-            return Err(format!("writing {}: {e}", file.display()));
+            return Err(io("writing", &file)(e));
         }
     }
-    let text =
-        std::fs::read_to_string(&file).map_err(|e| format!("reading {}: {e}", file.display()))?;
+    let text = std::fs::read_to_string(&file).map_err(io("reading", &file))?;
     let prefix = text.trim().to_string();
     let valid = prefix.len() == 20
         && prefix.starts_with("sf_")
         && prefix.ends_with('_')
         && prefix[3..19].bytes().all(|b| b.is_ascii_hexdigit());
     if !valid {
-        return Err(format!(
-            "{} holds `{prefix}`, not a prefix sf_<16 hex digits>_; remove it",
-            file.display()
-        ));
+        return Err(PrivateError::BadPrefix { file, text: prefix });
     }
     Ok(prefix)
 }
@@ -135,7 +177,7 @@ fn prefix_in(dir: &FsPath) -> Result<String, String> {
 /// iceoryx2 makes its machine-wide management segments writable by every
 /// user; ours are made ours alone (a file of our prefix that another user
 /// owns is refused: it was planted).
-pub fn seal_shared_segments() -> Result<(), String> {
+pub fn seal_shared_segments() -> Result<(), PrivateError> {
     let prefix = prefix()?;
     let uid = euid();
     let Ok(entries) = std::fs::read_dir(SHM_DIR) else {
@@ -151,14 +193,14 @@ pub fn seal_shared_segments() -> Result<(), String> {
             continue;
         };
         if m.uid() != uid {
-            return Err(format!(
-                "{SHM_DIR}/{name} has this user's prefix but belongs to uid {}: refused",
-                m.uid()
-            ));
+            return Err(PrivateError::Planted {
+                name: name.to_string(),
+                owner: m.uid(),
+            });
         }
         if m.mode() & 0o077 != 0 {
             std::fs::set_permissions(entry.path(), std::fs::Permissions::from_mode(0o600))
-                .map_err(|e| format!("making {SHM_DIR}/{name} private: {e}"))?;
+                .map_err(io("making private", &entry.path()))?;
         }
     }
     Ok(())

@@ -13,16 +13,24 @@ pub const HELLO_TIMEOUT_MS: u64 = 30_000;
 /// (and at least four action timeouts) is hung: the run names it and stops.
 pub const STALL_TIMEOUT_MS: u64 = 10_000;
 
+/// A stall bound [`check_stall_timeout`] refuses.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error(
+    "--stall-timeout-ms = {ms} is out of range: allowed {least}.. \
+     (at least 1000 and the action timeout)"
+)]
+pub struct StallTimeoutError {
+    pub ms: u64,
+    pub least: u64,
+}
+
 /// Refuses a stall bound below a second (a dead agent, noticed in 0.4 s,
 /// could read as hung) or below the action timeout. The launcher and the
 /// daemon both check with it.
-pub fn check_stall_timeout(ms: u64, action_timeout_ms: u64) -> Result<(), String> {
+pub fn check_stall_timeout(ms: u64, action_timeout_ms: u64) -> Result<(), StallTimeoutError> {
     let least = 1000.max(action_timeout_ms);
     if ms < least {
-        return Err(format!(
-            "--stall-timeout-ms = {ms} is out of range: allowed {least}.. \
-             (at least 1000 and the action timeout)"
-        ));
+        return Err(StallTimeoutError { ms, least });
     }
     Ok(())
 }
@@ -50,6 +58,12 @@ pub const DAEMON_LOOK_MS: u64 = 200;
 /// How long a process waits at its start for a peer's first sign (the
 /// run's metadata, the learner's weights service).
 pub const PEER_START_MS: u64 = 60_000;
+/// A service not there yet is taken for its creator's death only after
+/// this long, and only if the creator is then not alive (it may be starting).
+pub const CREATOR_GRACE_MS: u64 = 1_000;
+/// A daemon missing from the node list may have said STOP just before it
+/// left: an agent reads its events once more after this long.
+pub const STOP_IN_FLIGHT_MS: u64 = 100;
 /// How long an agent of a training run waits for a version an
 /// observation asks for.
 pub const VERSION_WAIT_MS: u64 = 120_000;
@@ -110,13 +124,18 @@ pub fn run_token_from_env() -> String {
     std::env::var(RUN_TOKEN_ENV).unwrap_or_default()
 }
 
+/// The kernel's random source could not be read for a run token.
+#[derive(Debug, thiserror::Error)]
+#[error("reading /dev/urandom for the run token: {0}")]
+pub struct TokenError(#[source] pub std::io::Error);
+
 /// A fresh run token: 128 bits from the kernel's random source, as hex.
-pub fn fresh_run_token() -> Result<String, String> {
+pub fn fresh_run_token() -> Result<String, TokenError> {
     use std::io::Read;
     let mut bytes = [0u8; 16];
     std::fs::File::open("/dev/urandom")
         .and_then(|mut f| f.read_exact(&mut bytes))
-        .map_err(|e| format!("reading /dev/urandom for the run token: {e}"))?;
+        .map_err(TokenError)?;
     Ok(bytes.iter().map(|b| format!("{b:02x}")).collect())
 }
 

@@ -59,20 +59,13 @@ pub enum TransportError {
     BadMeta(#[from] serde_json::Error),
     /// This user's private iceoryx2 ([`crate::private`]) cannot be set up.
     #[error("isolation: {0}")]
-    Private(String),
+    Private(#[from] private::PrivateError),
     /// An agent's daemon left the node list (it died, or ended without STOP).
     #[error("the daemon is gone")]
     DaemonGone,
     /// An agent's daemon is listed but its heartbeat stopped: hung or stopped.
     #[error("the daemon is alive but has not beaten for {:.1} s (hung or stopped)", .0.as_secs_f64())]
     DaemonSilent(std::time::Duration),
-}
-
-/// The binaries report errors as sentences.
-impl From<TransportError> for String {
-    fn from(e: TransportError) -> String {
-        e.to_string()
-    }
 }
 
 /// Turns any iceoryx2 error into a [`TransportError`] naming what failed.
@@ -100,13 +93,13 @@ pub fn node(name: &str) -> Result<Node<Ipc>, TransportError> {
         .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
         .create::<Ipc>()
         .map_err(ctx(format!("creating node {name}")))?;
-    private::seal_shared_segments().map_err(TransportError::Private)?;
+    private::seal_shared_segments()?;
     Ok(node)
 }
 
 /// This user's iceoryx2 config: every node, listing and service of skyfleet uses it.
 pub fn config() -> Result<&'static Config, TransportError> {
-    private::config().map_err(TransportError::Private)
+    Ok(private::config()?)
 }
 
 /// Removes what crashed processes left in shared memory; returns how many
@@ -209,7 +202,7 @@ pub fn daemon_gone(daemon: &str, listener: &EventListener, stop: &mut bool) -> b
     if liveness(&daemon)[0] == Liveness::Alive {
         return false;
     }
-    std::thread::sleep(std::time::Duration::from_millis(100));
+    std::thread::sleep(std::time::Duration::from_millis(run::STOP_IN_FLIGHT_MS));
     let _ = listener.try_wait(|e| *stop |= e.id.as_value() == run::EVENT_STOP);
     !*stop && liveness(&daemon)[0] != Liveness::Alive
 }
@@ -508,7 +501,10 @@ pub fn open_bytes_waiting(
                     waited: deadline,
                 });
             }
-            Err(e) if t0.elapsed() > std::time::Duration::from_secs(1) && !alive() => {
+            Err(e)
+                if t0.elapsed() > std::time::Duration::from_millis(run::CREATOR_GRACE_MS)
+                    && !alive() =>
+            {
                 return Err(TransportError::CreatorGone { cause: Box::new(e) });
             }
             Err(_) => node

@@ -2,6 +2,7 @@
 //! `--rollout` the same over shared memory beside it.
 
 use super::{load, progress_bar};
+use crate::error::CommandError;
 use crate::rollout;
 use clap::Args;
 use indicatif::ProgressBar;
@@ -35,12 +36,9 @@ pub struct BenchArgs {
 }
 
 /// Plays whole episodes until `seconds` have passed; one core.
-pub fn run(args: &BenchArgs) -> Result<(), String> {
+pub fn run(args: &BenchArgs) -> Result<(), CommandError> {
     let cfg = load(&args.world)?;
-    let mut controller = args
-        .net
-        .controller(args.policy)
-        .map_err(|e| e.to_string())?;
+    let mut controller = args.net.controller(args.policy)?;
     let mut runner = world::Runner::new(&cfg, args.seed);
     let bar = progress_bar((args.seconds * 10.0) as u64, "bench", args.json);
     let start = std::time::Instant::now();
@@ -73,7 +71,7 @@ pub fn run(args: &BenchArgs) -> Result<(), String> {
 }
 
 /// End-to-end rollouts with random agents beside the in-process `base` rate.
-fn bench_rollouts(args: &BenchArgs, base: f64) -> Result<serde_json::Value, String> {
+fn bench_rollouts(args: &BenchArgs, base: f64) -> Result<serde_json::Value, CommandError> {
     let world_args = args.world.as_args();
     // A single world first: its time per round trip is the latency.
     // (workers, worlds, daemon threads, episodes)

@@ -1,6 +1,7 @@
 //! `skyfleet curves`: several runs' training curves in one chart.
 
 use crate::curve;
+use crate::error::CommandError;
 use clap::Args;
 use std::path::PathBuf;
 
@@ -14,12 +15,12 @@ pub struct CurvesArgs {
     pub out: PathBuf,
 }
 
-pub fn run(args: &CurvesArgs) -> Result<(), String> {
+pub fn run(args: &CurvesArgs) -> Result<(), CommandError> {
     let mut runs = Vec::new();
     for r in &args.runs {
         let (name, dir) = r
             .split_once('=')
-            .ok_or_else(|| format!("`{r}` is not NAME=DIR"))?;
+            .ok_or_else(|| refused!("`{r}` is not NAME=DIR"))?;
         runs.push((
             name.to_string(),
             curve::read_metrics(&PathBuf::from(dir).join("metrics.jsonl"))?,

@@ -1,6 +1,7 @@
 //! `skyfleet eval`: episodes played in-process, their metrics printed.
 
 use super::{load, progress_bar};
+use crate::error::CommandError;
 use clap::Args;
 use policy::{NetArgs, PolicyName};
 use std::path::PathBuf;
@@ -26,16 +27,13 @@ pub struct EvalArgs {
     pub record: Option<PathBuf>,
 }
 
-pub fn run(args: &EvalArgs) -> Result<(), String> {
+pub fn run(args: &EvalArgs) -> Result<(), CommandError> {
     let cfg = load(&args.world)?;
     let bar = progress_bar(args.episodes, "episodes", args.json);
-    let mut controller = args
-        .net
-        .controller(args.policy)
-        .map_err(|e| e.to_string())?;
+    let mut controller = args.net.controller(args.policy)?;
     let label = args.net.label(args.policy);
     if let Some(path) = &args.record {
-        world::replay::Replay::check_target(path).map_err(|e| e.to_string())?;
+        world::replay::Replay::check_target(path)?;
     }
     let mut replay = args
         .record
@@ -52,13 +50,10 @@ pub fn run(args: &EvalArgs) -> Result<(), String> {
     );
     bar.finish_and_clear();
     if let (Some(path), Some(replay)) = (&args.record, &replay) {
-        replay.write(path).map_err(|e| e.to_string())?;
+        replay.write(path)?;
     }
     if args.json {
-        println!(
-            "{}",
-            serde_json::to_string(&report).map_err(|e| e.to_string())?
-        );
+        println!("{}", serde_json::to_string(&report)?);
     } else {
         if let Some(p) = &args.world.preset {
             println!("preset            {p}");

@@ -1,6 +1,8 @@
 //! One module a subcommand: its arguments and what it does. What several
 //! share (the world choice, a progress bar) is here.
 
+use crate::error::CommandError;
+
 pub mod bench;
 pub mod curves;
 pub mod eval;
@@ -23,8 +25,8 @@ pub struct WorldArgs {
     pub world: WorldChoice,
 }
 
-pub fn load(choice: &WorldChoice) -> Result<Config, String> {
-    choice.load().map_err(|e| e.to_string())
+pub fn load(choice: &WorldChoice) -> Result<Config, CommandError> {
+    Ok(choice.load()?)
 }
 
 pub fn progress_bar(len: u64, what: &str, hidden: bool) -> ProgressBar {

@@ -2,6 +2,7 @@
 //! an animated GIF or numbered frames.
 
 use super::{load, progress_bar};
+use crate::error::CommandError;
 use crate::render;
 use clap::Args;
 use policy::{NetArgs, PolicyName};
@@ -51,9 +52,9 @@ pub struct RenderArgs {
 }
 
 /// The replay to draw: the file, or one episode played now and kept in memory.
-pub fn replay_for(args: &RenderArgs) -> Result<world::replay::Replay, String> {
+pub fn replay_for(args: &RenderArgs) -> Result<world::replay::Replay, CommandError> {
     if let Some(path) = &args.replay {
-        return world::replay::Replay::read(path).map_err(|e| e.to_string());
+        return Ok(world::replay::Replay::read(path)?);
     }
     let choice = WorldChoice {
         preset: args.preset.clone(),
@@ -65,7 +66,7 @@ pub fn replay_for(args: &RenderArgs) -> Result<world::replay::Replay, String> {
     let cfg = load(&choice)?;
     let policy = args.policy.unwrap_or(PolicyName::Greedy);
     let seed = args.seed.unwrap_or(0);
-    let mut controller = args.net.controller(policy).map_err(|e| e.to_string())?;
+    let mut controller = args.net.controller(policy)?;
     let mut replay = world::replay::Replay::new(&cfg, seed, policy.name());
     let mut runner = world::Runner::new(&cfg, seed);
     runner.recorder = Some(Default::default());
@@ -74,7 +75,7 @@ pub fn replay_for(args: &RenderArgs) -> Result<world::replay::Replay, String> {
     Ok(replay)
 }
 
-pub fn run(args: &RenderArgs) -> Result<(), String> {
+pub fn run(args: &RenderArgs) -> Result<(), CommandError> {
     if args.format.is_some() && args.frames.is_none() {
         return Err(
             "--format names the format of --frames DIR; --out takes it from its extension".into(),
@@ -82,26 +83,18 @@ pub fn run(args: &RenderArgs) -> Result<(), String> {
     }
     let replay = replay_for(args)?;
     // Played through once first: a replay that diverges draws nothing.
-    replay
-        .play(args.episode, |_| Ok(()))
-        .map_err(|e| e.to_string())?;
+    replay.play(args.episode, |_| Ok(()))?;
     let who = replay.policy.clone();
-    let steps = replay
-        .episode(args.episode)
-        .map_err(|e| e.to_string())?
-        .steps
-        .len();
+    let steps = replay.episode(args.episode)?.steps.len();
     let (written, drawn, frames) = if let Some(t) = args.time {
         let out = args.out.as_ref().expect("clap requires --out with --time");
         let mut drawn = None;
-        replay
-            .play(args.episode, |w| {
-                if drawn.is_none() && (w.time() >= t || w.is_done()) {
-                    drawn = Some(render::frame(w, &render::caption(w, &who), out)?);
-                }
-                Ok(())
-            })
-            .map_err(|e| e.to_string())?;
+        replay.play(args.episode, |w| {
+            if drawn.is_none() && (w.time() >= t || w.is_done()) {
+                drawn = Some(render::frame(w, &render::caption(w, &who), out)?);
+            }
+            Ok(())
+        })?;
         (out.clone(), drawn, 1)
     } else {
         let every = args.every.max(1);
@@ -125,7 +118,7 @@ pub fn run(args: &RenderArgs) -> Result<(), String> {
                 render::animate_gif(&replay, args.episode, every, out, tick)?,
             ),
             (None, Some(out)) => {
-                return Err(format!(
+                return Err(refused!(
                     "{}: a whole episode is drawn as .gif or with --frames DIR; one frame needs --time",
                     out.display()
                 ));

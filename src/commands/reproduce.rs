@@ -1,6 +1,7 @@
 //! `skyfleet reproduce`: the paper's experiments with the shipped models.
 
 use super::progress_bar;
+use crate::error::CommandError;
 use crate::reproduce;
 use clap::Args;
 use std::path::PathBuf;
@@ -21,7 +22,7 @@ pub struct ReproduceArgs {
     pub threads: Option<usize>,
 }
 
-pub fn run(args: &ReproduceArgs) -> Result<(), String> {
+pub fn run(args: &ReproduceArgs) -> Result<(), CommandError> {
     let bar = progress_bar(0, "evaluations", false);
     let threads = args
         .threads

@@ -1,6 +1,7 @@
 //! `skyfleet rollout`: episodes over shared memory, env-daemon and W agents.
 
 use super::{load, progress_bar};
+use crate::error::CommandError;
 use crate::rollout;
 use clap::Args;
 use policy::{NetArgs, PolicyName};
@@ -54,7 +55,7 @@ pub struct RolloutArgs {
     pub stall_timeout_ms: Option<u64>,
 }
 
-pub fn run(args: &RolloutArgs) -> Result<(), String> {
+pub fn run(args: &RolloutArgs) -> Result<(), CommandError> {
     // Refuse a bad config here, before any process starts.
     load(&args.world)?;
     if let Some(ms) = args.stall_timeout_ms {
@@ -62,12 +63,10 @@ pub fn run(args: &RolloutArgs) -> Result<(), String> {
     }
     if args.agent_cmd.is_none() {
         // Refuse an unknown policy or a bad weights file before any process starts.
-        args.net
-            .controller(args.policy)
-            .map_err(|e| e.to_string())?;
+        args.net.controller(args.policy)?;
     }
     if let Some(path) = &args.record {
-        world::replay::Replay::check_target(path).map_err(|e| e.to_string())?;
+        world::replay::Replay::check_target(path)?;
     }
     let world_args = args.world.as_args();
     // A plugged-in agent is reported (and recorded) as what it is.

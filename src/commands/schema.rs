@@ -1,6 +1,7 @@
 //! `skyfleet schema`: the wire schema, and a world's block layout.
 
 use super::load;
+use crate::error::CommandError;
 use world::cli::WorldChoice;
 
 #[derive(clap::Args)]
@@ -17,7 +18,7 @@ pub struct SchemaArgs {
     pub python: bool,
 }
 
-pub fn run(args: &SchemaArgs) -> Result<(), String> {
+pub fn run(args: &SchemaArgs) -> Result<(), CommandError> {
     if args.python {
         print!("{}", shm_schemas::python::module());
         return Ok(());

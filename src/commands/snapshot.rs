@@ -1,10 +1,11 @@
 //! `skyfleet snapshot`: the world at one active timestep, drawn.
 
 use super::load;
+use crate::error::CommandError;
 use crate::render;
 use clap::Args;
 use policy::PolicyName;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use world::cli::WorldChoice;
 
 #[derive(Args)]
@@ -39,13 +40,11 @@ fn draw_state(
     cfg: &world::Config,
     path: &std::path::Path,
     out: &std::path::Path,
-) -> Result<(), String> {
-    let text =
-        std::fs::read_to_string(path).map_err(|e| format!("reading {}: {e}", path.display()))?;
-    let snap: world::world::WorldSnapshot = serde_json::from_str(&text)
-        .map_err(|e| format!("{} is not a world state: {e}", path.display()))?;
-    let w =
-        world::World::restore(cfg.clone(), snap).map_err(|e| format!("{}: {e}", path.display()))?;
+) -> Result<(), CommandError> {
+    let text = std::fs::read_to_string(path).map_err(crate::error::io("reading", path))?;
+    let snap: world::world::WorldSnapshot =
+        serde_json::from_str(&text).map_err(crate::error::parse(path, "not a world state"))?;
+    let w = world::World::restore(cfg.clone(), snap).map_err(crate::error::parse(path, ""))?;
     let s = w.stats();
     let title = format!(
         "episode {} t = {}  requests {}  delivered {}  fleet reward {:.1}",
@@ -60,26 +59,26 @@ fn draw_state(
 
 /// `--serve`: one request a line until stdin ends; a bad request is
 /// answered with its error and the next one is read.
-fn serve(cfg: &world::Config) -> Result<(), String> {
+fn serve(cfg: &world::Config) -> Result<(), CommandError> {
     use std::io::{BufRead, Write};
     let mut stdout = std::io::stdout().lock();
     for line in std::io::stdin().lock().lines() {
-        let line = line.map_err(|e| format!("reading stdin: {e}"))?;
+        let line = line.map_err(crate::error::io("reading", Path::new("stdin")))?;
         let answer = match line.split_once('\t') {
             Some((state, out)) => match draw_state(cfg, state.as_ref(), out.as_ref()) {
                 Ok(()) => format!("ok {out}"),
-                Err(e) => format!("error {}", e.replace('\n', " ")),
+                Err(e) => format!("error {}", e.to_string().replace('\n', " ")),
             },
             None => "error a request is STATE<TAB>OUT".to_string(),
         };
         writeln!(stdout, "{answer}")
             .and_then(|_| stdout.flush())
-            .map_err(|e| format!("writing stdout: {e}"))?;
+            .map_err(crate::error::io("writing", Path::new("stdout")))?;
     }
     Ok(())
 }
 
-pub fn run(args: &SnapshotArgs) -> Result<(), String> {
+pub fn run(args: &SnapshotArgs) -> Result<(), CommandError> {
     let cfg = load(&args.world)?;
     if args.serve {
         return serve(&cfg);
@@ -91,11 +90,10 @@ pub fn run(args: &SnapshotArgs) -> Result<(), String> {
     }
     let mut controller = args
         .policy
-        .controller(None, "cpu", 0, policy::ActionRule::Sample)
-        .map_err(|e| e.to_string())?;
+        .controller(None, "cpu", 0, policy::ActionRule::Sample)?;
     let mut runner = world::Runner::new(&cfg, args.seed);
     if !runner.play_until(&mut controller, args.episode, args.time) {
-        return Err(format!(
+        return Err(refused!(
             "episode {} ended at t = {} before t = {}",
             args.episode,
             runner.world.stats().end_time,

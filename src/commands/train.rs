@@ -1,6 +1,7 @@
 //! `skyfleet train`: PPO over shared memory, then the curve and a summary.
 
 use super::{load, progress_bar};
+use crate::error::CommandError;
 use crate::{curve, train};
 use clap::Args;
 use std::path::PathBuf;
@@ -64,7 +65,7 @@ pub struct TrainArgs {
     pub learner_timeout_s: u64,
 }
 
-pub fn run(args: &TrainArgs) -> Result<(), String> {
+pub fn run(args: &TrainArgs) -> Result<(), CommandError> {
     let (plan, config) = plan(args)?;
     let bar = progress_bar(args.decisions, "decisions", args.json);
     let result = if args.serial {
@@ -91,7 +92,7 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
 
 /// Every flag checked, and the run's folder made ready (fresh, or the
 /// interrupted run's checked for `--resume`) before anything starts.
-fn plan(args: &TrainArgs) -> Result<(train::Training, learner::TrainConfig), String> {
+fn plan(args: &TrainArgs) -> Result<(train::Training, learner::TrainConfig), CommandError> {
     // --world, not --config: that flag names the training config here.
     let world = match &args.world {
         Some(f) => WorldChoice::file(f.clone()),
@@ -100,7 +101,7 @@ fn plan(args: &TrainArgs) -> Result<(train::Training, learner::TrainConfig), Str
     let world_cfg = load(&world)?;
     let world_args = world.as_args();
     let config = match &args.config {
-        Some(p) => learner::TrainConfig::from_file(p).map_err(|e| e.to_string())?,
+        Some(p) => learner::TrainConfig::from_file(p)?,
         None => learner::TrainConfig::default(),
     };
     check(args)?;
@@ -148,33 +149,43 @@ fn plan(args: &TrainArgs) -> Result<(train::Training, learner::TrainConfig), Str
 }
 
 /// The flags' ranges, each refused by name.
-fn check(args: &TrainArgs) -> Result<(), String> {
+fn check(args: &TrainArgs) -> Result<(), CommandError> {
     use shm_schemas::run::{MAX_SHARDS, MAX_WORLDS};
-    policy::device(&args.device).map_err(|e| e.to_string())?;
+    policy::device(&args.device)?;
     shm_schemas::run::check_stall_timeout(
         args.stall_timeout_ms,
         shm_schemas::run::ACTION_TIMEOUT_MS,
     )?;
     if !(1..=86_400).contains(&args.learner_timeout_s) {
-        return Err(format!(
-            "--learner-timeout-s = {} is out of range: allowed 1..=86400",
-            args.learner_timeout_s
-        ));
+        return Err(CommandError::OutOfRange {
+            flag: "--learner-timeout-s",
+            value: args.learner_timeout_s,
+            allowed: "1..=86400".into(),
+        });
     }
     if !(1..=MAX_SHARDS).contains(&args.workers) {
-        return Err(format!(
-            "--workers = {} is out of range: allowed 1..={MAX_SHARDS}",
-            args.workers
-        ));
+        return Err(CommandError::OutOfRange {
+            flag: "--workers",
+            value: args.workers.into(),
+            allowed: format!("1..={MAX_SHARDS}"),
+        });
     }
     if !(args.workers..=MAX_WORLDS).contains(&args.envs) {
-        return Err(format!(
-            "--envs = {} is out of range: allowed {}..={MAX_WORLDS} (at least one world per worker)",
-            args.envs, args.workers
-        ));
+        return Err(CommandError::OutOfRange {
+            flag: "--envs",
+            value: args.envs.into(),
+            allowed: format!(
+                "{}..={MAX_WORLDS} (at least one world per worker)",
+                args.workers
+            ),
+        });
     }
     if args.decisions == 0 {
-        return Err("--decisions = 0 is out of range: allowed 1..".into());
+        return Err(CommandError::OutOfRange {
+            flag: "--decisions",
+            value: 0,
+            allowed: "1..".into(),
+        });
     }
     Ok(())
 }

@@ -1,5 +1,6 @@
 //! `skyfleet init-weights` and `seal-weights`: weights files made or mended.
 
+use crate::error::CommandError;
 use clap::Args;
 use std::path::PathBuf;
 
@@ -14,11 +15,10 @@ pub struct InitWeightsArgs {
     pub out: PathBuf,
 }
 
-pub fn init(args: &InitWeightsArgs) -> Result<(), String> {
+pub fn init(args: &InitWeightsArgs) -> Result<(), CommandError> {
     let arch = args.policy;
-    let net = policy::NetPolicy::new(arch, None, policy::cpu(), args.init_seed)
-        .map_err(|e| e.to_string())?;
-    policy::save_weights(&net.net, &args.out).map_err(|e| e.to_string())?;
+    let net = policy::NetPolicy::new(arch, None, policy::cpu(), args.init_seed)?;
+    policy::save_weights(&net.net, &args.out)?;
     println!(
         "wrote {} ({}, init seed {})",
         args.out.display(),
@@ -37,10 +37,10 @@ pub struct SealWeightsArgs {
     pub file: PathBuf,
 }
 
-pub fn seal(args: &SealWeightsArgs) -> Result<(), String> {
+pub fn seal(args: &SealWeightsArgs) -> Result<(), CommandError> {
     let device = policy::cpu();
     let net = policy::PolicyNet::new(args.policy, &device);
-    policy::seal_legacy_weights(net, &args.file).map_err(|e| e.to_string())?;
+    policy::seal_legacy_weights(net, &args.file)?;
     println!("sealed {} ({})", args.file.display(), args.policy);
     Ok(())
 }

@@ -54,11 +54,14 @@ impl Tamper for Rogue {
         }
     }
 
-    fn greeted(&mut self, node: &Node<transport::Ipc>) -> Result<(), String> {
+    fn greeted(
+        &mut self,
+        node: &Node<transport::Ipc>,
+    ) -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
         if self.misbehave == Some(Misbehave::Deaf) {
             loop {
                 node.wait(Duration::from_millis(100))
-                    .map_err(|_| "interrupted (SIGINT or SIGTERM)".to_string())?;
+                    .map_err(|_| transport::TransportError::Interrupted)?;
             }
         }
         Ok(())

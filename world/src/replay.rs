@@ -80,8 +80,11 @@ pub enum ReplayError {
     },
     /// What the caller's frame said stopped the replay.
     #[error("{0}")]
-    Frame(String),
+    Frame(#[source] FrameError),
 }
+
+/// Whatever a caller's frame (drawing, writing) fails with.
+pub type FrameError = Box<dyn std::error::Error + Send + Sync>;
 
 fn io<'a>(
     what: &'static str,
@@ -223,7 +226,7 @@ impl Replay {
     pub fn play(
         &self,
         episode: u64,
-        mut frame: impl FnMut(&World) -> Result<(), String>,
+        mut frame: impl FnMut(&World) -> Result<(), FrameError>,
     ) -> Result<EpisodeStats, ReplayError> {
         let record = self.episode(episode)?;
         let diverged = |what: String| ReplayError::Diverged { episode, what };

@@ -583,9 +583,9 @@ fn apply_answers(
     let time = slot.world.time();
     slot.world
         .apply(decisions)
-        .map_err(|e| DaemonError::World {
+        .map_err(|source| DaemonError::World {
             world: slot.id,
-            why: e.to_string(),
+            source,
         })?;
     if let Some(r) = &mut slot.recorder {
         r.step(time, decisions);

@@ -72,10 +72,7 @@ pub(super) fn new_slot(plan: &RunPlan, id: u32) -> Result<Slot, DaemonError> {
     };
     slot.world = state
         .restore(&plan.config)
-        .map_err(|e| DaemonError::World {
-            world: id,
-            why: e.to_string(),
-        })?;
+        .map_err(|source| DaemonError::WorldState { world: id, source })?;
     slot.episode = state.episode;
     slot.played = state.played;
     if state.episode.is_some() {
