@@ -20,7 +20,7 @@ pub const SEED: u64 = 9_000_001;
 /// the masked `-ego` variant, the best Enc-Dec skyfleet trains; SPEC's
 /// own Enc-Dec, which stays uniform until rounding tells its depots apart
 /// (docs/RESULTS.md), stands beside the variants in every figure.
-const LEARNED: [(Architecture, &str, &str); 6] = [
+const LEARNED: [(Architecture, &str, &str); 7] = [
     (
         Architecture::EncDecMaskedEgo,
         "hetgat-encdec-masked-ego.bpk",
@@ -35,7 +35,15 @@ const LEARNED: [(Architecture, &str, &str); 6] = [
         SPEC_MASKED,
     ),
     (Architecture::EncDec, "hetgat-encdec.bpk", "Enc-Dec (SPEC)"),
+    (
+        Architecture::EncDecMaskedEgoStay,
+        "hetgat-encdec-masked-ego-stay.bpk",
+        STAYS,
+    ),
 ];
+/// Table I's network that stays where the mask fell back (issue 29's fix
+/// for row 1), shown beside it.
+const STAYS: &str = "Enc-Dec masked, stays";
 /// SPEC's masked Enc-Dec, whose fleet reward Table I shows beside the variant's.
 const SPEC_MASKED: &str = "Enc-Dec masked (SPEC)";
 const BASELINES: [(PolicyName, &str); 3] = [
@@ -244,7 +252,9 @@ fn plan(o: &Options) -> Result<(Vec<Figure>, Vec<Job>), CommandError> {
         true,
     );
     let spec = nets.iter().find(|w| w.label == SPEC_MASKED);
+    let stays = nets.iter().find(|w| w.label == STAYS);
     let table1: Vec<Who> = std::iter::once(&nets[0])
+        .chain(stays)
         .chain(spec)
         .chain(&everyone[nets.len()..])
         .cloned()
@@ -531,13 +541,15 @@ fn table1(md: &mut String, f: &Figure) {
         md,
         "The masked HetGAT Enc-Dec (`hetgat-encdec-masked-ego`), unchanged \
          from its one-shot training, on every row (each cell: skyfleet / paper), with the fleet \
-         reward of SPEC's masked Enc-Dec (`hetgat-encdec-masked`) and of the baselines beside it.\n"
+         reward beside it of the same weights as `hetgat-encdec-masked-ego-stay` (which stays \
+         at its own depot where the mask falls back: row 1's fix, docs/RESULTS.md), of SPEC's \
+         masked Enc-Dec (`hetgat-encdec-masked`) and of the baselines.\n"
     );
     let _ = writeln!(
         md,
-        "| row | requests | fulfilment % | fleet reward | reward V1 | reward V2 | reward V3 | SPEC's masked | random | greedy | ODLA |"
+        "| row | requests | fulfilment % | fleet reward | reward V1 | reward V2 | reward V3 | -stay | SPEC's masked | random | greedy | ODLA |"
     );
-    let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|---|---|---|");
     for row in 1..=6 {
         let at = |label: &str| {
             f.points
@@ -561,7 +573,7 @@ fn table1(md: &mut String, f: &Figure) {
         for (c, (pm, ps)) in cells.iter().zip(paper) {
             let _ = write!(line, " {} / {pm:.1} ± {ps:.1} |", ms(c));
         }
-        for b in [SPEC_MASKED, "random", "greedy", "ODLA"] {
+        for b in [STAYS, SPEC_MASKED, "random", "greedy", "ODLA"] {
             let _ = write!(
                 line,
                 " {} |",

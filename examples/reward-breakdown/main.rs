@@ -67,6 +67,14 @@ struct Args {
     /// Override a POSG policy's choice where nothing in view is for it.
     #[arg(long, value_enum)]
     explore: Option<Explore>,
+    /// A coordination probe, not a policy: of the vehicles of one dt that
+    /// chose the same depot, the nearer are served first (its queue's
+    /// requests in FIFO order, as the world assigns them); one left without
+    /// a request stays at its own depot (the free wait) instead of flying
+    /// there for the -5. It reads the dt's other decisions, which no
+    /// vehicle's observation holds: what avoiding same-dt collisions is worth.
+    #[arg(long)]
+    yield_nearer: bool,
     /// Print the per-episode means as one JSON object.
     #[arg(long)]
     json: bool,
@@ -85,8 +93,11 @@ struct Breakdown {
     /// took its request in the same dt.
     empty_taken: f64,
     /// An empty trip to a depot in view with nothing for it (an unmasked
-    /// network's choice, or the mask's fallback).
+    /// network's choice).
     empty_chosen: f64,
+    /// ... of which the mask's fallback opened (every depot in view, none
+    /// with anything for it: only on worlds where k_d shows every depot).
+    fallback_trips: f64,
     /// An empty trip out of view while a depot in view had a request for it.
     empty_passing_one_in_view: f64,
     /// An empty trip out of view with nothing for it in view.
@@ -113,6 +124,8 @@ struct Seen {
     in_view: Vec<u8>,
     mask: Vec<u8>,
     one_in_view: bool,
+    /// The mask's fallback opened every depot.
+    fallback: bool,
     anywhere: bool,
     /// From the vehicle to each depot.
     dist: Vec<f64>,
@@ -124,7 +137,14 @@ impl Seen {
         world.observe(v, &mut w, scratch);
         let o = buf.reader_trusted().expect("the world writes valid blocks");
         let in_view = o.depot_in_view().to_vec();
-        let mask = o.action_mask().to_vec();
+        // The mask's fallback opens every depot where all would be masked:
+        // for what the vehicle could carry, read the mask it replaced.
+        let fallback = o.header().flags & shm_schemas::FLAG_MASK_FALLBACK != 0;
+        let mask = if fallback {
+            vec![0; in_view.len()]
+        } else {
+            o.action_mask().to_vec()
+        };
         let one_in_view = (0..in_view.len()).any(|d| in_view[d] == 1 && mask[d] == 1);
         let vehicle = &world.vehicles()[v as usize];
         let anywhere = world
@@ -141,6 +161,7 @@ impl Seen {
             in_view,
             mask,
             one_in_view,
+            fallback,
             anywhere,
             dist,
         }
@@ -257,6 +278,7 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
                 .map(|&v| Seen::new(&mut runner.world, v, &mut buf, &mut scratch))
                 .collect();
             let left_waiting = &mut b.left_waiting;
+            let yield_nearer = a.yield_nearer;
             runner.decide_with(&mut controller, |world, decisions| {
                 for ((v, decision), seen) in decisions.iter_mut().zip(&seen) {
                     let instead = match (odla_as, a.explore, *decision) {
@@ -273,6 +295,9 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
                     if let Some(depot) = instead {
                         *decision = Decision::Depot(depot);
                     }
+                }
+                if yield_nearer {
+                    yield_to_nearer(world, decisions);
                 }
             });
             for (&v, seen) in deciders.iter().zip(&seen) {
@@ -298,6 +323,7 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
                         b.empty_taken += 1.0;
                     } else {
                         b.empty_chosen += 1.0;
+                        b.fallback_trips += seen.fallback as u8 as f64;
                     }
                 } else if seen.one_in_view {
                     b.empty_passing_one_in_view += 1.0;
@@ -329,6 +355,34 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
     Ok(())
 }
 
+/// `--yield-nearer`: of a dt's vehicles that chose one depot, those its
+/// queue cannot serve (served nearest first) stay where they are, if at a depot.
+fn yield_to_nearer(world: &World, decisions: &mut [(u32, Decision)]) {
+    let nodes = world.nodes();
+    let nd = world.depots().len();
+    for d in 0..nd {
+        let mut choosing: Vec<usize> = (0..decisions.len())
+            .filter(|&i| decisions[i].1 == Decision::Depot(d as u16))
+            .collect();
+        if choosing.len() < 2 {
+            continue;
+        }
+        let at = |i: usize| nodes[world.vehicles()[decisions[i].0 as usize].node as usize];
+        choosing.sort_by(|&x, &y| at(x).dist(nodes[d]).total_cmp(&at(y).dist(nodes[d])));
+        let mut queue: Vec<u8> = world.depots()[d].queue.iter().map(|r| r.size).collect();
+        for i in choosing {
+            let v = &world.vehicles()[decisions[i].0 as usize];
+            match queue.iter().position(|&size| size <= v.capacity) {
+                Some(k) => {
+                    queue.remove(k);
+                }
+                None if (v.node as usize) < nd => decisions[i].1 = Decision::Depot(v.node),
+                None => {}
+            }
+        }
+    }
+}
+
 /// Every sum over the episodes as a mean per episode (reach: per trip).
 fn per_episode(mut b: Breakdown, episodes: u64) -> Breakdown {
     let n = episodes.max(1) as f64;
@@ -342,6 +396,7 @@ fn per_episode(mut b: Breakdown, episodes: u64) -> Breakdown {
         waits: w,
         empty_taken: et,
         empty_chosen: ec,
+        fallback_trips: ft,
         empty_passing_one_in_view: ep,
         exploring: ex,
         exploring_for_nothing: en,
@@ -350,7 +405,7 @@ fn per_episode(mut b: Breakdown, episodes: u64) -> Breakdown {
         reach_for_nothing: _,
         left_waiting: lw,
     } = &mut b;
-    for sum in [r, dl, py, ac, w, et, ec, ep, ex, en, xp, pp, lw] {
+    for sum in [r, dl, py, ac, w, et, ec, ft, ep, ex, en, xp, pp, lw] {
         *sum /= n;
     }
     b
@@ -381,6 +436,10 @@ fn print(a: &Args, b: Breakdown) {
     println!(
         "  empty trips in view     {:.2} its request taken in the same dt, {:.2} to a depot with nothing for it",
         b.empty_taken, b.empty_chosen
+    );
+    println!(
+        "    ... of which the mask's fallback opened (nothing for it at any depot in view)  {:.2}",
+        b.fallback_trips
     );
     println!(
         "  out of view, passing one in view  {:.2}",

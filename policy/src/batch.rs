@@ -133,6 +133,11 @@ pub struct GraphBatch {
     pub decoder_edges: [Edges; 4],
     /// [B, N_d]: 1 where the rebalancing mask lets the depot be chosen.
     pub action_mask: Tensor<2>,
+    /// [B, N_d]: 1 at the deciding vehicle's own depot where the mask fell
+    /// back (nothing it can carry at any depot, every depot in view) and it
+    /// is at a depot, so staying is SPEC's free wait; a row of zeros
+    /// elsewhere. What the `-stay` variant plays there.
+    pub wait_mask: Tensor<2>,
 }
 
 /// Whether `device` is burn's CPU backend. There each layer runs fused over
@@ -207,6 +212,7 @@ impl GraphBatch {
         let mut feats: [Vec<f32>; 3] = [0, 1, 2].map(|t| vec![0.0; bsz * n[t] * FEATURES[t]]);
         let mut present: [Vec<f32>; 3] = [0, 1, 2].map(|t| vec![0.0; bsz * n[t]]);
         let mut mask = vec![0.0; bsz * nd];
+        let mut wait = vec![0.0; bsz * nd];
         let ego_width = |t: usize| if with_ego { EGO_WIDTHS[t] } else { 0 };
         let mut ego_feats: [Vec<f32>; 3] = [0, 1, 2].map(|t| vec![0.0; bsz * n[t] * ego_width(t)]);
         for (b, o) in obs.iter().enumerate() {
@@ -223,6 +229,9 @@ impl GraphBatch {
                 feats[DEPOT][(b * nd + i) * w..][..w].copy_from_slice(f);
                 present[DEPOT][b * nd + i] = 1.0;
                 mask[b * nd + i] = o.action_mask()[i] as f32;
+            }
+            if let Some(own) = free_wait(o) {
+                wait[b * nd + own] = 1.0;
             }
             for (i, f) in o.payload_features().iter().enumerate() {
                 let w = FEATURES[PAYLOAD];
@@ -347,8 +356,22 @@ impl GraphBatch {
             extra_edges,
             decoder_edges,
             action_mask: t2(mask, nd),
+            wait_mask: t2(wait, nd),
         }
     }
+}
+
+/// The depot the deciding vehicle stands at, where the mask fell back.
+fn free_wait(o: &ObsReader<'_>) -> Option<usize> {
+    if o.header().flags & shm_schemas::FLAG_MASK_FALLBACK == 0 {
+        return None;
+    }
+    // Idle: both ends of its leg are where it is; a depot's position is
+    // normalised by the same division, so equal places are equal floats.
+    let ego = o.vehicle_features().first()?;
+    o.depot_features()
+        .iter()
+        .position(|d| d[0] == ego[2] && d[1] == ego[3])
 }
 
 /// Graph `b`'s rows of [`GraphBatch::ego_features`], padded to `n` nodes.

@@ -25,11 +25,17 @@ pub enum Architecture {
     /// ([`GraphBatch::ego_features`]), not the paper's architecture.
     EncDecEgo,
     EncDecMaskedEgo,
+    /// `-masked-ego` that, where the mask fell back (nothing the vehicle can
+    /// carry at any depot in view, every depot in view), stays at its own
+    /// depot: SPEC's free wait ([`GraphBatch::wait_mask`]). A network
+    /// trained where some depot is always out of view never meets that
+    /// state (docs/RESULTS.md, row 1); not the paper's architecture.
+    EncDecMaskedEgoStay,
 }
 
 impl Architecture {
     /// Every network, in wire-index order.
-    pub const ALL: [Architecture; 8] = [
+    pub const ALL: [Architecture; 9] = [
         Architecture::EncDec,
         Architecture::EncDecMasked,
         Architecture::HetGat,
@@ -38,8 +44,9 @@ impl Architecture {
         Architecture::EncDecMaskedSelf,
         Architecture::EncDecEgo,
         Architecture::EncDecMaskedEgo,
+        Architecture::EncDecMaskedEgoStay,
     ];
-    pub const NAMES: [&'static str; 8] = [
+    pub const NAMES: [&'static str; 9] = [
         "hetgat-encdec",
         "hetgat-encdec-masked",
         "hetgat",
@@ -48,6 +55,7 @@ impl Architecture {
         "hetgat-encdec-masked-dself",
         "hetgat-encdec-ego",
         "hetgat-encdec-masked-ego",
+        "hetgat-encdec-masked-ego-stay",
     ];
 
     pub fn from_name(name: &str) -> Option<Architecture> {
@@ -74,6 +82,7 @@ impl Architecture {
                 | Architecture::EncDecMaskedSelf
                 | Architecture::EncDecEgo
                 | Architecture::EncDecMaskedEgo
+                | Architecture::EncDecMaskedEgoStay
         )
     }
 
@@ -81,8 +90,15 @@ impl Architecture {
     pub fn ego_inputs(self) -> bool {
         matches!(
             self,
-            Architecture::EncDecEgo | Architecture::EncDecMaskedEgo
+            Architecture::EncDecEgo
+                | Architecture::EncDecMaskedEgo
+                | Architecture::EncDecMaskedEgoStay
         )
+    }
+
+    /// Stays at its own depot where the mask fell back (the `-stay` variant).
+    pub fn stays_when_nothing_in_view(self) -> bool {
+        self == Architecture::EncDecMaskedEgoStay
     }
 
     /// The index that names the network on the wire (`WeightsHeader::arch`).
@@ -338,7 +354,12 @@ impl PolicyNet {
             let value = self.value.forward(x[VAL].clone().squeeze_dim::<2>(1));
             (scores, value)
         };
-        let allowed = if self.architecture().masked() {
+        let allowed = if self.architecture().stays_when_nothing_in_view() {
+            // A row with a free wait allows only it; the others keep the mask.
+            let waits = batch.wait_mask.clone().sum_dim(1);
+            (batch.action_mask.clone() * (-waits + 1.0) + batch.wait_mask.clone())
+                * batch.present[DEPOT].clone()
+        } else if self.architecture().masked() {
             batch.action_mask.clone() * batch.present[DEPOT].clone()
         } else {
             batch.present[DEPOT].clone()

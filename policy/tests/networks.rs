@@ -619,6 +619,44 @@ fn outputs_match_the_recorded_ones() {
     }
 }
 
+/// `-stay` is `-masked-ego` (same weights) except where the mask fell
+/// back with the vehicle at a depot: there all its probability is on
+/// staying (SPEC's free wait), and only there.
+#[test]
+fn the_stay_variant_waits_only_where_the_mask_fell_back() {
+    let dev = Device::flex();
+    // Row 1: 5 depots and k_d = 5, so a vehicle with nothing it can carry
+    // anywhere sees every depot and the mask falls back.
+    let bufs = observations("table1-row1", 400, |_| {});
+    let obs = readers(&bufs);
+    let ego = PolicyNet::new(Architecture::EncDecMaskedEgo, &dev).map(&mut FixedWeights(0));
+    let stay = PolicyNet::new(Architecture::EncDecMaskedEgoStay, &dev).map(&mut FixedWeights(0));
+    let (p_ego, v_ego, nd) = probs_of(&ego, &obs, &dev);
+    let (p_stay, v_stay, _) = probs_of(&stay, &obs, &dev);
+    assert_eq!(v_ego, v_stay, "the value is the same network's");
+    let mut waits = 0;
+    for (b, o) in obs.iter().enumerate() {
+        let fell_back = o.header().flags & shm_schemas::FLAG_MASK_FALLBACK != 0;
+        let me = o.vehicle_features()[0];
+        let own = o
+            .depot_features()
+            .iter()
+            .position(|d| d[0] == me[2] && d[1] == me[3]);
+        let (pe, ps) = (&p_ego[b * nd..][..nd], &p_stay[b * nd..][..nd]);
+        match (fell_back, own) {
+            (true, Some(d)) => {
+                waits += 1;
+                assert_eq!(ps[d], 1.0, "graph {b}: {ps:?}");
+            }
+            _ => assert_eq!(pe, ps, "graph {b}"),
+        }
+    }
+    assert!(
+        waits >= 5,
+        "only {waits} fallbacks at a depot in 400 observations"
+    );
+}
+
 /// A large batch split into parts (each padded on its own, run on all
 /// cores) gives what one padded batch gives.
 #[test]
