@@ -32,8 +32,9 @@ pub enum CommandError {
         #[source]
         source: std::io::Error,
     },
-    /// A file's text is not what it should hold (JSON, a world state, ...).
-    #[error("{}: {why}", path.display())]
+    /// A file's text is not what it should hold (JSON, a world state, ...):
+    /// `why` says as what ("" or ends in ": ").
+    #[error("{}: {why}{source}", path.display())]
     Parse {
         path: PathBuf,
         why: String,
@@ -111,9 +112,9 @@ pub fn parse<E: std::error::Error + Send + Sync + 'static>(
     let why = why.to_string();
     move |e| CommandError::Parse {
         why: if why.is_empty() {
-            e.to_string()
+            why
         } else {
-            format!("{why}: {e}")
+            format!("{why}: ")
         },
         path,
         source: Box::new(e),

@@ -42,8 +42,8 @@ pub enum WorkerError {
     #[error("policy version {wanted} did not come within {} s", .waited.as_secs())]
     VersionLate { wanted: u64, waited: Duration },
     /// A wrapping agent's own hook failed ([`Tamper::greeted`]).
-    #[error("{0}")]
-    Hook(#[source] Box<dyn std::error::Error + Send + Sync>),
+    #[error(transparent)]
+    Hook(Box<dyn std::error::Error + Send + Sync>),
 }
 
 /// Which shard of which run, and the policy that plays it.

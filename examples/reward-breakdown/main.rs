@@ -68,10 +68,10 @@ struct Args {
     #[arg(long, value_enum)]
     explore: Option<Explore>,
     /// A coordination probe, not a policy: of the vehicles of one dt that
-    /// chose the same depot, the nearer are served first (its queue's
-    /// requests in FIFO order, as the world assigns them); one left without
-    /// a request stays at its own depot (the free wait) instead of flying
-    /// there for the -5. It reads the dt's other decisions, which no
+    /// chose the same depot, those its queue cannot serve (counted nearest
+    /// first, its requests in FIFO order) stay at their own depot (the free
+    /// wait) instead of flying there for the -5; the world still applies
+    /// the rest in its seeded order. It reads the dt's other decisions, which no
     /// vehicle's observation holds: what avoiding same-dt collisions is worth.
     #[arg(long)]
     yield_nearer: bool,
@@ -122,7 +122,10 @@ struct Breakdown {
 struct Seen {
     node: u16,
     in_view: Vec<u8>,
+    /// The observation's mask (what a masked policy may choose).
     mask: Vec<u8>,
+    /// 1 where a request the vehicle can carry waits (the mask without its fallback).
+    carriable: Vec<u8>,
     one_in_view: bool,
     /// The mask's fallback opened every depot.
     fallback: bool,
@@ -137,15 +140,16 @@ impl Seen {
         world.observe(v, &mut w, scratch);
         let o = buf.reader_trusted().expect("the world writes valid blocks");
         let in_view = o.depot_in_view().to_vec();
+        let mask = o.action_mask().to_vec();
         // The mask's fallback opens every depot where all would be masked:
-        // for what the vehicle could carry, read the mask it replaced.
+        // what the vehicle could carry is the mask it replaced.
         let fallback = o.header().flags & shm_schemas::FLAG_MASK_FALLBACK != 0;
-        let mask = if fallback {
+        let carriable = if fallback {
             vec![0; in_view.len()]
         } else {
-            o.action_mask().to_vec()
+            mask.clone()
         };
-        let one_in_view = (0..in_view.len()).any(|d| in_view[d] == 1 && mask[d] == 1);
+        let one_in_view = (0..in_view.len()).any(|d| in_view[d] == 1 && carriable[d] == 1);
         let vehicle = &world.vehicles()[v as usize];
         let anywhere = world
             .depots()
@@ -160,6 +164,7 @@ impl Seen {
             node: vehicle.node,
             in_view,
             mask,
+            carriable,
             one_in_view,
             fallback,
             anywhere,
@@ -319,7 +324,7 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
                 }
                 paid_at.push(pending.at);
                 if seen.in_view[depot] == 1 {
-                    if seen.mask[depot] == 1 {
+                    if seen.carriable[depot] == 1 {
                         b.empty_taken += 1.0;
                     } else {
                         b.empty_chosen += 1.0;

@@ -177,8 +177,8 @@ fn other_network(path: &Path) -> impl Fn(RecordError) -> WeightsError + '_ {
 #[derive(Debug, thiserror::Error)]
 pub enum RecordError {
     /// burn cannot read the bytes as a record at all.
-    #[error("{0}")]
-    Decode(#[source] burn::store::RecordError),
+    #[error(transparent)]
+    Decode(burn::store::RecordError),
     #[error(
         "holds {holds} tensors, but a {network} network has {expected}: it is not this network's"
     )]

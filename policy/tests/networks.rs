@@ -626,8 +626,28 @@ fn outputs_match_the_recorded_ones() {
 fn the_stay_variant_waits_only_where_the_mask_fell_back() {
     let dev = Device::flex();
     // Row 1: 5 depots and k_d = 5, so a vehicle with nothing it can carry
-    // anywhere sees every depot and the mask falls back.
-    let bufs = observations("table1-row1", 400, |_| {});
+    // anywhere sees every depot and the mask falls back. Where each decider
+    // stands is read from the world, not from the observation.
+    let cfg = Config::preset("table1-row1").unwrap();
+    let mut w = World::new(cfg.clone());
+    let mut scratch = ObsScratch::default();
+    let (mut bufs, mut at) = (Vec::new(), Vec::new());
+    let mut episode = 0;
+    while bufs.len() < 400 {
+        w.reset(5, episode, 0);
+        episode += 1;
+        while let Some(d) = w.next_deciders() {
+            let d = d.to_vec();
+            for &v in &d {
+                let mut b = ObsBuffer::new(layout_for(&cfg));
+                w.observe(v, &mut b.writer(), &mut scratch);
+                bufs.push(b);
+                let node = w.vehicles()[v as usize].node as usize;
+                at.push((node < cfg.world.depots as usize).then_some(node));
+            }
+            play_on(&mut w, &d);
+        }
+    }
     let obs = readers(&bufs);
     let ego = PolicyNet::new(Architecture::EncDecMaskedEgo, &dev).map(&mut FixedWeights(0));
     let stay = PolicyNet::new(Architecture::EncDecMaskedEgoStay, &dev).map(&mut FixedWeights(0));
@@ -637,13 +657,8 @@ fn the_stay_variant_waits_only_where_the_mask_fell_back() {
     let mut waits = 0;
     for (b, o) in obs.iter().enumerate() {
         let fell_back = o.header().flags & shm_schemas::FLAG_MASK_FALLBACK != 0;
-        let me = o.vehicle_features()[0];
-        let own = o
-            .depot_features()
-            .iter()
-            .position(|d| d[0] == me[2] && d[1] == me[3]);
         let (pe, ps) = (&p_ego[b * nd..][..nd], &p_stay[b * nd..][..nd]);
-        match (fell_back, own) {
+        match (fell_back, at[b]) {
             (true, Some(d)) => {
                 waits += 1;
                 assert_eq!(ps[d], 1.0, "graph {b}: {ps:?}");
@@ -653,7 +668,8 @@ fn the_stay_variant_waits_only_where_the_mask_fell_back() {
     }
     assert!(
         waits >= 5,
-        "only {waits} fallbacks at a depot in 400 observations"
+        "only {waits} fallbacks at a depot in {} observations",
+        obs.len()
     );
 }
 

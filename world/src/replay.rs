@@ -79,8 +79,8 @@ pub enum ReplayError {
         source: Box<ReplayError>,
     },
     /// What the caller's frame said stopped the replay.
-    #[error("{0}")]
-    Frame(#[source] FrameError),
+    #[error(transparent)]
+    Frame(FrameError),
 }
 
 /// Whatever a caller's frame (drawing, writing) fails with.
