@@ -11,6 +11,19 @@ use world::world::{Decision, World};
 
 /// Observation blocks from a few greedy-free steps of real episodes.
 fn observations(preset: &str, n: usize, configure: impl Fn(&mut Config)) -> Vec<ObsBuffer> {
+    observations_at(preset, n, configure)
+        .into_iter()
+        .map(|(b, _)| b)
+        .collect()
+}
+
+/// As [`observations`], each with the depot its decider stands at (read
+/// from the world, not the observation), if it stands at one.
+fn observations_at(
+    preset: &str,
+    n: usize,
+    configure: impl Fn(&mut Config),
+) -> Vec<(ObsBuffer, Option<usize>)> {
     let mut cfg = Config::preset(preset).unwrap();
     configure(&mut cfg);
     cfg.validate().unwrap();
@@ -27,7 +40,9 @@ fn observations(preset: &str, n: usize, configure: impl Fn(&mut Config)) -> Vec<
                 let mut b = ObsBuffer::new(layout_for(&cfg));
                 let mut wr = b.writer();
                 w.observe(v, &mut wr, &mut scratch);
-                out.push(b);
+                // Depots are the first nodes: a node id below their count is one.
+                let node = w.vehicles()[v as usize].node as usize;
+                out.push((b, (node < cfg.world.depots as usize).then_some(node)));
             }
             play_on(&mut w, &d);
             if out.len() >= n {
@@ -626,28 +641,11 @@ fn outputs_match_the_recorded_ones() {
 fn the_stay_variant_waits_only_where_the_mask_fell_back() {
     let dev = Device::flex();
     // Row 1: 5 depots and k_d = 5, so a vehicle with nothing it can carry
-    // anywhere sees every depot and the mask falls back. Where each decider
-    // stands is read from the world, not from the observation.
-    let cfg = Config::preset("table1-row1").unwrap();
-    let mut w = World::new(cfg.clone());
-    let mut scratch = ObsScratch::default();
-    let (mut bufs, mut at) = (Vec::new(), Vec::new());
-    let mut episode = 0;
-    while bufs.len() < 400 {
-        w.reset(5, episode, 0);
-        episode += 1;
-        while let Some(d) = w.next_deciders() {
-            let d = d.to_vec();
-            for &v in &d {
-                let mut b = ObsBuffer::new(layout_for(&cfg));
-                w.observe(v, &mut b.writer(), &mut scratch);
-                bufs.push(b);
-                let node = w.vehicles()[v as usize].node as usize;
-                at.push((node < cfg.world.depots as usize).then_some(node));
-            }
-            play_on(&mut w, &d);
-        }
-    }
+    // anywhere sees every depot and the mask falls back.
+    let (bufs, at): (Vec<ObsBuffer>, Vec<Option<usize>>) =
+        observations_at("table1-row1", 400, |_| {})
+            .into_iter()
+            .unzip();
     let obs = readers(&bufs);
     let ego = PolicyNet::new(Architecture::EncDecMaskedEgo, &dev).map(&mut FixedWeights(0));
     let stay = PolicyNet::new(Architecture::EncDecMaskedEgoStay, &dev).map(&mut FixedWeights(0));
