@@ -279,8 +279,15 @@ pub fn run(r: &Rollout, bar: &ProgressBar) -> Result<DaemonResult, RolloutError>
             }
         }
     }
-    let outcome = supervise(&mut children, &rx, reader, bar, &run_id);
-    end_run(&mut children, &run_id);
+    // The watch's node outlives the play: it removes what the dead left
+    // once every child is stopped, as a node of its own would on creation
+    // and drop (each a pass over every node: seconds on a loaded machine,
+    // spent before the children hear their stop).
+    let (outcome, watch) = match HeartbeatWatch::new(&run_id) {
+        Ok(mut w) => (supervise(&mut children, &rx, reader, bar, &mut w), Some(w)),
+        Err(e) => (Err(e), None),
+    };
+    end_run(&mut children, &run_id, watch.as_ref());
     outcome
 }
 
@@ -291,11 +298,22 @@ fn parse_result(json: &str) -> Result<DaemonResult, RolloutError> {
 }
 
 /// Stops whatever of a run still lives and removes what a killed process
-/// left in shared memory.
-pub(crate) fn end_run(children: &mut [(String, Child)], run_id: &str) {
+/// left in shared memory, through `watch`'s node where there is one.
+pub(crate) fn end_run(
+    children: &mut [(String, Child)],
+    run_id: &str,
+    watch: Option<&HeartbeatWatch>,
+) {
     stop_all(children);
-    if let Ok(node) = transport::node(&format!("skyfleet/{run_id}/launcher")) {
-        transport::cleanup_dead_nodes(&node);
+    match watch {
+        Some(w) => {
+            transport::cleanup_dead_nodes(&w.node);
+        }
+        None => {
+            if let Ok(node) = transport::node(&format!("skyfleet/{run_id}/launcher")) {
+                transport::cleanup_dead_nodes(&node);
+            }
+        }
     }
 }
 
@@ -304,9 +322,8 @@ fn supervise(
     rx: &mpsc::Receiver<String>,
     reader: std::thread::JoinHandle<()>,
     bar: &ProgressBar,
-    run_id: &str,
+    watch: &mut HeartbeatWatch,
 ) -> Result<DaemonResult, RolloutError> {
-    let mut watch = HeartbeatWatch::new(run_id)?;
     let mut result = None;
     let take = |line: String, result: &mut Option<DaemonResult>| -> Result<(), RolloutError> {
         if let Some(n) = line.strip_prefix("progress ") {

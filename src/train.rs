@@ -341,14 +341,17 @@ pub fn run(
         });
         Ok(rx)
     })();
-    let outcome = match started {
-        Ok(rx) => {
+    // The heartbeat watch outlives the play, as in a rollout (`end_run`).
+    let watched = started.and_then(|rx| Ok((rx, HeartbeatWatch::new(&run_id)?)));
+    let (outcome, heartbeat) = match watched {
+        Ok((rx, mut heartbeat)) => {
             let watch = LearnerWatch::new(t.stall_timeout, t.learner_timeout);
-            supervise(&mut children, &rx, &mut on_progress, &run_id, watch)
+            let outcome = supervise(&mut children, &rx, &mut on_progress, &mut heartbeat, watch);
+            (outcome, Some(heartbeat))
         }
-        Err(e) => Err(e),
+        Err(e) => (Err(e), None),
     };
-    end_run(&mut children, &run_id);
+    end_run(&mut children, &run_id, heartbeat.as_ref());
     outcome
 }
 
@@ -356,11 +359,10 @@ fn supervise(
     children: &mut [(String, Child)],
     rx: &mpsc::Receiver<LearnerLine>,
     on_progress: &mut impl FnMut(&MetricsRow),
-    run_id: &str,
+    watch: &mut HeartbeatWatch,
     mut learner_watch: LearnerWatch,
 ) -> Result<Outcome, CommandError> {
     let learner = children.len() - 1;
-    let mut watch = HeartbeatWatch::new(run_id)?;
     let mut result = None;
     loop {
         while let Ok(line) = rx.try_recv() {

@@ -1338,7 +1338,10 @@ fn chaos_every_fault_is_noticed_named_and_leaves_nothing() {
             // stopped process.
             let bound = if sig == libc::SIGKILL { 2 } else { 12 };
             let took = at.elapsed();
-            assert!(took < Duration::from_secs(bound), "{what}: took {took:?}");
+            assert!(
+                took < Duration::from_secs(bound),
+                "{what}: took {took:?}: {err}"
+            );
             eprintln!(
                 "{what}: named, stopped and gone in {:.2} s",
                 took.as_secs_f64()

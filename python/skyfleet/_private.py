@@ -66,6 +66,9 @@ def config():
     c = iox2.config.default()
     c.global_cfg.root_path = iox2.Path.new(root + "/")
     c.global_cfg.prefix = iox2.FileName.new(p)
+    # As the Rust side: a node's drop does not pass over every node (the
+    # daemon and the launcher remove the dead where a run starts and ends).
+    c.global_cfg.node.cleanup_dead_nodes_on_destruction = False
     return c
 
 

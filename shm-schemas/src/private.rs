@@ -108,6 +108,11 @@ fn make() -> Result<Config, PrivateError> {
             role: "file prefix",
             source,
         })?;
+    // Every node's drop would pass over every node of the user to remove
+    // the dead ones: seconds on a loaded machine, between a fault and the
+    // run's end. The daemon and the launcher remove them where a run
+    // starts and ends instead; creating a node or opening a service still does.
+    config.global.node.cleanup_dead_nodes_on_destruction = false;
     Ok(config)
 }
 
