@@ -18,6 +18,12 @@ if [ ! -f /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] && [ -z "${SKYFLEET_
   command -v apt-get >/dev/null || { echo "setup: no apt-get: install the DejaVu fonts by hand or set SKYFLEET_FONT" >&2; exit 1; }
   apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq fonts-dejavu-core >/dev/null
 fi
+# The hosts tests' stand-in hosts: network namespaces (iproute2's `ip`)
+# each in its own mount namespace (util-linux's `unshare`), as root.
+if [ "$(id -u)" = 0 ] && { ! command -v ip >/dev/null || ! command -v unshare >/dev/null; }; then
+  command -v apt-get >/dev/null || { echo "setup: no apt-get: install iproute2 and util-linux by hand" >&2; exit 1; }
+  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq iproute2 util-linux >/dev/null
+fi
 ICEORYX2_PY=0.10.0
 if ! .venv/bin/python -c "import iceoryx2, sys; sys.exit(0)" 2>/dev/null \
    || [ "$(.venv/bin/python -c 'import importlib.metadata as m; print(m.version("iceoryx2"))' 2>/dev/null)" != "$ICEORYX2_PY" ]; then

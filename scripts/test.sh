@@ -19,6 +19,13 @@ RUSTDOCFLAGS="-D warnings" cargo doc --workspace --no-deps
 cargo build --workspace --all-targets
 # The soak plays for minutes here (20 s in a plain `cargo test`).
 SKYFLEET_SOAK_S="${SKYFLEET_SOAK_S:-120}" cargo test --workspace --all-targets
+# Runs across hosts: hosts/ is a workspace of its own (Zenoh stays out of
+# the main build), built into the same target dir, beside the binaries its
+# tests start in network namespaces.
+hosts=(--manifest-path hosts/Cargo.toml --target-dir "${CARGO_TARGET_DIR:-target}")
+cargo fmt --manifest-path hosts/Cargo.toml --check
+cargo clippy "${hosts[@]}" --all-targets -- -D warnings
+cargo test "${hosts[@]}"
 # The Python package against the binaries just built, after its lint.
 .venv/bin/ruff check
 SKYFLEET_BIN_DIR="${CARGO_TARGET_DIR:-target}/debug" .venv/bin/python -m pytest -q -p no:cacheprovider python/tests

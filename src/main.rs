@@ -38,8 +38,11 @@ enum Command {
     /// Draw a recorded episode (or one played now): a frame (SVG, PNG), an
     /// animated GIF, or a sequence of frames.
     Render(commands::render::RenderArgs),
-    /// Play episodes over shared memory: env-daemon and W agent processes.
+    /// Play episodes over shared memory: env-daemon and W agent processes
+    /// (with --listen, on the hosts that join: docs/DISTRIBUTED.md).
     Rollout(commands::rollout::RolloutArgs),
+    /// Play parts of a run whose listener is on another host (skyfleet-hosts).
+    Actor(commands::hosts::ActorArgs),
     /// Print the wire schema: version, layout hash and, for a world, every
     /// section's offset; or, with --python, the Python package's wire module.
     Schema(commands::schema::SchemaArgs),
@@ -76,6 +79,7 @@ fn main() -> ExitCode {
         Command::Render(args) => commands::render::run(args),
         Command::Reproduce(args) => commands::reproduce::run(args),
         Command::Rollout(args) => commands::rollout::run(args),
+        Command::Actor(args) => commands::hosts::actor(args),
         Command::Schema(args) => commands::schema::run(args),
         Command::InitWeights(args) => commands::weights::init(args),
         Command::SealWeights(args) => commands::weights::seal(args),

@@ -4,7 +4,8 @@
 //! ended before an earlier one: a run of any length takes the same memory.
 
 use std::collections::{BTreeMap, BTreeSet};
-use world::{EpisodeStats, ReportBuilder};
+use std::io::Write;
+use world::{EpisodeLine, EpisodeStats, ReportBuilder};
 
 #[derive(Default)]
 pub struct Episodes {
@@ -13,6 +14,10 @@ pub struct Episodes {
     in_play: BTreeSet<u64>,
     ended: BTreeMap<u64, EpisodeStats>,
     report: ReportBuilder,
+    /// Every ended episode, as it ends (`--episode-log`); the first write
+    /// error stops the writing and is kept for the run's end.
+    log: Option<std::io::BufWriter<std::fs::File>>,
+    log_error: Option<std::io::Error>,
 }
 
 impl Episodes {
@@ -22,6 +27,11 @@ impl Episodes {
             next: first,
             ..Episodes::default()
         }
+    }
+
+    /// Writes each ended episode to `file` as a [`world::EpisodeLine`].
+    pub fn log_to(&mut self, file: std::fs::File) {
+        self.log = Some(std::io::BufWriter::new(file));
     }
 
     /// Puts episode `fixed` in play (training's fixed series of a world, or
@@ -48,7 +58,17 @@ impl Episodes {
         if let Some(t) = then {
             self.in_play.insert(t);
         }
-        self.ended.insert(e, stats);
+        if let Some(log) = &mut self.log {
+            let line = EpisodeLine { episode: e, stats };
+            let json = serde_json::to_string(&line).expect("an episode serialises");
+            if let Err(err) = writeln!(log, "{json}") {
+                self.log = None;
+                self.log_error = Some(err);
+            }
+            self.ended.insert(e, line.stats);
+        } else {
+            self.ended.insert(e, stats);
+        }
         let bound = self.in_play.first().copied().unwrap_or(u64::MAX);
         while let Some(entry) = self.ended.first_entry() {
             if *entry.key() >= bound {
@@ -61,6 +81,17 @@ impl Episodes {
     /// Episodes ended but not yet folded (held behind an earlier one).
     pub fn held(&self) -> usize {
         self.ended.len()
+    }
+
+    /// Flushes the episode log; the first error it met, if any.
+    pub fn finish_log(&mut self) -> std::io::Result<()> {
+        if let Some(e) = self.log_error.take() {
+            return Err(e);
+        }
+        match self.log.take() {
+            Some(mut log) => log.flush(),
+            None => Ok(()),
+        }
     }
 
     /// The report of every ended episode, in episode order.

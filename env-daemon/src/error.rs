@@ -120,6 +120,12 @@ pub enum DaemonError {
         path.display()
     )]
     TooManyWorlds { path: PathBuf, worlds: u32 },
+    /// The episode log (`--episode-log`) could not be written.
+    #[error("the episode log {}: {source}", path.display())]
+    EpisodeLog {
+        path: std::path::PathBuf,
+        source: std::io::Error,
+    },
     /// The replay could not be written at the end of the run.
     #[error(transparent)]
     Replay(#[from] world::replay::ReplayError),

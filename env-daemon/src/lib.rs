@@ -69,6 +69,9 @@ pub struct RunPlan {
     pub snapshot_dir: Option<std::path::PathBuf>,
     /// Records every episode's decisions into this replay file.
     pub record: Option<std::path::PathBuf>,
+    /// Writes each ended episode's statistics here, a JSON line each
+    /// ([`world::EpisodeLine`]): a host's part of a run spread over hosts.
+    pub episode_log: Option<std::path::PathBuf>,
 }
 
 /// The daemon's three ways of serving a run.
@@ -316,6 +319,7 @@ impl RunPlan {
             first_episode: 0,
             snapshot_dir: None,
             record: None,
+            episode_log: None,
         })
     }
 }
@@ -330,6 +334,13 @@ pub fn run(plan: &RunPlan, mut progress: impl FnMut(u64)) -> Result<RunResult, D
     let threads = plan.threads.clamp(1, plan.shards);
     let shared = SharedRun::new(threads as usize);
     *shared.episodes() = episodes::Episodes::new(plan.first_episode);
+    if let Some(path) = &plan.episode_log {
+        let file = std::fs::File::create(path).map_err(|source| DaemonError::EpisodeLog {
+            path: path.clone(),
+            source,
+        })?;
+        shared.episodes().log_to(file);
+    }
     shared.threads.store(threads as usize, Ordering::SeqCst);
     let outcome = std::thread::scope(|scope| -> Result<Vec<shard::ThreadResult>, DaemonError> {
         let handles: Vec<_> = (0..threads)
@@ -421,7 +432,15 @@ pub fn run(plan: &RunPlan, mut progress: impl FnMut(u64)) -> Result<RunResult, D
         replay.write(path).map_err(DaemonError::Replay)?;
     }
     // Metrics over episodes in index order: the same sums, whoever played them.
-    let episodes = std::mem::take(&mut *shared.episodes());
+    let mut episodes = std::mem::take(&mut *shared.episodes());
+    if let Some(path) = &plan.episode_log {
+        episodes
+            .finish_log()
+            .map_err(|source| DaemonError::EpisodeLog {
+                path: path.clone(),
+                source,
+            })?;
+    }
     Ok(RunResult {
         report: episodes
             .into_report()

@@ -80,6 +80,10 @@ struct Args {
     /// Record every episode's decisions into this replay file.
     #[arg(long, conflicts_with = "train_batch")]
     record: Option<PathBuf>,
+    /// Write each ended episode's statistics to this file, a JSON line
+    /// each: a host's part of a rollout spread over hosts.
+    #[arg(long, conflicts_with = "train_batch")]
+    episode_log: Option<PathBuf>,
 }
 
 fn main() -> ExitCode {
@@ -140,6 +144,7 @@ fn main() -> ExitCode {
         }
     }
     plan.record = a.record.clone();
+    plan.episode_log = a.episode_log.clone();
     if let Some(batch) = a.train_batch {
         if batch == 0 {
             eprintln!("env-daemon: --train-batch = 0 is out of range: allowed 1..");

@@ -6,6 +6,7 @@ use crate::error::CommandError;
 pub mod bench;
 pub mod curves;
 pub mod eval;
+pub mod hosts;
 pub mod render;
 pub mod reproduce;
 pub mod rollout;

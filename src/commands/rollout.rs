@@ -53,11 +53,34 @@ pub struct RolloutArgs {
     /// long is named and the run stops (default: 10 s, at least four action timeouts).
     #[arg(long)]
     pub stall_timeout_ms: Option<u64>,
+    /// Play the episodes FIRST..FIRST + --episodes of the run's series (a
+    /// host's part of a rollout spread over hosts).
+    #[arg(long, default_value_t = 0)]
+    pub first_episode: u64,
+    /// Write each ended episode's statistics to this file, a JSON line each.
+    #[arg(long)]
+    pub episode_log: Option<PathBuf>,
+    /// Share the episodes among the hosts that connect here (a Zenoh
+    /// endpoint, e.g. tcp/0.0.0.0:7447) with `skyfleet actor --connect`;
+    /// played by skyfleet-hosts (docs/DISTRIBUTED.md).
+    #[arg(long)]
+    pub listen: Option<String>,
+    /// With --listen: the run's secret, made there if missing; each actor
+    /// host is given a copy.
+    #[arg(long, requires = "listen")]
+    pub secret_file: Option<PathBuf>,
+    /// With --listen: episodes a part a host plays at a time (default: an
+    /// eighth of the run).
+    #[arg(long, requires = "listen")]
+    pub part: Option<u64>,
 }
 
 pub fn run(args: &RolloutArgs) -> Result<(), CommandError> {
     // Refuse a bad config here, before any process starts.
     load(&args.world)?;
+    if let Some(endpoint) = &args.listen {
+        return super::hosts::listen(args, endpoint);
+    }
     if let Some(ms) = args.stall_timeout_ms {
         shm_schemas::run::check_stall_timeout(ms, args.action_timeout_ms)?;
     }
@@ -97,6 +120,15 @@ pub fn run(args: &RolloutArgs) -> Result<(), CommandError> {
                     .iter()
                     .flat_map(|ms| ["--stall-timeout-ms".to_string(), ms.to_string()]),
             )
+            .chain(
+                args.episode_log
+                    .iter()
+                    .flat_map(|f| ["--episode-log".to_string(), f.display().to_string()]),
+            )
+            .chain([
+                "--first-episode".to_string(),
+                args.first_episode.to_string(),
+            ])
             .collect(),
     };
     let bar = progress_bar(args.episodes, "episodes", args.json);

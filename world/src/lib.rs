@@ -22,4 +22,6 @@ pub use eval::{
     evaluate_recording, evaluate_with,
 };
 pub use policy::{ActionChoice, Policy, decision_key};
-pub use world::{Decision, EpisodeStats, RestoreError, StateError, World, WorldSnapshot};
+pub use world::{
+    Decision, EpisodeLine, EpisodeStats, RestoreError, StateError, World, WorldSnapshot,
+};

@@ -145,6 +145,16 @@ pub struct EpisodeStats {
     pub end_time: u32,
 }
 
+/// One ended episode as an episode log holds it (a JSON line each): what
+/// a host that played part of a run sends back, folded with the rest in
+/// episode order ([`crate::ReportBuilder`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EpisodeLine {
+    pub episode: u64,
+    pub stats: EpisodeStats,
+}
+
 impl EpisodeStats {
     /// delivered / requests in percent; an episode without requests fulfils all of them.
     pub fn fulfilment_pct(&self) -> f64 {

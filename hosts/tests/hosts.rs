@@ -1,0 +1,634 @@
+//! Runs across hosts, with Linux network namespaces as the hosts: each
+//! joined to the listener's by a veth pair, each process in its own mount
+//! namespace with a private tmpfs on /dev/shm and /tmp, so no shared memory
+//! passes between hosts and Zenoh is the only way across. They need root
+//! (CI runs as root); elsewhere each test says why it skips.
+
+use serde_json::Value;
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+static NEXT: AtomicU32 = AtomicU32::new(0);
+
+/// The binaries' directory: skyfleet-hosts and, built by the root
+/// workspace into the same target dir, skyfleet, env-daemon, agent-worker.
+fn bin_dir() -> PathBuf {
+    Path::new(env!("CARGO_BIN_EXE_skyfleet-hosts"))
+        .parent()
+        .unwrap()
+        .to_path_buf()
+}
+
+/// Why these tests cannot run here, if they cannot.
+fn cannot_run() -> Option<String> {
+    if unsafe { libc::geteuid() } != 0 {
+        return Some("not root: network and mount namespaces need root (CI runs as root)".into());
+    }
+    for tool in ["ip", "unshare"] {
+        let found = Command::new("sh")
+            .args(["-c", &format!("command -v {tool}")])
+            .stdout(Stdio::null())
+            .status()
+            .map(|s| s.success())
+            .unwrap_or(false);
+        if !found {
+            return Some(format!(
+                "`{tool}` is missing (scripts/setup.sh installs it)"
+            ));
+        }
+    }
+    let dir = bin_dir();
+    if dir.starts_with("/tmp") {
+        return Some(format!(
+            "the binaries are under /tmp ({}), which each stand-in host replaces with its own tmpfs",
+            dir.display()
+        ));
+    }
+    for b in ["skyfleet", "env-daemon", "agent-worker"] {
+        assert!(
+            dir.join(b).is_file(),
+            "{b} is not beside skyfleet-hosts in {}: build the root workspace into the same target dir first (scripts/test.sh does)",
+            dir.display()
+        );
+    }
+    None
+}
+
+macro_rules! need_hosts {
+    () => {
+        if let Some(why) = cannot_run() {
+            eprintln!("skipped: {why}");
+            return;
+        }
+    };
+}
+
+fn sh(cmd: &str) {
+    let out = Command::new("sh").args(["-c", cmd]).output().unwrap();
+    assert!(
+        out.status.success(),
+        "`{cmd}`: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// A listener's namespace and `n` actor hosts', each joined to the
+/// listener's by its own veth pair and subnet; removed on drop.
+struct Hosts {
+    tag: String,
+    /// The listener's address as host i reaches it.
+    listener_ip: Vec<String>,
+    dir: PathBuf,
+}
+
+impl Hosts {
+    fn new(n: usize) -> Hosts {
+        let k = NEXT.fetch_add(1, Ordering::SeqCst);
+        let tag = format!("sf{}x{k}", std::process::id() % 100_000);
+        let l = format!("{tag}l");
+        sh(&format!("ip netns add {l} && ip -n {l} link set lo up"));
+        let mut listener_ip = Vec::new();
+        for i in 0..n {
+            let h = format!("{tag}h{i}");
+            let net = 10 + (k as usize * 8 + i) % 240;
+            sh(&format!(
+                "ip netns add {h} && ip -n {h} link set lo up && \
+                 ip link add {tag}a{i} type veth peer name {tag}b{i} && \
+                 ip link set {tag}a{i} netns {l} && ip link set {tag}b{i} netns {h} && \
+                 ip -n {l} addr add 10.{net}.77.1/24 dev {tag}a{i} && ip -n {l} link set {tag}a{i} up && \
+                 ip -n {h} addr add 10.{net}.77.2/24 dev {tag}b{i} && ip -n {h} link set {tag}b{i} up"
+            ));
+            listener_ip.push(format!("10.{net}.77.1"));
+        }
+        let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(&tag);
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        Hosts {
+            tag,
+            listener_ip,
+            dir,
+        }
+    }
+
+    fn listener_ns(&self) -> String {
+        format!("{}l", self.tag)
+    }
+
+    fn host_ns(&self, i: usize) -> String {
+        format!("{}h{i}", self.tag)
+    }
+
+    fn secret(&self) -> PathBuf {
+        self.dir.join("run.secret")
+    }
+
+    /// `args` run "on" namespace `ns`: private /dev/shm and /tmp.
+    fn on(&self, ns: &str, program: &Path, args: &[String]) -> Command {
+        let mut c = Command::new("ip");
+        c.args([
+            "netns",
+            "exec",
+            ns,
+            "unshare",
+            "--mount",
+            "--propagation",
+            "private",
+        ])
+        .args(["sh", "-c"])
+        .arg("mount -t tmpfs none /dev/shm && mount -t tmpfs none /tmp && exec \"$@\"")
+        .arg("sh")
+        .arg(program)
+        .args(args);
+        c
+    }
+
+    /// The listener, started as `program` (skyfleet-hosts, or the
+    /// launcher a user types: `skyfleet rollout --listen`).
+    fn listen_as(&self, program: &str, extra: &[&str]) -> Proc {
+        let mut args: Vec<String> = ["rollout", "--listen", "tcp/0.0.0.0:7447", "--json"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        args.extend(["--secret-file".into(), self.secret().display().to_string()]);
+        args.extend(extra.iter().map(|s| s.to_string()));
+        let cmd = self.on(&self.listener_ns(), &bin_dir().join(program), &args);
+        let p = Proc::spawn(cmd, "listener");
+        // The secret exists once the listener has started.
+        let t0 = Instant::now();
+        while !self.secret().exists() {
+            assert!(t0.elapsed() < Duration::from_secs(20), "no secret file");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        p
+    }
+
+    fn listen(&self, extra: &[&str]) -> Proc {
+        self.listen_as("skyfleet-hosts", extra)
+    }
+
+    fn actor(&self, i: usize, secret: &Path, extra: &[&str]) -> Proc {
+        self.actor_as("skyfleet-hosts", i, secret, extra)
+    }
+
+    fn actor_as(&self, program: &str, i: usize, secret: &Path, extra: &[&str]) -> Proc {
+        let mut args: Vec<String> = vec![
+            "actor".into(),
+            "--connect".into(),
+            format!("tcp/{}:7447", self.listener_ip[i]),
+            "--secret-file".into(),
+            secret.display().to_string(),
+            "--name".into(),
+            format!("host{i}"),
+        ];
+        args.extend(extra.iter().map(|s| s.to_string()));
+        let cmd = self.on(&self.host_ns(i), &bin_dir().join(program), &args);
+        Proc::spawn(cmd, &format!("host{i}"))
+    }
+}
+
+impl Drop for Hosts {
+    fn drop(&mut self) {
+        // Whatever still runs in a namespace goes with it.
+        let _ = Command::new("sh")
+            .args([
+                "-c",
+                &format!(
+                    "for ns in $(ip netns list | awk '{{print $1}}' | grep '^{}'); do \
+                     ip netns pids $ns | xargs -r kill -9; ip netns del $ns; done",
+                    self.tag
+                ),
+            ])
+            .status();
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+/// A process whose stderr is read line by line as it comes (each line
+/// with the moment it came), its stdout kept for the end.
+struct Proc {
+    child: Child,
+    lines: mpsc::Receiver<(Instant, String)>,
+    seen: Vec<(Instant, String)>,
+}
+
+impl Proc {
+    fn spawn(mut cmd: Command, who: &str) -> Proc {
+        cmd.stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped());
+        let mut child = cmd.spawn().unwrap();
+        let err = child.stderr.take().unwrap();
+        let (tx, rx) = mpsc::channel();
+        let who = who.to_string();
+        std::thread::spawn(move || {
+            for line in BufReader::new(err).lines().map_while(Result::ok) {
+                eprintln!("[{who}] {line}");
+                if tx.send((Instant::now(), line)).is_err() {
+                    break;
+                }
+            }
+        });
+        Proc {
+            child,
+            lines: rx,
+            seen: Vec::new(),
+        }
+    }
+
+    /// Waits up to `within` for a stderr line holding `needle`; when it came.
+    fn wait_line(&mut self, needle: &str, within: Duration) -> Option<Instant> {
+        if let Some((t, _)) = self.seen.iter().find(|(_, l)| l.contains(needle)) {
+            return Some(*t);
+        }
+        let t0 = Instant::now();
+        while t0.elapsed() < within {
+            match self.lines.recv_timeout(Duration::from_millis(50)) {
+                Ok((t, l)) => {
+                    let hit = l.contains(needle);
+                    self.seen.push((t, l));
+                    if hit {
+                        return Some(t);
+                    }
+                }
+                Err(mpsc::RecvTimeoutError::Timeout) => {}
+                Err(mpsc::RecvTimeoutError::Disconnected) => return None,
+            }
+        }
+        None
+    }
+
+    /// Waits up to `within` for the exit; the output and every stderr line.
+    fn finish(mut self, within: Duration) -> (Output, String) {
+        let t0 = Instant::now();
+        while self.child.try_wait().unwrap().is_none() {
+            if t0.elapsed() > within {
+                let _ = self.child.kill();
+                panic!("still running after {within:?}");
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let out = self.child.wait_with_output().unwrap();
+        while let Ok(l) = self.lines.recv_timeout(Duration::from_millis(200)) {
+            self.seen.push(l);
+        }
+        let err = self
+            .seen
+            .iter()
+            .map(|(_, l)| l.as_str())
+            .collect::<Vec<_>>()
+            .join("\n");
+        (out, err)
+    }
+}
+
+/// `skyfleet eval`'s report for the same run, in the root namespace.
+fn eval(args: &[&str]) -> Value {
+    let out = Command::new(bin_dir().join("skyfleet"))
+        .arg("eval")
+        .args(args)
+        .arg("--json")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// The evaluation fields of `v` (clocks left out).
+fn metrics(v: &Value) -> Value {
+    let keys = [
+        "policy",
+        "episodes",
+        "decisions",
+        "requests",
+        "fulfilment_pct",
+        "fleet_reward",
+        "reward_by_class",
+        "arrivals_by_size",
+        "arrivals_drawn_by_size",
+        "dropped_requests",
+        "delivered",
+        "seed",
+    ];
+    Value::Object(
+        keys.iter()
+            .map(|k| (k.to_string(), v.get(*k).cloned().unwrap_or(Value::Null)))
+            .collect(),
+    )
+}
+
+fn report_of(out: &Output, err: &str) -> Value {
+    assert!(out.status.success(), "the listener failed: {err}");
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {err}"))
+}
+
+const RUN: [&str; 8] = [
+    "--preset",
+    "table1-row2",
+    "--policy",
+    "random",
+    "--episodes",
+    "24",
+    "--seed",
+    "7",
+];
+
+#[test]
+fn a_rollout_over_two_hosts_equals_eval() {
+    need_hosts!();
+    let hosts = Hosts::new(2);
+    // As a user types it: the launcher hands over to skyfleet-hosts.
+    let listener = hosts.listen_as("skyfleet", &[&RUN[..], &["--part", "4"]].concat());
+    let a = hosts.actor_as("skyfleet", 0, &hosts.secret(), &["--envs", "2"]);
+    let b = hosts.actor(1, &hosts.secret(), &["--envs", "3", "--workers", "2"]);
+    let (out, err) = listener.finish(Duration::from_secs(120));
+    let got = report_of(&out, &err);
+    for (p, who) in [(a, "host0"), (b, "host1")] {
+        let (o, e) = p.finish(Duration::from_secs(20));
+        assert!(o.status.success(), "{who}: {e}");
+    }
+    assert_eq!(metrics(&got), metrics(&eval(&RUN)));
+    let books = &got["hosts"];
+    let played: u64 = ["host0", "host1"]
+        .iter()
+        .map(|h| books[h]["episodes"].as_u64().unwrap_or(0))
+        .sum();
+    assert_eq!(played, 24, "{books}");
+    assert_eq!(got["reissued_episodes"], 0);
+    assert_eq!(got["refused_requests"], 0);
+    assert!(got["bytes_received"].as_u64().unwrap() > 0);
+    eprintln!(
+        "{} decisions, {} bytes received: {:.3} a decision",
+        got["decisions"], got["bytes_received"], got["bytes_per_decision"]
+    );
+}
+
+#[test]
+fn a_network_policy_plays_across_hosts_with_the_listeners_weights() {
+    need_hosts!();
+    let weights = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../models/hetgat-encdec-masked-ego.bpk")
+        .canonicalize()
+        .unwrap();
+    let w = weights.display().to_string();
+    let run = [
+        "--preset",
+        "table1-row1",
+        "--policy",
+        "hetgat-encdec-masked-ego",
+        "--weights",
+        &w,
+        "--episodes",
+        "4",
+        "--seed",
+        "3",
+    ];
+    let hosts = Hosts::new(1);
+    let listener = hosts.listen(&[&run[..], &["--part", "2"]].concat());
+    let a = hosts.actor(0, &hosts.secret(), &["--envs", "2"]);
+    let (out, err) = listener.finish(Duration::from_secs(300));
+    let got = report_of(&out, &err);
+    let (o, e) = a.finish(Duration::from_secs(20));
+    assert!(o.status.success(), "{e}");
+    assert_eq!(metrics(&got), metrics(&eval(&run)));
+}
+
+#[test]
+fn a_killed_host_is_named_and_its_part_played_by_another() {
+    need_hosts!();
+    let hosts = Hosts::new(2);
+    let mut listener = hosts.listen(&[&RUN[..], &["--part", "2"]].concat());
+    let a = hosts.actor(0, &hosts.secret(), &["--envs", "2"]);
+    let b = hosts.actor(1, &hosts.secret(), &["--envs", "2"]);
+    // host0 in play: its bridge (the actor process) killed with SIGKILL.
+    assert!(
+        listener
+            .wait_line("(host0 played", Duration::from_secs(60))
+            .is_some()
+    );
+    let host0_pids = |hosts: &Hosts| {
+        let out = Command::new("ip")
+            .args(["netns", "pids", &hosts.host_ns(0)])
+            .output()
+            .unwrap();
+        String::from_utf8_lossy(&out.stdout)
+            .lines()
+            .filter_map(|l| l.trim().parse::<i32>().ok())
+            .collect::<Vec<_>>()
+    };
+    let victim = host0_pids(&hosts)
+        .into_iter()
+        .find(|p| {
+            std::fs::read(format!("/proc/{p}/cmdline"))
+                .map(|c| String::from_utf8_lossy(&c).contains("actor"))
+                .unwrap_or(false)
+                && std::fs::read_to_string(format!("/proc/{p}/comm"))
+                    .map(|c| c.trim() == "skyfleet-hosts")
+                    .unwrap_or(false)
+        })
+        .expect("host0's actor runs");
+    let killed = Instant::now();
+    unsafe { libc::kill(victim, libc::SIGKILL) };
+    let noticed = listener
+        .wait_line("actor host host0 lost", Duration::from_secs(10))
+        .expect("the listener names the lost host");
+    assert!(
+        noticed.duration_since(killed) < Duration::from_secs(5),
+        "noticed after {:?}",
+        noticed.duration_since(killed)
+    );
+    // Nothing of host0's run is left: its rollout died with its actor.
+    let t0 = Instant::now();
+    while !host0_pids(&hosts).is_empty() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(5),
+            "host0 left {:?}",
+            host0_pids(&hosts)
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let (out, err) = listener.finish(Duration::from_secs(120));
+    let got = report_of(&out, &err);
+    let _ = a.finish(Duration::from_secs(5));
+    let (o, e) = b.finish(Duration::from_secs(20));
+    assert!(o.status.success(), "{e}");
+    assert_eq!(metrics(&got), metrics(&eval(&RUN)));
+    assert!(got["reissued_episodes"].as_u64().unwrap() > 0, "{got}");
+    assert!(
+        got["hosts"]["host0"]["state"]
+            .as_str()
+            .unwrap()
+            .starts_with("lost"),
+        "{got}"
+    );
+}
+
+#[test]
+fn a_host_whose_daemon_dies_hands_its_part_back() {
+    need_hosts!();
+    let hosts = Hosts::new(2);
+    let mut listener = hosts.listen(&[&RUN[..], &["--part", "2"]].concat());
+    let a = hosts.actor(0, &hosts.secret(), &["--envs", "2"]);
+    assert!(
+        listener
+            .wait_line("(host0 played", Duration::from_secs(60))
+            .is_some()
+    );
+    // host0's own daemon killed mid-part: its rollout fails, host0 says so.
+    let daemon = {
+        let t0 = Instant::now();
+        loop {
+            let out = Command::new("ip")
+                .args(["netns", "pids", &hosts.host_ns(0)])
+                .output()
+                .unwrap();
+            let found = String::from_utf8_lossy(&out.stdout)
+                .lines()
+                .filter_map(|l| l.trim().parse::<i32>().ok())
+                .find(|p| {
+                    std::fs::read_to_string(format!("/proc/{p}/comm"))
+                        .map(|c| c.trim() == "env-daemon")
+                        .unwrap_or(false)
+                });
+            if let Some(p) = found {
+                break p;
+            }
+            assert!(t0.elapsed() < Duration::from_secs(30), "no daemon on host0");
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    };
+    unsafe { libc::kill(daemon, libc::SIGKILL) };
+    assert!(
+        listener
+            .wait_line("actor host host0 failed part", Duration::from_secs(10))
+            .is_some()
+    );
+    let (o, e) = a.finish(Duration::from_secs(10));
+    assert!(!o.status.success(), "{e}");
+    // A host that joins late plays the rest.
+    let b = hosts.actor(1, &hosts.secret(), &["--envs", "2"]);
+    let (out, err) = listener.finish(Duration::from_secs(120));
+    let got = report_of(&out, &err);
+    let (o, e) = b.finish(Duration::from_secs(20));
+    assert!(o.status.success(), "{e}");
+    assert_eq!(metrics(&got), metrics(&eval(&RUN)));
+    assert!(
+        got["hosts"]["host0"]["state"]
+            .as_str()
+            .unwrap()
+            .starts_with("failed"),
+        "{got}"
+    );
+}
+
+#[test]
+fn a_cut_link_is_noticed_on_both_sides_within_5_s() {
+    need_hosts!();
+    let hosts = Hosts::new(2);
+    let mut listener = hosts.listen(&[&RUN[..], &["--part", "2"]].concat());
+    let mut a = hosts.actor(0, &hosts.secret(), &["--envs", "2"]);
+    let b = hosts.actor(1, &hosts.secret(), &["--envs", "2"]);
+    assert!(
+        listener
+            .wait_line("(host0 played", Duration::from_secs(60))
+            .is_some()
+    );
+    let cut = Instant::now();
+    sh(&format!(
+        "ip -n {} link set {}a0 down",
+        hosts.listener_ns(),
+        hosts.tag
+    ));
+    let noticed = listener
+        .wait_line("actor host host0 lost", Duration::from_secs(10))
+        .expect("the listener names the cut host");
+    assert!(noticed.duration_since(cut) < Duration::from_secs(5));
+    let stopped = a
+        .wait_line("listener's host is lost", Duration::from_secs(10))
+        .expect("host0 names the lost listener");
+    assert!(stopped.duration_since(cut) < Duration::from_secs(5));
+    let (o, _) = a.finish(Duration::from_secs(5));
+    assert!(!o.status.success());
+    let (out, err) = listener.finish(Duration::from_secs(120));
+    let got = report_of(&out, &err);
+    let (o, e) = b.finish(Duration::from_secs(20));
+    assert!(o.status.success(), "{e}");
+    assert_eq!(metrics(&got), metrics(&eval(&RUN)));
+}
+
+#[test]
+fn every_host_stops_within_5_s_of_the_listeners_loss() {
+    need_hosts!();
+    let hosts = Hosts::new(1);
+    let mut listener = hosts.listen(&[&RUN[..], &["--part", "2"]].concat());
+    let mut a = hosts.actor(0, &hosts.secret(), &["--envs", "2"]);
+    assert!(
+        listener
+            .wait_line("(host0 played", Duration::from_secs(60))
+            .is_some()
+    );
+    let killed = Instant::now();
+    listener.child.kill().unwrap();
+    let named = a
+        .wait_line("listener's host is lost", Duration::from_secs(10))
+        .expect("host0 names the lost listener");
+    assert!(named.duration_since(killed) < Duration::from_secs(5));
+    let (o, _) = a.finish(Duration::from_secs(5));
+    assert!(!o.status.success());
+    let _ = listener.finish(Duration::from_secs(5));
+    let out = Command::new("ip")
+        .args(["netns", "pids", &hosts.host_ns(0)])
+        .output()
+        .unwrap();
+    assert!(
+        String::from_utf8_lossy(&out.stdout).trim().is_empty(),
+        "host0 left processes"
+    );
+}
+
+#[test]
+fn a_stranger_without_the_secret_is_refused_and_the_result_unchanged() {
+    need_hosts!();
+    let hosts = Hosts::new(2);
+    let listener = hosts.listen(&[&RUN[..], &["--part", "4"]].concat());
+    let secret: Value =
+        serde_json::from_str(&std::fs::read_to_string(hosts.secret()).unwrap()).unwrap();
+    // One stranger guessed the run's key expressions (its id), one did not;
+    // neither has the password.
+    let mut strangers = Vec::new();
+    for (i, run) in [secret["run"].as_str().unwrap(), "hguessed"]
+        .iter()
+        .enumerate()
+    {
+        let path = hosts.dir.join(format!("stranger{i}.secret"));
+        std::fs::write(
+            &path,
+            format!(r#"{{"run":"{run}","password":"0123456789abcdef0123456789abcdef"}}"#),
+        )
+        .unwrap();
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600)).unwrap();
+        strangers.push(path);
+    }
+    let stranger = hosts.actor(1, &strangers[0], &["--connect-timeout-s", "3"]);
+    let (o, e) = stranger.finish(Duration::from_secs(30));
+    assert!(!o.status.success(), "{e}");
+    assert!(e.contains("no session with"), "{e}");
+    let guessed = hosts.actor(1, &strangers[1], &["--connect-timeout-s", "3"]);
+    let (o, e) = guessed.finish(Duration::from_secs(30));
+    assert!(!o.status.success(), "{e}");
+    let a = hosts.actor(0, &hosts.secret(), &["--envs", "2"]);
+    let (out, err) = listener.finish(Duration::from_secs(120));
+    let got = report_of(&out, &err);
+    let (o, e) = a.finish(Duration::from_secs(20));
+    assert!(o.status.success(), "{e}");
+    assert_eq!(metrics(&got), metrics(&eval(&RUN)));
+    assert_eq!(got["hosts"].as_object().unwrap().len(), 1, "{got}");
+}

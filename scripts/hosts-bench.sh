@@ -1,0 +1,86 @@
+#!/usr/bin/env bash
+# The bridge's bench (docs/PERFORMANCE.md, "Across hosts"): one rollout host
+# in a network namespace (private /dev/shm and /tmp), a random policy, no
+# learner; the same rollout played on that host alone, then shared through
+# skyfleet-hosts with the listener in a second namespace, in one run.
+# Prints decisions/s of each, their ratio, bytes a decision on the wire and
+# the listener's CPU per million decisions. Needs root (namespaces).
+#   scripts/hosts-bench.sh [--episodes N] [--preset P] [--envs N] [--workers W] [--part N]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+episodes=400 preset=table1-row6 envs=8 workers=2 part=50
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --episodes) episodes=$2; shift 2 ;;
+    --preset) preset=$2; shift 2 ;;
+    --envs) envs=$2; shift 2 ;;
+    --workers) workers=$2; shift 2 ;;
+    --part) part=$2; shift 2 ;;
+    *) echo "hosts-bench: unknown flag $1" >&2; exit 2 ;;
+  esac
+done
+[ "$(id -u)" = 0 ] || { echo "hosts-bench: needs root (network and mount namespaces)" >&2; exit 1; }
+target="${CARGO_TARGET_DIR:-target}"
+cargo build -q --release --workspace
+cargo build -q --release --manifest-path hosts/Cargo.toml --target-dir "$target"
+bin="$(cd "$target/release" && pwd)"
+case "$bin" in /tmp/*) echo "hosts-bench: the binaries are under /tmp, which each host replaces" >&2; exit 1 ;; esac
+tag="sfb$$"
+work="$(mktemp -d -p "$(cd "$target" && pwd)")"
+cleanup() {
+  for ns in "${tag}l" "${tag}h"; do
+    ip netns pids "$ns" 2>/dev/null | xargs -r kill -9
+    ip netns del "$ns" 2>/dev/null || true
+  done
+  rm -rf "$work"
+}
+trap cleanup EXIT
+ip netns add "${tag}l"; ip netns add "${tag}h"
+ip -n "${tag}l" link set lo up; ip -n "${tag}h" link set lo up
+ip link add "${tag}a" type veth peer name "${tag}b"
+ip link set "${tag}a" netns "${tag}l"; ip link set "${tag}b" netns "${tag}h"
+ip -n "${tag}l" addr add 10.250.77.1/24 dev "${tag}a"; ip -n "${tag}l" link set "${tag}a" up
+ip -n "${tag}h" addr add 10.250.77.2/24 dev "${tag}b"; ip -n "${tag}h" link set "${tag}b" up
+on() { ns=$1; shift; ip netns exec "$ns" unshare --mount --propagation private sh -c 'mount -t tmpfs none /dev/shm && mount -t tmpfs none /tmp && exec "$@"' sh "$@"; }
+# Runs a command, then prints the CPU seconds (user + system) of it and its
+# children as stderr's last line.
+cpu_py='import resource, subprocess, sys
+r = subprocess.run(sys.argv[1:])
+u = resource.getrusage(resource.RUSAGE_CHILDREN)
+print("cpu", u.ru_utime + u.ru_stime, file=sys.stderr)
+sys.exit(r.returncode)'
+run=(--preset "$preset" --policy random --episodes "$episodes" --seed 1)
+now() { date +%s.%N; }
+
+t0=$(now)
+on "${tag}h" "$bin/skyfleet" rollout "${run[@]}" --envs "$envs" --workers "$workers" --json > "$work/local.json"
+t1=$(now)
+on "${tag}l" python3 -c "$cpu_py" "$bin/skyfleet-hosts" rollout --listen tcp/0.0.0.0:7447 \
+  --secret-file "$work/run.secret" "${run[@]}" --part "$part" --json > "$work/bridge.json" 2> "$work/listener.err" &
+listener=$!
+while [ ! -f "$work/run.secret" ]; do sleep 0.02; done
+t2=$(now)
+on "${tag}h" "$bin/skyfleet-hosts" actor --connect tcp/10.250.77.1:7447 --secret-file "$work/run.secret" \
+  --envs "$envs" --workers "$workers" --name bench 2> "$work/actor.err"
+wait "$listener"
+t3=$(now)
+python3 - "$work" "$t0" "$t1" "$t2" "$t3" <<'EOF'
+import json, sys
+work, t0, t1, t2, t3 = sys.argv[1], *map(float, sys.argv[2:])
+local = json.load(open(f"{work}/local.json"))
+bridge = json.load(open(f"{work}/bridge.json"))
+cpu = [l for l in open(f"{work}/listener.err") if l.startswith("cpu ")]
+cpu = float(cpu[-1].split()[1]) if cpu else float("nan")
+assert local["decisions"] == bridge["decisions"], (local["decisions"], bridge["decisions"])
+keys = ["fleet_reward", "requests", "delivered", "decisions"]
+same = all(local[k] == bridge[k] for k in keys)
+d = bridge["decisions"]
+lw, bw = t1 - t0, t3 - t2
+print(f"decisions            {d} ({bridge['episodes']} episodes)")
+print(f"one host, alone      {d / lw:,.0f} decisions/s ({lw:.2f} s wall, its own launcher's clock)")
+print(f"through the bridge   {d / bw:,.0f} decisions/s ({bw:.2f} s wall, actor start to report)")
+print(f"wall ratio           {bw / lw:.3f}x")
+print(f"bytes on the wire    {bridge['bytes_received']} ({bridge['bytes_per_decision']:.2f} a decision)")
+print(f"listener CPU         {cpu:.3f} s ({cpu / d * 1e6:.2f} s per million decisions)")
+print(f"same report          {same}")
+EOF

@@ -1,0 +1,75 @@
+//! Runs across hosts: `skyfleet rollout --listen` and `skyfleet actor`
+//! hand over to skyfleet-hosts (hosts/), the one binary that links Zenoh.
+
+use super::rollout::RolloutArgs;
+use crate::error::CommandError;
+use clap::Args;
+use std::os::unix::process::CommandExt;
+use std::process::Command;
+
+#[derive(Args)]
+pub struct ActorArgs {
+    /// skyfleet-hosts actor's own flags (`--connect ENDPOINT --secret-file
+    /// F [--envs N] [--workers W]`; `skyfleet actor -- --help` lists them).
+    #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+    pub args: Vec<String>,
+}
+
+/// skyfleet-hosts beside this binary, or how to build it.
+fn hosts_binary() -> Result<std::path::PathBuf, CommandError> {
+    crate::rollout::binary("skyfleet-hosts").map_err(|_| {
+        refused!(
+            "skyfleet-hosts is not built beside skyfleet: runs across hosts need it \
+             (cargo build --release --manifest-path hosts/Cargo.toml; docs/DISTRIBUTED.md)"
+        )
+    })
+}
+
+/// Becomes `cmd` (exec): its exit status is this command's.
+fn become_(mut cmd: Command) -> Result<(), CommandError> {
+    let program = std::path::PathBuf::from(cmd.get_program());
+    let err = cmd.exec();
+    Err(crate::error::io("starting", &program)(err))
+}
+
+/// `skyfleet actor ...`: this host plays parts of a run whose listener
+/// is elsewhere.
+pub fn actor(args: &ActorArgs) -> Result<(), CommandError> {
+    let mut cmd = Command::new(hosts_binary()?);
+    cmd.arg("actor").args(&args.args);
+    become_(cmd)
+}
+
+/// `skyfleet rollout --listen`: skyfleet-hosts shares the episodes among
+/// the actor hosts; each plays its part with this command's flags.
+pub fn listen(args: &RolloutArgs, endpoint: &str) -> Result<(), CommandError> {
+    if args.agent_cmd.is_some() || args.record.is_some() || args.episode_log.is_some() {
+        return Err(refused!(
+            "--listen shares a rollout among hosts: --agent-cmd, --record and --episode-log belong to each host's own rollout"
+        ));
+    }
+    // A bad policy or weights file is refused here, before any host joins.
+    args.net.controller(args.policy)?;
+    let mut cmd = Command::new(hosts_binary()?);
+    cmd.args(["rollout", "--listen", endpoint])
+        .args(args.world.as_args())
+        .args(["--policy", args.policy.name()])
+        .args(args.net.as_args())
+        .args(["--episodes", &args.episodes.to_string()])
+        .args(["--seed", &args.seed.to_string()])
+        .args(["--first-episode", &args.first_episode.to_string()])
+        .args(["--action-timeout-ms", &args.action_timeout_ms.to_string()]);
+    if let Some(f) = &args.secret_file {
+        cmd.arg("--secret-file").arg(f);
+    }
+    if let Some(n) = args.part {
+        cmd.args(["--part", &n.to_string()]);
+    }
+    if let Some(ms) = args.stall_timeout_ms {
+        cmd.args(["--stall-timeout-ms", &ms.to_string()]);
+    }
+    if args.json {
+        cmd.arg("--json");
+    }
+    become_(cmd)
+}
