@@ -42,7 +42,10 @@ enum Command {
     /// (with --listen, on the hosts that join: docs/DISTRIBUTED.md).
     Rollout(commands::rollout::RolloutArgs),
     /// Play parts of a run whose listener is on another host (skyfleet-hosts).
-    Actor(commands::hosts::ActorArgs),
+    Actor(commands::hosts::HostsArgs),
+    /// Play the shards of runs whose daemons are on other hosts
+    /// (`rollout --remote-agent` there; skyfleet-hosts).
+    AgentHost(commands::hosts::HostsArgs),
     /// Print the wire schema: version, layout hash and, for a world, every
     /// section's offset; or, with --python, the Python package's wire module.
     Schema(commands::schema::SchemaArgs),
@@ -80,6 +83,7 @@ fn main() -> ExitCode {
         Command::Reproduce(args) => commands::reproduce::run(args),
         Command::Rollout(args) => commands::rollout::run(args),
         Command::Actor(args) => commands::hosts::actor(args),
+        Command::AgentHost(args) => commands::hosts::agent_host(args),
         Command::Schema(args) => commands::schema::run(args),
         Command::InitWeights(args) => commands::weights::init(args),
         Command::SealWeights(args) => commands::weights::seal(args),

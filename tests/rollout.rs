@@ -1322,6 +1322,17 @@ fn chaos_every_fault_is_noticed_named_and_leaves_nothing() {
                 std::thread::sleep(Duration::from_millis(20));
             }
         } else {
+            // The survivors notice and stop: every process of the run but
+            // the launcher gone within the bound (below); the launcher then
+            // removes what the dead left in shared memory and exits.
+            let bound = if sig == libc::SIGKILL { 2 } else { 12 };
+            let stopped = loop {
+                let left = pids_with(&format!("--run-id {run} ")).is_empty();
+                if left || at.elapsed() > Duration::from_secs(bound + 10) {
+                    break at.elapsed();
+                }
+                std::thread::sleep(Duration::from_millis(10));
+            };
             let _ = child.stdout.take();
             let out = child.wait_with_output().unwrap();
             let err = String::from_utf8_lossy(&out.stderr);
@@ -1333,17 +1344,22 @@ fn chaos_every_fault_is_noticed_named_and_leaves_nothing() {
                 _ => err.contains("has not beaten"),
             };
             assert!(named, "{what}: the error names it: {err}");
-            // A death ends the run within 2 s; a hang after its bound (1 s
-            // stall or 5 s heartbeat), plus the launcher's 3 s grace for a
-            // stopped process.
-            let bound = if sig == libc::SIGKILL { 2 } else { 12 };
+            // A death stops the run's processes within 2 s; a hang after
+            // its bound (1 s stall or 5 s heartbeat), plus the launcher's
+            // 3 s grace for a stopped process. The launcher's pass over
+            // the dead (seconds on a loaded machine) comes after.
             let took = at.elapsed();
             assert!(
-                took < Duration::from_secs(bound),
-                "{what}: took {took:?}: {err}"
+                stopped < Duration::from_secs(bound),
+                "{what}: its processes stopped after {stopped:?}: {err}"
+            );
+            assert!(
+                took < Duration::from_millis(bound * 1000 + shm_schemas::run::STOP_GRACE_MS),
+                "{what}: the launcher ended after {took:?}: {err}"
             );
             eprintln!(
-                "{what}: named, stopped and gone in {:.2} s",
+                "{what}: named, stopped in {:.2} s, the launcher gone in {:.2} s",
+                stopped.as_secs_f64(),
                 took.as_secs_f64()
             );
             assert!(

@@ -8,6 +8,7 @@
 //! reported to the listener, which gives the part to another host, and
 //! this host leaves.
 
+use crate::child::{dies_with_this_process, stop};
 use crate::error::ActorError;
 use crate::link::{self, Side, declaring};
 use crate::secret::Secret;
@@ -15,7 +16,7 @@ use crate::wire::{self, Part, PartDone, PartFailed, PlaySpec, WorkReply, WorkReq
 use std::io::BufRead;
 use std::os::unix::fs::{DirBuilderExt, OpenOptionsExt};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 use zenoh::Wait;
@@ -319,40 +320,6 @@ fn play(
     }
     let _ = std::fs::remove_file(&log);
     Ok(Ok(lines))
-}
-
-/// Asks the local rollout to stop (SIGTERM: it stops its daemon and
-/// agents), then kills it after 3 s.
-fn stop(child: &mut Child) {
-    // SAFETY: kill(2) on our own child, not yet reaped.
-    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
-    let t0 = Instant::now();
-    while t0.elapsed() < Duration::from_secs(3) {
-        if matches!(child.try_wait(), Ok(Some(_))) {
-            return;
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    let _ = child.kill();
-    let _ = child.wait();
-}
-
-/// The kernel sends the child SIGTERM when this process dies (SIGKILL
-/// included): a killed actor leaves no rollout playing.
-fn dies_with_this_process(cmd: &mut Command) {
-    use std::os::unix::process::CommandExt;
-    let parent = std::process::id() as i32;
-    // SAFETY: prctl, getppid and raise are async-signal-safe; nothing else
-    // runs between fork and exec.
-    unsafe {
-        cmd.pre_exec(move || {
-            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
-            if libc::getppid() != parent {
-                libc::raise(libc::SIGTERM);
-            }
-            Ok(())
-        });
-    }
 }
 
 fn hostname() -> String {

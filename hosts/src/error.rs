@@ -87,3 +87,58 @@ pub enum ActorError {
     #[error("interrupted (SIGINT or SIGTERM)")]
     Interrupted,
 }
+
+/// What ends a shard's export: the daemon's side of a shard whose agent
+/// is on another host.
+#[derive(Debug, thiserror::Error)]
+pub enum ExportError {
+    #[error(transparent)]
+    Link(#[from] LinkError),
+    #[error(transparent)]
+    Transport(#[from] shm_schemas::transport::TransportError),
+    #[error("refused to join run {run_id}: {why}")]
+    Schema { run_id: String, why: String },
+    #[error("run {run_id} is {what}: a remote agent serves rollouts (not batched, not training)")]
+    Unsupported { run_id: String, what: &'static str },
+    #[error("shard {shard} does not exist: the run has {shards} shards")]
+    NoShard { shard: u32, shards: u32 },
+    #[error("asking the agent host for shard {shard}: {source}")]
+    Query { shard: u32, source: zenoh::Error },
+    #[error(
+        "no agent host answered for shard {shard} within {secs} s (is agent-host up with this secret?)"
+    )]
+    NoAnswer { shard: u32, secs: u64 },
+    #[error("the agent host refused shard {shard}: {why}")]
+    Refused { shard: u32, why: String },
+    #[error("the agent host's answer does not parse: {0}")]
+    Garbled(#[source] serde_json::Error),
+    #[error(
+        "the agent of shard {shard} on the agent host is gone (its host lost, or the agent ended)"
+    )]
+    AgentLost { shard: u32 },
+    #[error("{0}; exiting")]
+    DaemonLost(#[source] shm_schemas::transport::TransportError),
+    #[error("sending to the agent host: {0}")]
+    Send(#[source] zenoh::Error),
+    #[error("interrupted (SIGINT or SIGTERM)")]
+    Interrupted,
+}
+
+/// What ends an agent host.
+#[derive(Debug, thiserror::Error)]
+pub enum AgentHostError {
+    #[error(transparent)]
+    Link(#[from] LinkError),
+    #[error(transparent)]
+    Transport(#[from] shm_schemas::transport::TransportError),
+    #[error("no agent command: give it after `--`, e.g. -- agent-worker --policy random")]
+    NoCommand,
+    #[error("{what} {}: {source}", path.display())]
+    Io {
+        what: &'static str,
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("interrupted (SIGINT or SIGTERM)")]
+    Interrupted,
+}

@@ -3,7 +3,10 @@
 //! one binary of skyfleet that links Zenoh.
 
 mod actor;
+mod agent_host;
+mod child;
 mod error;
+mod export;
 mod link;
 mod listen;
 mod secret;
@@ -29,6 +32,12 @@ enum Command {
     Rollout(listen::ListenArgs),
     /// Play parts of a run whose listener is on another host.
     Actor(actor::ActorArgs),
+    /// The daemon's side of a shard whose agent is on another host (the
+    /// launcher starts it as the shard's agent: `skyfleet rollout --remote-agent`).
+    ExportShard(export::ExportArgs),
+    /// Serve shards of runs whose daemons are on other hosts: mirror each
+    /// here and start the agent command after `--` against it.
+    AgentHost(agent_host::AgentHostArgs),
 }
 
 fn main() -> ExitCode {
@@ -36,6 +45,14 @@ fn main() -> ExitCode {
     let (who, result): (&str, Result<(), Box<dyn std::error::Error>>) = match &cli.command {
         Command::Rollout(a) => ("skyfleet-hosts", listen::run(a).map_err(Into::into)),
         Command::Actor(a) => ("skyfleet-hosts actor", actor::run(a).map_err(Into::into)),
+        Command::ExportShard(a) => (
+            "skyfleet-hosts export-shard",
+            export::run(a).map_err(Into::into),
+        ),
+        Command::AgentHost(a) => (
+            "skyfleet-hosts agent-host",
+            agent_host::run(a).map_err(Into::into),
+        ),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

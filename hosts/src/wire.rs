@@ -137,3 +137,66 @@ pub enum WorkReply {
         why: String,
     },
 }
+
+// A shard's agent on another host (`export-shard` on the daemon's host,
+// `agent-host` on the agent's): the agent host's queryable
+// `skyfleet/<run>/agents/open` takes a shard ([`OpenShard`]) and answers
+// once its agent has greeted ([`ShardOpened`]); then the shard's
+// observation batches and action batches flow on
+// `skyfleet/<run>/shard/<R>/<S>/obs` and `.../actions`, each side's
+// liveliness token beside them (`.../export`, `.../agent`).
+
+pub fn open_shard_key(run: &str) -> String {
+    format!("skyfleet/{run}/agents/open")
+}
+
+/// One of a mirrored shard's keys: `obs`, `actions`, `export`, `agent`.
+pub fn shard_key(run: &str, run_id: &str, shard: u32, what: &str) -> String {
+    format!("skyfleet/{run}/shard/{run_id}/{shard}/{what}")
+}
+
+/// The first word of a message on the `obs` key: blocks follow, back to back.
+pub const OBS_BATCH: u64 = 1;
+/// The first word of a message on the `obs` key: the daemon said stop.
+pub const OBS_STOP: u64 = 2;
+
+/// A shard the daemon's host hands to an agent host: the run's metadata
+/// as the daemon published it, and the sizes of the shard's services.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OpenShard {
+    pub meta: shm_schemas::run::RunMeta,
+    pub shard: u32,
+    /// The observations the shard can have outstanding at once (the obs
+    /// service's buffer and borrow limit).
+    pub max_outstanding: usize,
+    /// `SKYFLEET_POLICY` as the daemon's launcher set it.
+    pub policy: String,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "snake_case")]
+pub enum ShardOpened {
+    /// The agent greeted: observations may flow.
+    Ready { agent: String, pid: u32 },
+    /// The shard was refused (and counted); `why` says what was wrong.
+    Refused { why: String },
+}
+
+/// u64 words as the wire carries them (little-endian, every supported target's order).
+pub fn words_to_bytes(words: &[u64]) -> Vec<u8> {
+    bytemuck::cast_slice(words).to_vec()
+}
+
+/// The words of a message, or `None` if its length is not a whole number of words.
+pub fn bytes_to_words(bytes: &[u8]) -> Option<Vec<u64>> {
+    if !bytes.len().is_multiple_of(8) {
+        return None;
+    }
+    Some(
+        bytes
+            .chunks_exact(8)
+            .map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes")))
+            .collect(),
+    )
+}

@@ -632,3 +632,199 @@ fn a_stranger_without_the_secret_is_refused_and_the_result_unchanged() {
     assert_eq!(metrics(&got), metrics(&eval(&RUN)));
     assert_eq!(got["hosts"].as_object().unwrap().len(), 1, "{got}");
 }
+
+impl Hosts {
+    /// An agent host in the listener's namespace, serving with agent-worker.
+    fn agent_host(&self, extra: &[&str]) -> Proc {
+        let mut args: Vec<String> = vec![
+            "agent-host".into(),
+            "--listen".into(),
+            "tcp/0.0.0.0:7448".into(),
+            "--secret-file".into(),
+            self.secret().display().to_string(),
+        ];
+        args.extend(extra.iter().map(|s| s.to_string()));
+        args.push("--".into());
+        args.push(bin_dir().join("agent-worker").display().to_string());
+        args.extend(["--policy".into(), "random".into()]);
+        let cmd = self.on(&self.listener_ns(), &bin_dir().join("skyfleet"), &args);
+        let p = Proc::spawn(cmd, "agent host");
+        let t0 = Instant::now();
+        while !self.secret().exists() {
+            assert!(t0.elapsed() < Duration::from_secs(20), "no secret file");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        p
+    }
+
+    /// A rollout on host 0 whose shards' agents play on the agent host.
+    fn remote_rollout(&self, run: &[&str]) -> Proc {
+        let mut args: Vec<String> = vec!["rollout".into(), "--json".into()];
+        args.extend(run.iter().map(|s| s.to_string()));
+        args.extend([
+            "--remote-agent".into(),
+            format!("tcp/{}:7448", self.listener_ip[0]),
+            "--secret-file".into(),
+            self.secret().display().to_string(),
+        ]);
+        let cmd = self.on(&self.host_ns(0), &bin_dir().join("skyfleet"), &args);
+        Proc::spawn(cmd, "daemon's host")
+    }
+
+    /// The pids in namespace `ns`.
+    fn pids(&self, ns: &str) -> Vec<i32> {
+        let out = Command::new("ip")
+            .args(["netns", "pids", ns])
+            .output()
+            .unwrap();
+        String::from_utf8_lossy(&out.stdout)
+            .lines()
+            .filter_map(|l| l.trim().parse::<i32>().ok())
+            .collect()
+    }
+
+    /// Waits up to 5 s for namespace `ns` to hold no process.
+    fn assert_empty(&self, ns: &str) {
+        let t0 = Instant::now();
+        while !self.pids(ns).is_empty() {
+            assert!(
+                t0.elapsed() < Duration::from_secs(5),
+                "{ns} left {:?}",
+                self.pids(ns)
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+}
+
+const REMOTE_RUN: [&str; 12] = [
+    "--preset",
+    "table1-row2",
+    "--policy",
+    "random",
+    "--episodes",
+    "12",
+    "--seed",
+    "7",
+    "--workers",
+    "2",
+    "--envs",
+    "4",
+];
+
+/// The metrics of a rollout report, but the policy's name (a plugged-in
+/// agent reports as `agent`).
+fn played(v: &Value) -> Value {
+    let mut m = metrics(v);
+    m.as_object_mut().unwrap().remove("policy");
+    m
+}
+
+#[test]
+fn a_remote_agent_plays_as_the_local_agent() {
+    need_hosts!();
+    let hosts = Hosts::new(1);
+    let agents = hosts.agent_host(&["--runs", "1"]);
+    let (out, err) = hosts
+        .remote_rollout(&REMOTE_RUN)
+        .finish(Duration::from_secs(120));
+    let got = report_of(&out, &err);
+    let (o, e) = agents.finish(Duration::from_secs(20));
+    assert!(o.status.success(), "the agent host: {e}");
+    assert!(e.contains("1 runs served, 0 shards refused"), "{e}");
+    assert_eq!(got["policy"], "agent");
+    assert_eq!(got["published"], got["decisions"]);
+    let rejected = got["rejected"].as_object().unwrap();
+    assert!(rejected.values().all(|v| v == 0), "{got}");
+    // The same run with its agents on this host.
+    let local = Command::new(bin_dir().join("skyfleet"))
+        .arg("rollout")
+        .args(REMOTE_RUN)
+        .arg("--json")
+        .output()
+        .unwrap();
+    assert!(local.status.success());
+    let local: Value = serde_json::from_slice(&local.stdout).unwrap();
+    assert_eq!(played(&got), played(&local));
+    // What crossed: every observation out, every answer back.
+    for shard in 0..2 {
+        assert!(
+            err.contains(&format!("export-shard {shard}: ")) && err.contains("observations in"),
+            "{err}"
+        );
+    }
+}
+
+/// An agent host (with `extra` flags) and a long remote rollout on host 0,
+/// once the rollout is in play.
+fn remote_in_play(hosts: &Hosts, extra: &[&str]) -> (Proc, Proc) {
+    let agents = hosts.agent_host(extra);
+    let long = [&REMOTE_RUN[..4], &["--episodes", "100000"]].concat();
+    let mut run = hosts.remote_rollout(&long);
+    assert!(
+        run.wait_line("its agent is", Duration::from_secs(60))
+            .is_some()
+    );
+    std::thread::sleep(Duration::from_millis(500));
+    (agents, run)
+}
+
+/// Waits for `p` to name a fault (a stderr line holding `needle`) within
+/// 5 s of `at`.
+fn assert_named_within_5_s(p: &mut Proc, needle: &str, at: Instant) {
+    let named = p
+        .wait_line(needle, Duration::from_secs(10))
+        .unwrap_or_else(|| panic!("no line `{needle}`"));
+    assert!(
+        named.duration_since(at) < Duration::from_secs(5),
+        "named after {:?}",
+        named.duration_since(at)
+    );
+}
+
+#[test]
+fn a_killed_agent_host_stops_the_run_naming_the_shard() {
+    need_hosts!();
+    let hosts = Hosts::new(1);
+    let (agents, mut run) = remote_in_play(&hosts, &[]);
+    let killed = Instant::now();
+    // `ip netns exec`, unshare, sh and skyfleet each exec the next: the
+    // child is the agent host's skyfleet-hosts itself.
+    unsafe { libc::kill(agents.child.id() as i32, libc::SIGKILL) };
+    assert_named_within_5_s(&mut run, "on the agent host is gone", killed);
+    let (out, err) = run.finish(Duration::from_secs(10));
+    assert!(!out.status.success(), "the run stops: {err}");
+    assert!(err.contains("agent of shard"), "{err}");
+    assert!(killed.elapsed() < Duration::from_secs(10));
+    let _ = agents.finish(Duration::from_secs(5));
+    // Nothing left on either host: the agents died with their host.
+    hosts.assert_empty(&hosts.listener_ns());
+    hosts.assert_empty(&hosts.host_ns(0));
+}
+
+#[test]
+fn an_agent_host_outlives_a_lost_daemon_host_and_serves_the_next_run() {
+    need_hosts!();
+    let hosts = Hosts::new(1);
+    let (mut agents, run) = remote_in_play(&hosts, &["--runs", "2"]);
+    // The daemon's host lost: its launcher killed (its daemon and the
+    // shard's export die with it).
+    let killed = Instant::now();
+    unsafe { libc::kill(run.child.id() as i32, libc::SIGKILL) };
+    assert_named_within_5_s(&mut agents, "the daemon's side is lost", killed);
+    let _ = run.finish(Duration::from_secs(5));
+    hosts.assert_empty(&hosts.host_ns(0));
+    // Its agent stopped; the host serves the next run, which plays whole.
+    assert!(
+        agents
+            .wait_line("ended; 0 bad hellos", Duration::from_secs(10))
+            .is_some()
+    );
+    let (out, err) = hosts
+        .remote_rollout(&REMOTE_RUN)
+        .finish(Duration::from_secs(120));
+    let got = report_of(&out, &err);
+    assert_eq!(got["episodes"], 12);
+    let (o, e) = agents.finish(Duration::from_secs(20));
+    assert!(o.status.success(), "{e}");
+}

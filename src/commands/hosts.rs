@@ -8,9 +8,10 @@ use std::os::unix::process::CommandExt;
 use std::process::Command;
 
 #[derive(Args)]
-pub struct ActorArgs {
-    /// skyfleet-hosts actor's own flags (`--connect ENDPOINT --secret-file
-    /// F [--envs N] [--workers W]`; `skyfleet actor -- --help` lists them).
+pub struct HostsArgs {
+    /// skyfleet-hosts' own flags for this command (`actor --connect
+    /// ENDPOINT --secret-file F [--envs N] [--workers W]`; `agent-host
+    /// --listen ENDPOINT --secret-file F -- AGENT CMD`); `-- --help` lists them.
     #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
     pub args: Vec<String>,
 }
@@ -34,10 +35,30 @@ fn become_(mut cmd: Command) -> Result<(), CommandError> {
 
 /// `skyfleet actor ...`: this host plays parts of a run whose listener
 /// is elsewhere.
-pub fn actor(args: &ActorArgs) -> Result<(), CommandError> {
+pub fn actor(args: &HostsArgs) -> Result<(), CommandError> {
     let mut cmd = Command::new(hosts_binary()?);
     cmd.arg("actor").args(&args.args);
     become_(cmd)
+}
+
+/// `skyfleet agent-host ...`: this host plays the shards of runs whose
+/// daemons are elsewhere.
+pub fn agent_host(args: &HostsArgs) -> Result<(), CommandError> {
+    let mut cmd = Command::new(hosts_binary()?);
+    cmd.arg("agent-host").args(&args.args);
+    become_(cmd)
+}
+
+/// `skyfleet rollout --remote-agent`: the agent command that carries each
+/// shard to the agent host.
+pub fn export_cmd(endpoint: &str, secret: &std::path::Path) -> Result<String, CommandError> {
+    let quote = |s: &str| format!("'{}'", s.replace('\'', "'\\''"));
+    Ok(format!(
+        "{} export-shard --connect {} --secret-file {}",
+        quote(&hosts_binary()?.display().to_string()),
+        quote(endpoint),
+        quote(&secret.display().to_string())
+    ))
 }
 
 /// `skyfleet rollout --listen`: skyfleet-hosts shares the episodes among

@@ -65,9 +65,15 @@ pub struct RolloutArgs {
     /// played by skyfleet-hosts (docs/DISTRIBUTED.md).
     #[arg(long)]
     pub listen: Option<String>,
+    /// Each shard's agent plays on the agent host at this Zenoh endpoint
+    /// (`skyfleet agent-host` there), carried by skyfleet-hosts
+    /// export-shard as the shard's agent here (docs/DISTRIBUTED.md).
+    #[arg(long, conflicts_with_all = ["listen", "agent_cmd"], requires = "secret_file")]
+    pub remote_agent: Option<String>,
     /// With --listen: the run's secret, made there if missing; each actor
-    /// host is given a copy.
-    #[arg(long, requires = "listen")]
+    /// host is given a copy. With --remote-agent: a copy of the agent
+    /// host's secret.
+    #[arg(long)]
     pub secret_file: Option<PathBuf>,
     /// With --listen: episodes a part a host plays at a time (default: an
     /// eighth of the run).
@@ -81,10 +87,19 @@ pub fn run(args: &RolloutArgs) -> Result<(), CommandError> {
     if let Some(endpoint) = &args.listen {
         return super::hosts::listen(args, endpoint);
     }
+    if args.secret_file.is_some() && args.remote_agent.is_none() {
+        return Err(refused!(
+            "--secret-file goes with --listen or --remote-agent"
+        ));
+    }
+    let agent_cmd = match (&args.remote_agent, &args.secret_file) {
+        (Some(endpoint), Some(secret)) => Some(super::hosts::export_cmd(endpoint, secret)?),
+        _ => args.agent_cmd.clone(),
+    };
     if let Some(ms) = args.stall_timeout_ms {
         shm_schemas::run::check_stall_timeout(ms, args.action_timeout_ms)?;
     }
-    if args.agent_cmd.is_none() {
+    if agent_cmd.is_none() {
         // Refuse an unknown policy or a bad weights file before any process starts.
         args.net.controller(args.policy)?;
     }
@@ -93,7 +108,7 @@ pub fn run(args: &RolloutArgs) -> Result<(), CommandError> {
     }
     let world_args = args.world.as_args();
     // A plugged-in agent is reported (and recorded) as what it is.
-    let (policy, label) = match &args.agent_cmd {
+    let (policy, label) = match &agent_cmd {
         Some(_) => ("agent".to_string(), "agent".to_string()),
         None => (args.policy.name().to_string(), args.net.label(args.policy)),
     };
@@ -106,7 +121,7 @@ pub fn run(args: &RolloutArgs) -> Result<(), CommandError> {
         label,
         episodes: args.episodes,
         seed: args.seed,
-        agent_cmd: args.agent_cmd.clone(),
+        agent_cmd,
         run_id: args.run_id.clone(),
         action_timeout_ms: args.action_timeout_ms,
         busy_poll: args.busy_poll,
