@@ -58,6 +58,7 @@ pub fn run(args: &AgentHostArgs) -> Result<(), AgentHostError> {
         return Err(AgentHostError::NoCommand);
     }
     let secret = Secret::load_or_make(&args.secret_file, true).map_err(LinkError::from)?;
+    link::count_refused_sessions();
     let link = link::open(Side::Listen(&args.listen), &secret)?;
     let s = &link.session;
     let queries = s
@@ -75,7 +76,10 @@ pub fn run(args: &AgentHostArgs) -> Result<(), AgentHostError> {
     let mut refused = 0u64;
     loop {
         if args.runs.is_some_and(|n| served >= n) && mirror.is_none() {
-            eprintln!("skyfleet-hosts agent-host: {served} runs served, {refused} shards refused");
+            eprintln!(
+                "skyfleet-hosts agent-host: {served} runs served, {refused} shards refused, {} sessions refused",
+                link::refused_sessions()
+            );
             return Ok(());
         }
         transport::pause(&host_node, Duration::from_millis(5))

@@ -6,6 +6,7 @@
 
 use crate::error::LinkError;
 use crate::secret::{Dictionary, Secret, USER};
+use std::sync::atomic::{AtomicU64, Ordering};
 use zenoh::Wait;
 
 /// A link's lease (ms): a host whose link is cut is noticed within it.
@@ -88,4 +89,83 @@ pub fn open(side: Side<'_>, secret: &Secret) -> Result<Link, LinkError> {
 pub fn declaring(what: impl Into<String>) -> impl FnOnce(zenoh::Error) -> LinkError {
     let what = what.into();
     move |source| LinkError::Declare { what, source }
+}
+
+/// Sessions this process refused in Zenoh's handshake: a host without the
+/// run's password (none, or another). Zenoh tells the application nothing
+/// of them; it logs each failed accept as a debug event naming the
+/// authentication step that failed, which [`count_refused_sessions`] counts.
+static REFUSED_SESSIONS: AtomicU64 = AtomicU64::new(0);
+
+/// How many sessions were refused so far (after [`count_refused_sessions`]).
+pub fn refused_sessions() -> u64 {
+    REFUSED_SESSIONS.load(Ordering::SeqCst)
+}
+
+/// Where Zenoh logs a failed accept (zenoh-transport 1.10's
+/// `unicast::establishment::accept`), and the words its authentication
+/// steps' errors start with.
+const ACCEPT_TARGET: &str = "zenoh_transport::unicast::establishment::accept";
+const AUTH_STEPS: [&str; 2] = ["UsrPwd extension", "Auth extension"];
+
+/// A tracing subscriber that sees only Zenoh's failed-accept events (every
+/// other callsite stays disabled, so costs nothing) and counts those that
+/// an authentication step refused.
+struct RefusalCounter;
+
+struct Message(String);
+
+impl tracing::field::Visit for Message {
+    fn record_debug(&mut self, field: &tracing::field::Field, value: &dyn std::fmt::Debug) {
+        if field.name() == "message" {
+            self.0 = format!("{value:?}");
+        }
+    }
+}
+
+impl tracing::Subscriber for RefusalCounter {
+    fn register_callsite(
+        &self,
+        m: &'static tracing::Metadata<'static>,
+    ) -> tracing::subscriber::Interest {
+        if self.enabled(m) {
+            tracing::subscriber::Interest::always()
+        } else {
+            tracing::subscriber::Interest::never()
+        }
+    }
+
+    fn enabled(&self, m: &tracing::Metadata<'_>) -> bool {
+        m.is_event() && m.target() == ACCEPT_TARGET && *m.level() == tracing::Level::DEBUG
+    }
+
+    fn max_level_hint(&self) -> Option<tracing::level_filters::LevelFilter> {
+        Some(tracing::level_filters::LevelFilter::DEBUG)
+    }
+
+    fn new_span(&self, _: &tracing::span::Attributes<'_>) -> tracing::span::Id {
+        tracing::span::Id::from_u64(1)
+    }
+
+    fn record(&self, _: &tracing::span::Id, _: &tracing::span::Record<'_>) {}
+
+    fn record_follows_from(&self, _: &tracing::span::Id, _: &tracing::span::Id) {}
+
+    fn event(&self, event: &tracing::Event<'_>) {
+        let mut message = Message(String::new());
+        event.record(&mut message);
+        if AUTH_STEPS.iter().any(|s| message.0.contains(s)) {
+            REFUSED_SESSIONS.fetch_add(1, Ordering::SeqCst);
+        }
+    }
+
+    fn enter(&self, _: &tracing::span::Id) {}
+
+    fn exit(&self, _: &tracing::span::Id) {}
+}
+
+/// Starts counting refused sessions ([`refused_sessions`]): a listening
+/// process calls it once, before it opens its session.
+pub fn count_refused_sessions() {
+    let _ = tracing::subscriber::set_global_default(RefusalCounter);
 }

@@ -88,6 +88,8 @@ pub struct Books {
     /// Requests refused: a bad host name, a part not this host's, a part
     /// whose episodes are not the part's.
     pub refused_requests: u64,
+    /// Sessions refused in the handshake: hosts without the run's secret.
+    pub refused_sessions: u64,
     /// Bytes of the hosts' requests (the episodes' counts, JSON).
     pub bytes_received: u64,
     /// bytes_received over the run's decisions.
@@ -147,6 +149,7 @@ pub fn run(args: &ListenArgs) -> Result<(), ListenError> {
     })?;
     let secret =
         Secret::load_or_make(&args.secret_file, true).map_err(crate::error::LinkError::from)?;
+    link::count_refused_sessions();
     let link = link::open(Side::Listen(&args.listen), &secret)?;
     let s = &link.session;
     let _token = s
@@ -273,6 +276,7 @@ pub fn run(args: &ListenArgs) -> Result<(), ListenError> {
     run.done.values().for_each(|s| report.add(s));
     let report = report.finish(&label, args.seed, seconds);
     run.books.bytes_per_decision = run.books.bytes_received as f64 / report.decisions.max(1) as f64;
+    run.books.refused_sessions = link::refused_sessions();
     if args.json {
         let mut v = serde_json::to_value(&report).expect("a report serialises");
         let books = serde_json::to_value(&run.books).expect("books serialise");
@@ -290,9 +294,10 @@ pub fn run(args: &ListenArgs) -> Result<(), ListenError> {
             );
         }
         println!(
-            "reissued episodes {}, refused requests {}, {} bytes received ({:.2} a decision)",
+            "reissued episodes {}, refused requests {}, refused sessions {}, {} bytes received ({:.2} a decision)",
             run.books.reissued_episodes,
             run.books.refused_requests,
+            run.books.refused_sessions,
             run.books.bytes_received,
             run.books.bytes_per_decision
         );

@@ -76,6 +76,15 @@ fn sh(cmd: &str) {
     );
 }
 
+/// A stand-in host's shell: a tmpfs on /dev/shm and on /tmp, the checkout
+/// `$1` (if any) bound back in place, then the command.
+const ON_HOST: &str = r#"keep="$1"; shift
+mount -t tmpfs none /dev/shm || exit 1
+if [ -n "$keep" ]; then mkdir /dev/shm/.keep && mount --bind "$keep" /dev/shm/.keep || exit 1; fi
+mount -t tmpfs none /tmp || exit 1
+if [ -n "$keep" ]; then mkdir -p "$keep" && mount --move /dev/shm/.keep "$keep" && rmdir /dev/shm/.keep || exit 1; fi
+exec "$@""#;
+
 /// A listener's namespace and `n` actor hosts', each joined to the
 /// listener's by its own veth pair and subnet; removed on drop.
 struct Hosts {
@@ -126,8 +135,17 @@ impl Hosts {
         self.dir.join("run.secret")
     }
 
-    /// `args` run "on" namespace `ns`: private /dev/shm and /tmp.
+    /// `args` run "on" namespace `ns`: private /dev/shm and /tmp. A
+    /// checkout under /tmp (its models, its Python venv) stays in view, as
+    /// a shared home would on real hosts: it holds no shared memory.
     fn on(&self, ns: &str, program: &Path, args: &[String]) -> Command {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let root = root.canonicalize().unwrap();
+        let keep = if root.starts_with("/tmp") {
+            root.display().to_string()
+        } else {
+            String::new()
+        };
         let mut c = Command::new("ip");
         c.args([
             "netns",
@@ -139,8 +157,9 @@ impl Hosts {
             "private",
         ])
         .args(["sh", "-c"])
-        .arg("mount -t tmpfs none /dev/shm && mount -t tmpfs none /tmp && exec \"$@\"")
+        .arg(ON_HOST)
         .arg("sh")
+        .arg(keep)
         .arg(program)
         .args(args);
         c
@@ -363,6 +382,7 @@ fn a_rollout_over_two_hosts_equals_eval() {
     assert_eq!(played, 24, "{books}");
     assert_eq!(got["reissued_episodes"], 0);
     assert_eq!(got["refused_requests"], 0);
+    assert_eq!(got["refused_sessions"], 0);
     assert!(got["bytes_received"].as_u64().unwrap() > 0);
     eprintln!(
         "{} decisions, {} bytes received: {:.3} a decision",
@@ -631,11 +651,60 @@ fn a_stranger_without_the_secret_is_refused_and_the_result_unchanged() {
     assert!(o.status.success(), "{e}");
     assert_eq!(metrics(&got), metrics(&eval(&RUN)));
     assert_eq!(got["hosts"].as_object().unwrap().len(), 1, "{got}");
+    // Each stranger's tries were refused in the handshake, and counted.
+    assert!(got["refused_sessions"].as_u64().unwrap() >= 2, "{got}");
+}
+
+#[test]
+fn a_stranger_cannot_hand_a_shard_to_an_agent_host() {
+    need_hosts!();
+    let hosts = Hosts::new(1);
+    let serving = hosts.agent_host(&["--runs", "1"]);
+    let mut secret: Value =
+        serde_json::from_str(&std::fs::read_to_string(hosts.secret()).unwrap()).unwrap();
+    secret["password"] = "0123456789abcdef0123456789abcdef".into();
+    let wrong = hosts.dir.join("stranger.secret");
+    std::fs::write(&wrong, secret.to_string()).unwrap();
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(&wrong, std::fs::Permissions::from_mode(0o600)).unwrap();
+    let mut args: Vec<String> = ["rollout", "--json"].map(String::from).to_vec();
+    args.extend(REMOTE_RUN.iter().map(|s| s.to_string()));
+    args.extend([
+        "--remote-agent".into(),
+        format!("tcp/{}:7448", hosts.listener_ip[0]),
+        "--secret-file".into(),
+        wrong.display().to_string(),
+    ]);
+    let cmd = hosts.on(&hosts.host_ns(0), &bin_dir().join("skyfleet"), &args);
+    let (o, e) = Proc::spawn(cmd, "stranger").finish(Duration::from_secs(60));
+    assert!(!o.status.success(), "{e}");
+    assert!(e.contains("no session with"), "{e}");
+    // The run's own host is served as before.
+    let (out, err) = hosts
+        .remote_rollout(&REMOTE_RUN)
+        .finish(Duration::from_secs(120));
+    assert_eq!(report_of(&out, &err)["episodes"], 12);
+    let (o, e) = serving.finish(Duration::from_secs(20));
+    assert!(o.status.success(), "{e}");
+    let refused: u64 = e
+        .rsplit_once("shards refused, ")
+        .and_then(|(_, r)| r.split_whitespace().next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no count: {e}"));
+    assert!(refused >= 1, "{e}");
+    assert!(e.contains("1 runs served, 0 shards refused"), "{e}");
 }
 
 impl Hosts {
-    /// An agent host in the listener's namespace, serving with agent-worker.
+    /// An agent host in the listener's namespace, serving with agent-worker
+    /// playing random.
     fn agent_host(&self, extra: &[&str]) -> Proc {
+        let worker = bin_dir().join("agent-worker").display().to_string();
+        self.agent_host_with(extra, &[worker, "--policy".into(), "random".into()])
+    }
+
+    /// An agent host in the listener's namespace, serving with `agent`.
+    fn agent_host_with(&self, extra: &[&str], agent: &[String]) -> Proc {
         let mut args: Vec<String> = vec![
             "agent-host".into(),
             "--listen".into(),
@@ -645,8 +714,7 @@ impl Hosts {
         ];
         args.extend(extra.iter().map(|s| s.to_string()));
         args.push("--".into());
-        args.push(bin_dir().join("agent-worker").display().to_string());
-        args.extend(["--policy".into(), "random".into()]);
+        args.extend(agent.iter().cloned());
         let cmd = self.on(&self.listener_ns(), &bin_dir().join("skyfleet"), &args);
         let p = Proc::spawn(cmd, "agent host");
         let t0 = Instant::now();
@@ -752,6 +820,71 @@ fn a_remote_agent_plays_as_the_local_agent() {
             err.contains(&format!("export-shard {shard}: ")) && err.contains("observations in"),
             "{err}"
         );
+    }
+}
+
+/// The example agents, Rust's and Python's, each on the agent host: each
+/// run's report is its local run's (the policy each plays: random, greedy).
+#[test]
+fn the_example_agents_play_from_another_host_as_at_home() {
+    need_hosts!();
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let root = root.canonicalize().unwrap();
+    let python = root.join(".venv/bin/python");
+    assert!(
+        python.exists(),
+        "run scripts/setup.sh first: {} is missing",
+        python.display()
+    );
+    let rust_agent = bin_dir().join("examples/rust-agent");
+    assert!(
+        rust_agent.is_file(),
+        "build the root workspace's examples first (cargo build --workspace --all-targets)"
+    );
+    let agents = [
+        ("random", vec![rust_agent.display().to_string()]),
+        (
+            "greedy",
+            vec![
+                python.display().to_string(),
+                root.join("examples/python-agent/agent.py")
+                    .display()
+                    .to_string(),
+            ],
+        ),
+    ];
+    for (policy, agent) in agents {
+        let hosts = Hosts::new(1);
+        let serving = hosts.agent_host_with(&["--runs", "1"], &agent);
+        let run = [
+            "--preset",
+            "table1-row1",
+            "--policy",
+            policy,
+            "--episodes",
+            "4",
+            "--seed",
+            "8",
+            "--workers",
+            "2",
+            "--envs",
+            "3",
+        ];
+        let (out, err) = hosts.remote_rollout(&run).finish(Duration::from_secs(120));
+        let got = report_of(&out, &err);
+        let (o, e) = serving.finish(Duration::from_secs(20));
+        assert!(o.status.success(), "the agent host: {e}");
+        let local = Command::new(bin_dir().join("skyfleet"))
+            .arg("rollout")
+            .args(run)
+            .arg("--json")
+            .output()
+            .unwrap();
+        assert!(local.status.success());
+        let local: Value = serde_json::from_slice(&local.stdout).unwrap();
+        assert_eq!(played(&got), played(&local), "{policy}: {agent:?}");
+        let rejected = got["rejected"].as_object().unwrap();
+        assert!(rejected.values().all(|v| v == 0), "{got}");
     }
 }
 
