@@ -158,10 +158,19 @@ fn open(
     if m.shards.iter().any(|sh| sh.shard == request.shard) {
         return Err(format!("shard {} has its agent here", request.shard));
     }
-    let shard = ShardMirror::open(s, run, m, &request, query.clone(), command)
-        .map_err(|e| e.to_string())?;
-    m.shards.push(shard);
-    Ok(())
+    match ShardMirror::open(s, run, m, &request, query.clone(), command) {
+        Ok(shard) => {
+            m.shards.push(shard);
+            Ok(())
+        }
+        Err(e) => {
+            // A run whose first shard could not open was never served.
+            if m.shards.is_empty() {
+                *mirror = None;
+            }
+            Err(e.to_string())
+        }
+    }
 }
 
 /// A run as this host's agents see it: what its daemon would have made.
