@@ -35,6 +35,9 @@ use zenoh::Wait;
 const MAX_OUTSTANDING: usize = 1 << 20;
 /// The most u64 words of one observation block handed over.
 const MAX_OBS_WORDS: usize = 1 << 20;
+/// How long a started agent may take to greet: well within the daemon
+/// side's wait for the answer ([`crate::export`]), so it hears why.
+const GREET_MS: u64 = 15_000;
 
 #[derive(clap::Args, Debug)]
 pub struct AgentHostArgs {
@@ -274,14 +277,18 @@ impl RunMirror {
         if hello.token != self.token {
             return Err(format!("shard {}: not the run's token", hello.shard));
         }
-        if let Some(why) = hello.mismatch(&self.meta) {
-            return Err(why);
-        }
+        let mismatch = hello.mismatch(&self.meta);
         let shard = self
             .shards
             .iter_mut()
             .find(|sh| sh.shard == hello.shard && sh.pending.is_some())
             .ok_or_else(|| format!("shard {} is not awaiting a hello", hello.shard))?;
+        if let Some(why) = mismatch {
+            // The agent with the run's token cannot play it: the daemon's
+            // side hears why now, not a timeout later.
+            shard.end(&format!("its agent refused the run: {why}"), true);
+            return Err(why);
+        }
         let key = wire::shard_key(run, &self.meta.run_id, shard.shard, "agent");
         shard.token = Some(
             s.liveliness()
@@ -295,10 +302,11 @@ impl RunMirror {
             pid: hello.pid,
         };
         let reply = serde_json::to_vec(&reply).expect("serialises");
-        query
-            .reply(query.key_expr().clone(), reply)
-            .wait()
-            .map_err(|e| format!("answering the daemon's side: {e}"))
+        if let Err(e) = query.reply(query.key_expr().clone(), reply).wait() {
+            shard.end("the daemon's side did not take the answer", true);
+            return Err(format!("answering the daemon's side: {e}"));
+        }
+        Ok(())
     }
 }
 
@@ -328,6 +336,8 @@ struct ShardMirror {
     /// The daemon side's question, answered once the agent greets.
     pending: Option<zenoh::query::Query>,
     opened: Instant,
+    /// When this host first saw the run's stop forwarded.
+    stop_seen: Option<Instant>,
     token: Option<zenoh::liveliness::LivelinessToken>,
     export: Liveliness,
     /// The daemon said stop (the observations' path forwarded it).
@@ -430,6 +440,7 @@ impl ShardMirror {
             child,
             pending: Some(query),
             opened: Instant::now(),
+            stop_seen: None,
             token: None,
             export,
             stopped,
@@ -459,12 +470,23 @@ impl ShardMirror {
                 "the daemon's side is lost (its host gone or its link cut)",
                 true,
             );
+        } else if !self.export.seen_once
+            && self.opened.elapsed() > Duration::from_millis(crate::link::LEASE_MS)
+        {
+            self.end("the daemon's side left before it was seen", true);
         } else if self.paths.iter().any(|p| p.is_finished()) && !stopped {
-            self.end("a path to the daemon's side failed", true);
-        } else if self.pending.is_some()
-            && self.opened.elapsed() > Duration::from_millis(run::HELLO_TIMEOUT_MS)
+            self.end(
+                "a path between the daemon's side and its agent failed",
+                true,
+            );
+        } else if self.pending.is_some() && self.opened.elapsed() > Duration::from_millis(GREET_MS)
         {
             self.end("its agent did not greet in time", true);
+        } else if stopped
+            && self.stop_seen.get_or_insert_with(Instant::now).elapsed()
+                > Duration::from_millis(run::STOP_GRACE_MS)
+        {
+            self.end("its agent did not end after the run's stop", true);
         } else {
             return;
         }
@@ -535,25 +557,37 @@ fn obs_up(
         // The agent reads what it is sent; one that stops reading holds
         // the batch (and the daemon's side, which the daemon then names
         // as its stalled agent) until it does, or the shard ends.
-        let publisher =
-            transport::obs_publisher(&obs, sizes, move |_: &iceoryx2::port::BackpressureInfo| {
-                if held.load(Ordering::SeqCst) {
-                    return iceoryx2::port::BackpressureAction::DiscardData;
+        let publisher = transport::obs_publisher(
+            &obs,
+            sizes,
+            move |info: &iceoryx2::port::BackpressureInfo| {
+                let stalled = info.elapsed_time > Duration::from_millis(run::STALL_TIMEOUT_MS);
+                if held.load(Ordering::SeqCst) || stalled {
+                    // The path fails: the shard ends, and the daemon's
+                    // side names its agent lost.
+                    return iceoryx2::port::BackpressureAction::DiscardDataAndFail;
                 }
                 std::thread::sleep(Duration::from_micros(100));
                 iceoryx2::port::BackpressureAction::Retry
-            })?;
+            },
+        )?;
         let notifier = event
             .notifier_builder()
             .create()
             .map_err(transport::ctx("obs-ready notifier"))?;
+        // Into a channel of its own: Zenoh's receiving task never waits
+        // on a held agent (it would stop reading the link, liveliness and all).
+        let (tx, rx) = std::sync::mpsc::channel();
         let sub = s
             .declare_subscriber(key)
+            .callback(move |sample| {
+                let _ = tx.send(sample);
+            })
             .wait()
             .map_err(zenoh_error("the observation subscriber"))?;
-        Ok((node, obs, event, publisher, notifier, sub))
+        Ok((node, obs, event, publisher, notifier, (sub, rx)))
     })();
-    let (_node, _obs, _event, publisher, notifier, sub) = match ports {
+    let (_node, _obs, _event, publisher, notifier, (_sub, sub)) = match ports {
         Ok(p) => {
             let _ = ready.send(Ok(()));
             p
@@ -570,7 +604,7 @@ fn obs_up(
             .map_err(transport::ctx("notifying obs-ready"))
     };
     while !done.load(Ordering::SeqCst) {
-        let Ok(Some(sample)) = sub.recv_timeout(Duration::from_millis(100)) else {
+        let Ok(sample) = sub.recv_timeout(Duration::from_millis(100)) else {
             continue;
         };
         let bytes = sample.payload().to_bytes();

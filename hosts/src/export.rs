@@ -25,9 +25,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 use zenoh::Wait;
 
-/// How long the agent host may take to start the agent and hear its
-/// hello: within the daemon's wait for this shard's hello.
-const OPEN_TIMEOUT_MS: u64 = run::HELLO_TIMEOUT_MS - 5_000;
+/// What this process leaves of the daemon's wait for its hello: for its
+/// own greeting once the agent host has answered.
+const HELLO_MARGIN_MS: u64 = 2_000;
 
 #[derive(clap::Args, Debug)]
 pub struct ExportArgs {
@@ -55,6 +55,8 @@ struct Crossed {
 }
 
 pub fn run(args: &ExportArgs) -> Result<(), ExportError> {
+    // The daemon waits HELLO_TIMEOUT_MS for this shard's hello from about now.
+    let started = Instant::now();
     let secret = Secret::load_or_make(&args.secret_file, false).map_err(LinkError::from)?;
     let node = transport::node(&run::agent_node(&args.run_id, args.shard))?;
     let meta = transport::read_meta(
@@ -126,7 +128,10 @@ pub fn run(args: &ExportArgs) -> Result<(), ExportError> {
         Err(_) => return Err(join(down).err().unwrap_or(ExportError::Interrupted)),
     }
 
-    let opened = open_remote(s, &secret.run, &meta, args.shard, max_outstanding)
+    let left = Duration::from_millis(run::HELLO_TIMEOUT_MS - HELLO_MARGIN_MS)
+        .saturating_sub(started.elapsed())
+        .max(Duration::from_secs(1));
+    let opened = open_remote(s, &secret.run, &meta, args.shard, max_outstanding, left)
         .map_err(|e| stopped(e, &done))?;
     eprintln!(
         "skyfleet-hosts export-shard {}: its agent is `{}` (pid {}) on {}",
@@ -204,6 +209,7 @@ fn open_remote(
     meta: &RunMeta,
     shard: u32,
     max_outstanding: usize,
+    timeout: Duration,
 ) -> Result<(String, u32), ExportError> {
     let request = OpenShard {
         meta: meta.clone(),
@@ -214,12 +220,12 @@ fn open_remote(
     let replies = s
         .get(wire::open_shard_key(run))
         .payload(serde_json::to_vec(&request).expect("a request serialises"))
-        .timeout(Duration::from_millis(OPEN_TIMEOUT_MS))
+        .timeout(timeout)
         .wait()
         .map_err(|source| ExportError::Query { shard, source })?;
     let no_answer = ExportError::NoAnswer {
         shard,
-        secs: OPEN_TIMEOUT_MS / 1000,
+        secs: timeout.as_secs(),
     };
     let reply = replies.recv().map_err(|_| no_answer)?;
     let sample = reply.result().map_err(|e| ExportError::Refused {

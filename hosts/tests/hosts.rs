@@ -961,3 +961,50 @@ fn an_agent_host_outlives_a_lost_daemon_host_and_serves_the_next_run() {
     let (o, e) = agents.finish(Duration::from_secs(20));
     assert!(o.status.success(), "{e}");
 }
+
+#[test]
+fn a_stopped_remote_agent_stops_the_run_naming_the_shard() {
+    need_hosts!();
+    let hosts = Hosts::new(1);
+    let (agents, mut run) = remote_in_play(&hosts, &[]);
+    // The agent on the agent host stopped (SIGSTOP): it reads nothing more.
+    let agent = hosts
+        .pids(&hosts.listener_ns())
+        .into_iter()
+        .find(|p| {
+            std::fs::read_to_string(format!("/proc/{p}/comm"))
+                .map(|c| c.trim() == "agent-worker")
+                .unwrap_or(false)
+        })
+        .expect("the agent runs");
+    unsafe { libc::kill(agent, libc::SIGSTOP) };
+    let stopped = Instant::now();
+    // Its buffer fills; after the stall bound the agent host ends the
+    // shard, and the daemon's side names it.
+    let named = run
+        .wait_line("on the agent host is gone", Duration::from_secs(40))
+        .expect("the daemon's side names the stopped agent");
+    let bound = Duration::from_millis(shm_schemas::run::STALL_TIMEOUT_MS) + Duration::from_secs(15);
+    assert!(
+        named.duration_since(stopped) < bound,
+        "{:?}",
+        named.duration_since(stopped)
+    );
+    let (out, err) = run.finish(Duration::from_secs(10));
+    assert!(!out.status.success(), "the run stops: {err}");
+    hosts.assert_empty(&hosts.host_ns(0));
+    // The agent host lives on: its stopped agent was killed.
+    let t0 = Instant::now();
+    while std::path::Path::new(&format!("/proc/{agent}/comm")).exists()
+        && std::fs::read_to_string(format!("/proc/{agent}/stat"))
+            .map(|s| !s.contains(") Z"))
+            .unwrap_or(false)
+    {
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "the stopped agent lives on"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    drop(agents);
+}
