@@ -8,7 +8,7 @@
 //! no test hook.
 
 use iceoryx2::prelude::*;
-use shm_schemas::run::{self, ACTION_WORDS, EVENT_ACTIONS_READY, EVENT_STOP, Hello, RunMeta};
+use shm_schemas::run::{self, EVENT_ACTIONS_READY, EVENT_STOP, Hello, RunMeta};
 use shm_schemas::transport::{self, Liveness};
 use shm_schemas::{ActionRecord, LAYOUT_HASH, ObsReader, SCHEMA_VERSION};
 use std::time::{Duration, Instant};
@@ -212,12 +212,7 @@ impl ShardPorts {
             .create()
             .map_err(transport::ctx("observation subscriber"))?;
         let max_batch = obs.static_config().subscriber_max_borrowed_samples();
-        let publisher = actions
-            .publisher_builder()
-            .initial_max_slice_len(max_batch * ACTION_WORDS)
-            .allocation_strategy(AllocationStrategy::PowerOfTwo)
-            .create()
-            .map_err(transport::ctx("action publisher"))?;
+        let publisher = transport::action_publisher(&actions, max_batch)?;
         let listener = obs_ready
             .listener_builder()
             .create()

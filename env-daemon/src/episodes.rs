@@ -58,17 +58,8 @@ impl Episodes {
         if let Some(t) = then {
             self.in_play.insert(t);
         }
-        if let Some(log) = &mut self.log {
-            let line = EpisodeLine { episode: e, stats };
-            let json = serde_json::to_string(&line).expect("an episode serialises");
-            if let Err(err) = writeln!(log, "{json}") {
-                self.log = None;
-                self.log_error = Some(err);
-            }
-            self.ended.insert(e, line.stats);
-        } else {
-            self.ended.insert(e, stats);
-        }
+        let stats = self.write_log(e, stats);
+        self.ended.insert(e, stats);
         let bound = self.in_play.first().copied().unwrap_or(u64::MAX);
         while let Some(entry) = self.ended.first_entry() {
             if *entry.key() >= bound {
@@ -81,6 +72,20 @@ impl Episodes {
     /// Episodes ended but not yet folded (held behind an earlier one).
     pub fn held(&self) -> usize {
         self.ended.len()
+    }
+
+    /// Writes episode `e` to the log, if there is one; its stats back.
+    fn write_log(&mut self, e: u64, stats: EpisodeStats) -> EpisodeStats {
+        let Some(log) = &mut self.log else {
+            return stats;
+        };
+        let line = EpisodeLine { episode: e, stats };
+        let json = serde_json::to_string(&line).expect("an episode serialises");
+        if let Err(err) = writeln!(log, "{json}") {
+            self.log = None;
+            self.log_error = Some(err);
+        }
+        line.stats
     }
 
     /// Flushes the episode log; the first error it met, if any.

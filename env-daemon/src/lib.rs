@@ -495,7 +495,7 @@ fn conduct(
         node,
         shared,
         threads,
-        heartbeat: Heartbeat::create(node, &plan.run_id, agents)?,
+        heartbeat: transport::HeartbeatWriter::create(node, &plan.run_id, agents)?,
         pulses: PulseWatch::new(&shared.pulses),
     };
     while shared
@@ -526,44 +526,6 @@ fn conduct(
     c.watch_play(&mut greeter, &hellos, window_service.as_ref(), progress)
 }
 
-/// The daemon's beat on `heartbeat`, at most every `HEARTBEAT_MS`.
-struct Heartbeat {
-    publisher: transport::WordsPublisher,
-    beats: u64,
-    last: Instant,
-    _service: transport::WordsService,
-}
-
-impl Heartbeat {
-    fn create(
-        node: &iceoryx2::node::Node<transport::Ipc>,
-        run_id: &str,
-        agents: usize,
-    ) -> Result<Heartbeat, DaemonError> {
-        // Agents, the launcher and the learner watch it.
-        let service = transport::create_heartbeat(node, run_id, agents + 4)?;
-        let publisher =
-            transport::stream_publisher(&service, 1, |_: &iceoryx2::port::BackpressureInfo| {
-                iceoryx2::port::BackpressureAction::DiscardData
-            })?;
-        Ok(Heartbeat {
-            publisher,
-            beats: 0,
-            last: Instant::now() - Duration::from_secs(1),
-            _service: service,
-        })
-    }
-
-    fn beat(&mut self) -> Result<(), DaemonError> {
-        if self.last.elapsed() >= Duration::from_millis(run::HEARTBEAT_MS) {
-            self.last = Instant::now();
-            self.beats += 1;
-            transport::send_words(&self.publisher, &[self.beats])?;
-        }
-        Ok(())
-    }
-}
-
 /// The daemon's main thread while its threads play: the handshake, then
 /// the progress, the training windows and the watch over every process.
 struct Conductor<'a> {
@@ -571,7 +533,7 @@ struct Conductor<'a> {
     node: &'a iceoryx2::node::Node<transport::Ipc>,
     shared: &'a SharedRun,
     threads: usize,
-    heartbeat: Heartbeat,
+    heartbeat: transport::HeartbeatWriter,
     pulses: PulseWatch,
 }
 
@@ -579,7 +541,7 @@ impl Conductor<'_> {
     /// A beat, and a playing thread that stopped beating named.
     fn tick(&mut self) -> Result<(), DaemonError> {
         self.stuck()?;
-        self.heartbeat.beat()
+        Ok(self.heartbeat.beat()?)
     }
 
     fn stuck(&mut self) -> Result<(), DaemonError> {

@@ -10,7 +10,7 @@
 
 use crate::child::{dies_with_this_process, stop};
 use crate::error::ActorError;
-use crate::link::{self, Side, declaring};
+use crate::link::{self, Liveliness, Side, declaring};
 use crate::secret::Secret;
 use crate::wire::{self, Part, PartDone, PartFailed, PlaySpec, WorkReply, WorkRequest};
 use std::io::BufRead;
@@ -67,20 +67,10 @@ pub fn run(args: &ActorArgs) -> Result<(), ActorError> {
         &secret,
     )?;
     let s = &link.session;
-    let listener = s
-        .liveliness()
-        .declare_subscriber(wire::listener_token(&secret.run))
-        .history(true)
-        .wait()
-        .map_err(declaring("the listener's liveliness"))?;
-    let mut watch = ListenerWatch {
-        sub: listener,
-        seen: false,
-        lost: false,
-    };
+    let mut watch = ListenerWatch(Liveliness::watch(s, &wire::listener_token(&secret.run))?);
     let t0 = Instant::now();
-    while !watch.alive() {
-        if t0.elapsed() > Duration::from_secs(args.connect_timeout_s) || watch.lost {
+    while !watch.0.seen() {
+        if t0.elapsed() > Duration::from_secs(args.connect_timeout_s) || watch.0.lost {
             return Err(ActorError::NoListener {
                 run: secret.run.clone(),
                 secs: args.connect_timeout_s,
@@ -136,28 +126,14 @@ pub fn run(args: &ActorArgs) -> Result<(), ActorError> {
 }
 
 /// The listener's liveliness, as this host sees it.
-struct ListenerWatch {
-    sub: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
-    seen: bool,
-    lost: bool,
-}
+struct ListenerWatch(Liveliness);
 
 impl ListenerWatch {
-    fn alive(&mut self) -> bool {
-        while let Ok(Some(sample)) = self.sub.try_recv() {
-            match sample.kind() {
-                zenoh::sample::SampleKind::Put => self.seen = true,
-                zenoh::sample::SampleKind::Delete => self.lost = true,
-            }
-        }
-        self.seen && !self.lost
-    }
-
     fn check(&mut self) -> Result<(), ActorError> {
         if INTERRUPTED.load(Ordering::SeqCst) {
             return Err(ActorError::Interrupted);
         }
-        if !self.alive() {
+        if !self.0.seen() {
             return Err(ActorError::ListenerLost);
         }
         Ok(())

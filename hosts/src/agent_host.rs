@@ -13,8 +13,8 @@
 
 use crate::child::{dies_with_this_process, stop};
 use crate::error::{AgentHostError, LinkError};
-use crate::export::Liveliness;
-use crate::link::{self, Side, declaring};
+use crate::export::say_ready;
+use crate::link::{self, Liveliness, Side, declaring};
 use crate::secret::{Secret, random_hex};
 use crate::wire::{self, OBS_BATCH, OBS_STOP, OpenShard, ShardOpened};
 use iceoryx2::port::update_connections::UpdateConnections as _;
@@ -183,13 +183,11 @@ struct RunMirror {
     /// The agents' token (fresh for the run, handed to them as the launcher would).
     token: String,
     hello: transport::BytesSubscriber,
-    heartbeat: transport::WordsPublisher,
-    beats: u64,
-    last_beat: Instant,
+    heartbeat: transport::HeartbeatWriter,
     shards: Vec<ShardMirror>,
     bad_hellos: u64,
     meta_pub: (transport::BytesService, transport::BytesPublisher),
-    _services: (transport::BytesService, transport::WordsService),
+    _hello: transport::BytesService,
 }
 
 impl RunMirror {
@@ -206,12 +204,7 @@ impl RunMirror {
             .create()
             .map_err(transport::ctx("metadata publisher"))?;
         transport::send_bytes(&meta_pub, &text)?;
-        let beat_service = transport::create_heartbeat(&node, &run_id, agents + 4)?;
-        let heartbeat = beat_service
-            .publisher_builder()
-            .initial_max_slice_len(1)
-            .create()
-            .map_err(transport::ctx("heartbeat publisher"))?;
+        let heartbeat = transport::HeartbeatWriter::create(&node, &run_id, agents)?;
         let hello_service = transport::create_hello(&node, &run_id, agents)?;
         let hello = hello_service
             .subscriber_builder()
@@ -228,12 +221,10 @@ impl RunMirror {
             token,
             hello,
             heartbeat,
-            beats: 0,
-            last_beat: Instant::now() - Duration::from_secs(1),
             shards: Vec::new(),
             bad_hellos: 0,
             meta_pub: (meta_service, meta_pub),
-            _services: (hello_service, beat_service),
+            _hello: hello_service,
         })
     }
 
@@ -243,11 +234,7 @@ impl RunMirror {
 
     /// One look: the beat, the hellos, each shard's agent and daemon side.
     fn tick(&mut self, s: &zenoh::Session, run: &str) -> Result<(), AgentHostError> {
-        if self.last_beat.elapsed() >= Duration::from_millis(run::HEARTBEAT_MS) {
-            self.beats += 1;
-            transport::send_words(&self.heartbeat, &[self.beats])?;
-            self.last_beat = Instant::now();
-        }
+        self.heartbeat.beat()?;
         // A new subscriber gets the metadata from history once we update.
         let _ = self.meta_pub.1.update_connections();
         while let Some(sample) = self
@@ -587,15 +574,10 @@ fn obs_up(
             .map_err(zenoh_error("the observation subscriber"))?;
         Ok((node, obs, event, publisher, notifier, (sub, rx)))
     })();
-    let (_node, _obs, _event, publisher, notifier, (_sub, sub)) = match ports {
-        Ok(p) => {
-            let _ = ready.send(Ok(()));
-            p
-        }
-        Err(e) => {
-            let _ = ready.send(Err(e));
-            return Ok(());
-        }
+    // The spawner reports a failure to make the ports; this thread ends.
+    let Some((_node, _obs, _event, publisher, notifier, (_sub, sub))) = say_ready(ports, &ready)
+    else {
+        return Ok(());
     };
     let notify = |id| {
         notifier
@@ -666,15 +648,9 @@ fn actions_back(
             .map_err(zenoh_error("the action publisher"))?;
         Ok((node, actions, event, sub, listener, publisher))
     })();
-    let (_node, _actions, _event, sub, listener, publisher) = match ports {
-        Ok(p) => {
-            let _ = ready.send(Ok(()));
-            p
-        }
-        Err(e) => {
-            let _ = ready.send(Err(e));
-            return Ok(());
-        }
+    // The spawner reports a failure to make the ports; this thread ends.
+    let Some((_node, _actions, _event, sub, listener, publisher)) = say_ready(ports, &ready) else {
+        return Ok(());
     };
     while !done.load(Ordering::SeqCst) {
         transport::wait_events(&listener, Duration::from_millis(100), |_| {})?;

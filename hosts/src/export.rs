@@ -12,11 +12,11 @@
 //! the run stops, naming the shard (docs/protocol.md, "A dead agent").
 
 use crate::error::{ExportError, LinkError};
-use crate::link::{self, Side, declaring};
+use crate::link::{self, Liveliness, Side, declaring};
 use crate::secret::Secret;
 use crate::wire::{self, OBS_BATCH, OBS_STOP, OpenShard, ShardOpened};
 use iceoryx2::prelude::*;
-use shm_schemas::run::{self, ACTION_WORDS, EVENT_ACTIONS_READY, EVENT_STOP, Hello, RunMeta};
+use shm_schemas::run::{self, EVENT_ACTIONS_READY, EVENT_STOP, Hello, RunMeta};
 use shm_schemas::transport::{self, TransportError};
 use shm_schemas::{LAYOUT_HASH, SCHEMA_VERSION};
 use std::path::PathBuf;
@@ -315,12 +315,7 @@ fn actions_down(
         let node = transport::node(&run::agent_node(run_id, shard))?;
         let actions = transport::open_words(&node, &run::actions_service(run_id, shard))?;
         let ready_event = transport::open_event(&node, &run::actions_ready_event(run_id, shard))?;
-        let publisher = actions
-            .publisher_builder()
-            .initial_max_slice_len(max_outstanding * ACTION_WORDS)
-            .allocation_strategy(AllocationStrategy::PowerOfTwo)
-            .create()
-            .map_err(transport::ctx("action publisher"))?;
+        let publisher = transport::action_publisher(&actions, max_outstanding)?;
         let notifier = ready_event
             .notifier_builder()
             .create()
@@ -331,15 +326,9 @@ fn actions_down(
             .map_err(declaring("the action subscriber"))?;
         Ok((node, actions, ready_event, publisher, notifier, sub))
     })();
-    let (_node, _actions, _event, publisher, notifier, sub) = match ports {
-        Ok(p) => {
-            let _ = ready.send(Ok(()));
-            p
-        }
-        Err(e) => {
-            let _ = ready.send(Err(e));
-            return Err(ExportError::Interrupted);
-        }
+    // The spawner reports a failure to make the ports; this thread ends.
+    let Some((_node, _actions, _event, publisher, notifier, sub)) = say_ready(ports, &ready) else {
+        return Ok(Crossed::default());
     };
     let mut crossed = Crossed::default();
     while !done.load(Ordering::SeqCst) {
@@ -373,46 +362,20 @@ fn join(
     })
 }
 
-/// The other side's liveliness token, as this side sees it.
-pub struct Liveliness {
-    sub: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
-    pub seen_once: bool,
-    pub lost: bool,
-}
-
-impl Liveliness {
-    pub fn watch(s: &zenoh::Session, key: &str) -> Result<Liveliness, LinkError> {
-        let sub = s
-            .liveliness()
-            .declare_subscriber(key)
-            .history(true)
-            .wait()
-            .map_err(declaring(format!("the liveliness of {key}")))?;
-        Ok(Liveliness {
-            sub,
-            seen_once: false,
-            lost: false,
-        })
-    }
-
-    fn look(&mut self) {
-        while let Ok(Some(sample)) = self.sub.try_recv() {
-            match sample.kind() {
-                zenoh::sample::SampleKind::Put => self.seen_once = true,
-                zenoh::sample::SampleKind::Delete => self.lost = true,
-            }
+/// Tells a path's spawner whether the path's ports were made (its error if
+/// not): the ports, for the path to go on with.
+pub(crate) fn say_ready<T, E>(
+    made: Result<T, E>,
+    ready: &std::sync::mpsc::Sender<Result<(), E>>,
+) -> Option<T> {
+    match made {
+        Ok(ports) => {
+            let _ = ready.send(Ok(()));
+            Some(ports)
         }
-    }
-
-    /// Whether the token is there now.
-    pub fn seen(&mut self) -> bool {
-        self.look();
-        self.seen_once && !self.lost
-    }
-
-    /// Whether the token was there and is gone.
-    pub fn gone(&mut self) -> bool {
-        self.look();
-        self.lost
+        Err(e) => {
+            let _ = ready.send(Err(e));
+            None
+        }
     }
 }

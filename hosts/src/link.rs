@@ -169,3 +169,47 @@ impl tracing::Subscriber for RefusalCounter {
 pub fn count_refused_sessions() {
     let _ = tracing::subscriber::set_global_default(RefusalCounter);
 }
+
+/// The other side's liveliness token, as this side sees it.
+pub struct Liveliness {
+    sub: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    pub seen_once: bool,
+    pub lost: bool,
+}
+
+impl Liveliness {
+    pub fn watch(s: &zenoh::Session, key: &str) -> Result<Liveliness, LinkError> {
+        let sub = s
+            .liveliness()
+            .declare_subscriber(key)
+            .history(true)
+            .wait()
+            .map_err(declaring(format!("the liveliness of {key}")))?;
+        Ok(Liveliness {
+            sub,
+            seen_once: false,
+            lost: false,
+        })
+    }
+
+    fn look(&mut self) {
+        while let Ok(Some(sample)) = self.sub.try_recv() {
+            match sample.kind() {
+                zenoh::sample::SampleKind::Put => self.seen_once = true,
+                zenoh::sample::SampleKind::Delete => self.lost = true,
+            }
+        }
+    }
+
+    /// Whether the token is there now.
+    pub fn seen(&mut self) -> bool {
+        self.look();
+        self.seen_once && !self.lost
+    }
+
+    /// Whether the token was there and is gone.
+    pub fn gone(&mut self) -> bool {
+        self.look();
+        self.lost
+    }
+}

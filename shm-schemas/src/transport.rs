@@ -418,6 +418,21 @@ pub fn create_actions(
     create_words(node, &name, limits)
 }
 
+/// A shard agent's publisher of action batches, its slice sized for one
+/// record per observation the agent can hold (`max_batch`, the obs
+/// service's borrow limit), growing by powers of two past it.
+pub fn action_publisher(
+    actions: &WordsService,
+    max_batch: usize,
+) -> Result<WordsPublisher, TransportError> {
+    actions
+        .publisher_builder()
+        .initial_max_slice_len(max_batch * run::ACTION_WORDS)
+        .allocation_strategy(AllocationStrategy::PowerOfTwo)
+        .create()
+        .map_err(ctx("action publisher"))
+}
+
 /// A training stream from the daemon to the learner (`boundary`,
 /// `outcomes`, `window`): nothing may be lost, so a full buffer makes the
 /// daemon wait. One reader (the learner, or a batched run's agent).
@@ -573,6 +588,48 @@ pub fn create_heartbeat(
         subscribers: readers,
     };
     create_words(node, &name, limits)
+}
+
+/// The daemon's side of the heartbeat: a beat at most every
+/// [`run::HEARTBEAT_MS`] (the daemon, and a mirror of a run on another host).
+pub struct HeartbeatWriter {
+    publisher: WordsPublisher,
+    beats: u64,
+    last: std::time::Instant,
+    _service: WordsService,
+}
+
+impl HeartbeatWriter {
+    /// Creates run `run_id`'s heartbeat, read by `agents` agents, the
+    /// launcher and the learner.
+    pub fn create(
+        node: &Node<Ipc>,
+        run_id: &str,
+        agents: usize,
+    ) -> Result<HeartbeatWriter, TransportError> {
+        let service = create_heartbeat(node, run_id, agents + 4)?;
+        let publisher = stream_publisher(&service, 1, |_: &iceoryx2::port::BackpressureInfo| {
+            iceoryx2::port::BackpressureAction::DiscardData
+        })?;
+        let period = std::time::Duration::from_millis(run::HEARTBEAT_MS);
+        Ok(HeartbeatWriter {
+            publisher,
+            beats: 0,
+            // The first call beats at once.
+            last: std::time::Instant::now() - period,
+            _service: service,
+        })
+    }
+
+    /// Beats if the last beat is [`run::HEARTBEAT_MS`] old.
+    pub fn beat(&mut self) -> Result<(), TransportError> {
+        if self.last.elapsed() >= std::time::Duration::from_millis(run::HEARTBEAT_MS) {
+            self.last = std::time::Instant::now();
+            self.beats += 1;
+            send_words(&self.publisher, &[self.beats])?;
+        }
+        Ok(())
+    }
 }
 
 /// A reader of the daemon's heartbeat.
