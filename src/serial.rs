@@ -87,6 +87,7 @@ pub fn run(
         policy: arch,
         device: t.device.clone(),
         init_seed: t.init_seed,
+        init_weights: t.init_weights.clone(),
         seed: t.seed,
         decisions: t.decisions,
         config,

@@ -35,6 +35,8 @@ pub struct Training {
     pub device: String,
     pub seed: u64,
     pub init_seed: u64,
+    /// The weights the network starts from instead of `init_seed`'s.
+    pub init_weights: Option<PathBuf>,
     pub out: PathBuf,
     pub train_config: Option<PathBuf>,
     /// An agent or the learner stopped (SIGSTOP) or silent this long is
@@ -55,6 +57,9 @@ pub struct Launch {
     pub envs: u32,
     pub seed: u64,
     pub init_seed: u64,
+    /// Absent in the launch records of runs before the flag existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_weights: Option<PathBuf>,
 }
 
 const LAUNCH: &str = "launch.json";
@@ -184,6 +189,7 @@ pub fn resume_point(out: &Path, launch: &Launch) -> Result<u64, CommandError> {
         ("--envs", before.envs != launch.envs),
         ("--seed", before.seed != launch.seed),
         ("--init-seed", before.init_seed != launch.init_seed),
+        ("--init-weights", before.init_weights != launch.init_weights),
     ];
     if let Some((flag, _)) = differs.iter().find(|(_, d)| *d) {
         return Err(TrainRunError::Differs {
@@ -298,6 +304,11 @@ pub fn run(
                 &t.seed.to_string(),
             ])
             .args(["--init-seed", &t.init_seed.to_string()])
+            .args(
+                t.init_weights
+                    .iter()
+                    .flat_map(|p| [std::ffi::OsStr::new("--init-weights"), p.as_os_str()]),
+            )
             .arg("--out")
             .arg(&t.out)
             .stdout(Stdio::piped());

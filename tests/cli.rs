@@ -750,6 +750,40 @@ fn reward_breakdown_probes_change_only_what_they_name() {
         f(&stay, "exploring") < f(&greedy, "exploring") / 2.0,
         "{stay}"
     );
+    // --stay-share: none of the waits is greedy itself, half of them between.
+    let none = breakdown(&[
+        "--policy",
+        "greedy",
+        "--explore",
+        "stay",
+        "--stay-share",
+        "0",
+    ]);
+    assert_eq!(none, greedy);
+    let half = breakdown(&[
+        "--policy",
+        "greedy",
+        "--explore",
+        "stay",
+        "--stay-share",
+        "0.5",
+    ]);
+    assert!(
+        f(&greedy, "waits") < f(&half, "waits") && f(&half, "waits") < f(&stay, "waits"),
+        "{half}"
+    );
+    // A world file plays as the preset it was written from.
+    let file = std::env::temp_dir().join(format!("skyfleet-breakdown-{}.toml", std::process::id()));
+    let shown = Command::new(env!("CARGO_BIN_EXE_skyfleet"))
+        .args(["show-config", "--preset", "train-oneshot"])
+        .output()
+        .unwrap();
+    std::fs::write(&file, &shown.stdout).unwrap();
+    assert_eq!(
+        breakdown(&["--policy", "greedy", "--config", file.to_str().unwrap()]),
+        greedy
+    );
+    std::fs::remove_file(&file).ok();
     // The oracle's empty trips out of view are almost all for nothing.
     let astray = |v: &serde_json::Value| f(v, "exploring") - f(v, "exploring_for_nothing");
     assert!(astray(&oracle) < astray(&far) / 4.0, "{oracle} {far}");
@@ -764,4 +798,24 @@ fn reward_breakdown_probes_change_only_what_they_name() {
     .unwrap();
     assert!(!refused.status.success());
     assert!(String::from_utf8_lossy(&refused.stderr).contains("POSG"));
+    for (args, says) in [
+        (
+            &["--explore", "stay", "--stay-share", "1.5"][..],
+            "out of range",
+        ),
+        (&["--stay-share", "0.5"][..], "--explore stay"),
+    ] {
+        let out = Command::new(
+            std::path::Path::new(env!("CARGO_BIN_EXE_skyfleet"))
+                .parent()
+                .unwrap()
+                .join("examples/reward-breakdown"),
+        )
+        .args(["--policy", "greedy", "--episodes", "1"])
+        .args(args)
+        .output()
+        .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains(says), "{err}");
+    }
 }

@@ -860,3 +860,80 @@ fn a_serial_run_is_the_shared_memory_run() {
     assert!(weights(&serial) == weights(&shm), "one update more");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The flattened weights of a HetGCN weights file.
+fn weights_of(path: &Path) -> Vec<f32> {
+    let device = policy::device("cpu").unwrap();
+    let net = policy::PolicyNet::new(policy::Architecture::HetGcn, &device);
+    policy::weights::flatten(&policy::load_weights(net, path).unwrap())
+}
+
+#[test]
+fn a_run_from_init_weights_starts_from_that_file() {
+    let dir = scratch("init-weights");
+    let cfg = hetgcn_config(&dir, 480);
+    let init = |policy: &str, seed: &str, file: &Path| {
+        let out = skyfleet()
+            .args(["init-weights", "--policy", policy, "--init-seed", seed])
+            .arg("--out")
+            .arg(file)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
+    let (start, other_net) = (dir.join("start.bpk"), dir.join("hetgat.bpk"));
+    init("hetgcn", "7", &start);
+    init("hetgat", "7", &other_net);
+    let train = |out_dir: &Path, extra: &[&str]| {
+        hetgcn_train(&cfg, 480, out_dir)
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let (shm, serial) = (dir.join("shm"), dir.join("serial"));
+    for (d, extra) in [
+        (&shm, &["--workers", "2"][..]),
+        (&serial, &["--serial"][..]),
+    ] {
+        let out = train(
+            d,
+            &[extra, &["--init-weights", start.to_str().unwrap()]].concat(),
+        );
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(
+            weights_of(&d.join("initial.bpk")) == weights_of(&start),
+            "initial.bpk is the file"
+        );
+    }
+    assert!(
+        final_weights(&shm) == final_weights(&serial),
+        "the same run either way"
+    );
+    assert!(final_weights(&shm) != weights_of(&start), "it trained");
+    let seeded = dir.join("seeded");
+    assert!(train(&seeded, &[]).status.success());
+    assert!(weights_of(&seeded.join("initial.bpk")) != weights_of(&start));
+
+    // Another network's file is refused, naming it, before anything runs.
+    let refused = dir.join("refused");
+    let out = train(&refused, &["--init-weights", other_net.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("hetgat.bpk"), "{err}");
+    assert!(!refused.join("metrics.jsonl").exists());
+    // A resumed run starts from the same file or is refused.
+    let out = train(&shm, &["--resume"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("--init-weights"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -53,6 +53,9 @@ enum Explore {
 struct Args {
     #[arg(long, default_value = "train-oneshot")]
     preset: String,
+    /// A world file (as `skyfleet eval --config`), instead of the preset.
+    #[arg(long)]
+    config: Option<std::path::PathBuf>,
     /// A policy `skyfleet eval` knows, `odla-posg` or `odla-masked`.
     #[arg(long, default_value = "greedy")]
     policy: String,
@@ -75,6 +78,11 @@ struct Args {
     /// vehicle's observation holds: what avoiding same-dt collisions is worth.
     #[arg(long)]
     yield_nearer: bool,
+    /// With `--explore stay`: stay only this share of the times (drawn
+    /// from the episode, the vehicle and its decision count), else the
+    /// policy's own choice. A stay spends one of the vehicle's T decisions.
+    #[arg(long, default_value_t = 1.0)]
+    stay_share: f64,
     /// Print the per-episode means as one JSON object.
     #[arg(long)]
     json: bool,
@@ -240,6 +248,17 @@ impl Seen {
     }
 }
 
+/// A uniform draw in [0, 1) fixed by the episode, vehicle and decision.
+fn share_draw(episode: u64, v: u32, n: u32) -> f64 {
+    let mut x = episode
+        .wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        .wrapping_add(((v as u64) << 32) | n as u64);
+    x ^= x >> 33;
+    x = x.wrapping_mul(0xFF51_AFD7_ED55_8CCD);
+    x ^= x >> 33;
+    (x >> 11) as f64 / (1u64 << 53) as f64
+}
+
 /// Errors as sentences (their Display), as the other binaries print them.
 fn main() -> std::process::ExitCode {
     match run() {
@@ -253,7 +272,10 @@ fn main() -> std::process::ExitCode {
 
 fn run() -> Result<(), Box<dyn std::error::Error>> {
     let a = Args::parse();
-    let cfg = Config::preset(&a.preset)?;
+    let cfg = match &a.config {
+        Some(path) => Config::from_file(path)?,
+        None => Config::preset(&a.preset)?,
+    };
     let odla_as = match a.policy.as_str() {
         "odla-posg" => Some(false),
         "odla-masked" => Some(true),
@@ -265,6 +287,16 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
         PolicyName::from_name(&a.policy).ok_or(format!("unknown policy {}", a.policy))?
     };
     let mut controller = name.controller(a.weights.as_deref(), "cpu", 0, a.actions)?;
+    if !(0.0..=1.0).contains(&a.stay_share) {
+        return Err(format!(
+            "--stay-share {} is out of range: allowed 0..=1",
+            a.stay_share
+        )
+        .into());
+    }
+    if a.stay_share < 1.0 && !matches!(a.explore, Some(Explore::Stay)) {
+        return Err("--stay-share shares out --explore stay's waits; name it too".into());
+    }
     if a.explore.is_some() && !matches!(controller, Controller::Posg(_)) {
         return Err("--explore probes a POSG policy, not a planner".into());
     }
@@ -293,7 +325,14 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
                             choice
                         }
                         (None, Some(rule), Decision::Depot(_)) if !seen.one_in_view => {
-                            seen.explore(rule, world, *v)
+                            let n = world.vehicles()[*v as usize].decisions;
+                            let skip = matches!(rule, Explore::Stay)
+                                && share_draw(episode, *v, n) >= a.stay_share;
+                            if skip {
+                                None
+                            } else {
+                                seen.explore(rule, world, *v)
+                            }
                         }
                         _ => None,
                     };
@@ -428,9 +467,13 @@ fn print(a: &Args, b: Breakdown) {
         ),
         None => String::new(),
     };
+    let world = match &a.config {
+        Some(path) => path.display().to_string(),
+        None => a.preset.clone(),
+    };
     println!(
-        "{}{probe} on {}, {} episodes from seed {}, per episode:",
-        a.policy, a.preset, a.episodes, a.seed
+        "{}{probe} on {world}, {} episodes from seed {}, per episode:",
+        a.policy, a.episodes, a.seed
     );
     println!("  fleet reward            {:.1}", b.fleet_reward);
     println!(

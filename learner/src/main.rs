@@ -34,6 +34,9 @@ struct Args {
     /// Seed of the network's initialisation.
     #[arg(long, default_value_t = 0)]
     init_seed: u64,
+    /// Start from this weights file instead (fine-tuning).
+    #[arg(long)]
+    init_weights: Option<PathBuf>,
     /// Seed of the minibatch shuffles.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -88,6 +91,7 @@ fn train(args: &Args) -> Result<(), LearnerError> {
         policy: args.policy,
         device: args.device.clone(),
         init_seed: args.init_seed,
+        init_weights: args.init_weights.clone(),
         seed: args.seed,
         decisions: args.decisions,
         config,

@@ -106,6 +106,9 @@ pub struct Settings {
     pub device: String,
     /// Seeds the network's initialisation.
     pub init_seed: u64,
+    /// Start from this weights file instead of the seeded initialisation
+    /// (a curriculum's later stage: fine-tuning a trained network).
+    pub init_weights: Option<PathBuf>,
     /// Seeds the minibatch shuffles.
     pub seed: u64,
     /// Train until this many decisions have been used.
@@ -159,6 +162,9 @@ pub fn train(
     let checkpoints = s.out.join("checkpoints");
     std::fs::create_dir_all(&checkpoints).map_err(TrainError::file("creating", &s.out))?;
     let mut ppo = Ppo::new(s.policy, &device, s.config.clone(), s.init_seed, s.seed);
+    if let (None, Some(path)) = (s.resume_version, &s.init_weights) {
+        ppo.net = policy::load_weights(ppo.net.clone(), path)?;
+    }
     let mut progress = begin(s, world, &mut ppo)?;
     let (mut files, redone) = MetricsFiles::open(s, &ppo, progress.outcome.updates as usize)?;
     progress.outcome.decisions_redone += redone;

@@ -36,6 +36,11 @@ pub struct TrainArgs {
     /// Seeds the network's initialisation.
     #[arg(long, default_value_t = 0)]
     pub init_seed: u64,
+    /// Start from this weights file of the same network instead of the
+    /// seeded initialisation: a curriculum's later stage (fine-tuning a
+    /// trained network on another world).
+    #[arg(long, conflicts_with = "init_seed")]
+    pub init_weights: Option<PathBuf>,
     /// The training config (TOML; see `skyfleet train-config`); SPEC's settings where left out.
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -111,6 +116,7 @@ fn plan(args: &TrainArgs) -> Result<(train::Training, learner::TrainConfig), Com
         envs: args.envs,
         seed: args.seed,
         init_seed: args.init_seed,
+        init_weights: args.init_weights.clone(),
     };
     let resume = if args.resume {
         // The learner checks these too, but only once every process runs.
@@ -140,6 +146,7 @@ fn plan(args: &TrainArgs) -> Result<(train::Training, learner::TrainConfig), Com
         device: args.device.clone(),
         seed: args.seed,
         init_seed: args.init_seed,
+        init_weights: args.init_weights.clone(),
         out: args.out.clone(),
         train_config: args.config.clone(),
         stall_timeout: std::time::Duration::from_millis(args.stall_timeout_ms),
@@ -152,6 +159,13 @@ fn plan(args: &TrainArgs) -> Result<(train::Training, learner::TrainConfig), Com
 fn check(args: &TrainArgs) -> Result<(), CommandError> {
     use shm_schemas::run::{MAX_SHARDS, MAX_WORLDS};
     policy::device(&args.device)?;
+    if let Some(path) = &args.init_weights {
+        // A file of another network, or a damaged one, refused before anything starts.
+        policy::load_weights(
+            policy::PolicyNet::seeded(args.policy, &policy::cpu(), 0),
+            path,
+        )?;
+    }
     shm_schemas::run::check_stall_timeout(
         args.stall_timeout_ms,
         shm_schemas::run::ACTION_TIMEOUT_MS,
