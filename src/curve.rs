@@ -26,7 +26,7 @@ pub fn read_metrics(path: &Path) -> Result<Curve, CommandError> {
 }
 
 /// One colour a series, for the curves and the reproduce figures.
-pub const COLOURS: [RGBColor; 10] = [
+pub const COLOURS: [RGBColor; 11] = [
     RGBColor(31, 119, 180),
     RGBColor(255, 127, 14),
     RGBColor(44, 160, 44),
@@ -37,6 +37,7 @@ pub const COLOURS: [RGBColor; 10] = [
     RGBColor(23, 190, 207),
     RGBColor(188, 189, 34),
     RGBColor(227, 119, 194),
+    RGBColor(0, 0, 0),
 ];
 
 /// The plots' text face: plotters draws bitmap text with ab_glyph from a

@@ -15,12 +15,14 @@ use world::{Config, EvalReport};
 
 /// Evaluation episodes' seed, as models/README.md's figures.
 pub const SEED: u64 = 9_000_001;
+/// Episodes a point of Table I (the figures: SPEC's 20).
+const TABLE1_EPISODES: u64 = 200;
 
 /// The learned policies with their shipped files. The first is Table I's:
 /// the masked `-ego` variant, the best Enc-Dec skyfleet trains; SPEC's
 /// own Enc-Dec, which stays uniform until rounding tells its depots apart
 /// (docs/RESULTS.md), stands beside the variants in every figure.
-const LEARNED: [(Architecture, &str, &str); 7] = [
+const LEARNED: [(Architecture, &str, &str); 8] = [
     (
         Architecture::EncDecMaskedEgo,
         "hetgat-encdec-masked-ego.bpk",
@@ -40,10 +42,19 @@ const LEARNED: [(Architecture, &str, &str); 7] = [
         "hetgat-encdec-masked-ego-stay.bpk",
         STAYS,
     ),
+    // `-ego`'s parameters: its file plays both.
+    (
+        Architecture::EncDecEgoStay,
+        "hetgat-encdec-ego.bpk",
+        EGO_STAYS,
+    ),
 ];
 /// Table I's network that stays where the mask fell back (issue 29's fix
 /// for row 1), shown beside it.
 const STAYS: &str = "Enc-Dec masked, stays";
+/// The unmasked `-ego` network that stays where nothing in view is for it
+/// (issue 29's one-shot gap), shown beside Table I's network too.
+const EGO_STAYS: &str = "Enc-Dec, stays";
 /// SPEC's masked Enc-Dec, whose fleet reward Table I shows beside the variant's.
 const SPEC_MASKED: &str = "Enc-Dec masked (SPEC)";
 const BASELINES: [(PolicyName, &str); 3] = [
@@ -51,6 +62,8 @@ const BASELINES: [(PolicyName, &str); 3] = [
     (PolicyName::Greedy, "greedy"),
     (PolicyName::Odla, "ODLA"),
 ];
+// Every series of a figure gets a colour of its own.
+const _: () = assert!(LEARNED.len() + BASELINES.len() <= crate::curve::COLOURS.len());
 
 /// The paper's Table I (masked HetGAT Enc-Dec): requests, fulfilment %,
 /// fleet reward, reward V1, V2, V3, each (mean, std).
@@ -209,11 +222,24 @@ struct Plan {
 impl Plan {
     /// A new figure; returns its index.
     fn figure(&mut self, id: &str, title: &str, x_label: &str, bars: bool) -> usize {
+        let episodes = self.episodes;
+        self.figure_of(id, title, x_label, bars, episodes)
+    }
+
+    /// A new figure of `episodes` episodes a point; returns its index.
+    fn figure_of(
+        &mut self,
+        id: &str,
+        title: &str,
+        x_label: &str,
+        bars: bool,
+        episodes: u64,
+    ) -> usize {
         self.figures.push(Figure {
             id: id.into(),
             title: title.into(),
             x_label: x_label.into(),
-            episodes: self.episodes,
+            episodes,
             seed: SEED,
             bars,
             points: Vec::new(),
@@ -243,19 +269,21 @@ fn plan(o: &Options) -> Result<(Vec<Figure>, Vec<Job>), CommandError> {
         jobs: Vec::new(),
         episodes: if o.quick { 1 } else { 20 },
     };
-    // Table I: the masked Enc-Dec on the six rows, SPEC's and the baselines
-    // beside it.
-    let t1 = p.figure(
+    // Table I: the masked Enc-Dec on the six rows, the variants that stay,
+    // SPEC's and the baselines beside it; the headline table, so 200
+    // episodes a point (row 1's spread needs them, docs/RESULTS.md).
+    let t1 = p.figure_of(
         "table1",
         "Table I: generalisation to other fleets and worlds",
         "row",
         true,
+        if o.quick { 1 } else { TABLE1_EPISODES },
     );
-    let spec = nets.iter().find(|w| w.label == SPEC_MASKED);
-    let stays = nets.iter().find(|w| w.label == STAYS);
+    let label = |l: &str| nets.iter().find(move |w| w.label == l);
     let table1: Vec<Who> = std::iter::once(&nets[0])
-        .chain(stays)
-        .chain(spec)
+        .chain(label(STAYS))
+        .chain(label(EGO_STAYS))
+        .chain(label(SPEC_MASKED))
         .chain(&everyone[nets.len()..])
         .cloned()
         .collect();
@@ -419,7 +447,6 @@ fn evaluate(job: &Job, episodes: u64) -> Result<EvalReport, CommandError> {
 
 pub fn run(o: &Options, bar: &ProgressBar) -> Result<PathBuf, CommandError> {
     let (mut figures, jobs) = plan(o)?;
-    let episodes = figures[0].episodes;
     let configs = o.out.join("configs");
     std::fs::create_dir_all(&configs).map_err(crate::error::io("creating", &configs))?;
     // Written afresh (an earlier run's, say a --quick one's, would make
@@ -440,7 +467,7 @@ pub fn run(o: &Options, bar: &ProgressBar) -> Result<PathBuf, CommandError> {
                 loop {
                     let i = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
                     let Some(job) = jobs.get(i) else { break };
-                    let r = evaluate(job, episodes);
+                    let r = evaluate(job, figures[job.figure].episodes);
                     let failed = r.is_err();
                     *results[i].lock().expect("no worker panics holding it") = Some(r);
                     bar.inc(1);
@@ -456,6 +483,7 @@ pub fn run(o: &Options, bar: &ProgressBar) -> Result<PathBuf, CommandError> {
             Some(r) => r?,
             None => return Err("an evaluation failed before this one ran".into()),
         };
+        let episodes = figures[job.figure].episodes;
         figures[job.figure].points.push(Point {
             series: job.who.label.clone(),
             x: job.x,
@@ -477,12 +505,13 @@ fn write_report(o: &Options, figures: &[Figure]) -> Result<PathBuf, CommandError
     std::fs::write(&json, serde_json::to_string_pretty(&figures)?)
         .map_err(crate::error::io("writing", &json))?;
     let mut md = String::new();
-    let episodes = figures[0].episodes;
+    let plural = |n: u64| if n == 1 { "" } else { "s" };
+    let (table, points) = (figures[0].episodes, figures[figures.len() - 1].episodes);
     let _ = writeln!(md, "# skyfleet reproduces the paper\n");
     let _ = writeln!(
         md,
-        "Made by `skyfleet reproduce --out {}{}` with the models in `{}`. Every \
-         figure is {} evaluation episode{} a point, episode seeds from {SEED} \
+        "Made by `skyfleet reproduce --out {}{}` with the models in `{}`. Table I is \
+         {table} evaluation episode{} a point and every figure {points} episode{}, episode seeds from {SEED} \
          (`skyfleet eval --seed {SEED}`); each point's own command is in \
          `figures.json`, each generated world in `configs/`. `Enc-Dec masked` \
          and `Enc-Dec` are the HetGAT Enc-Dec with and without the rebalancing \
@@ -495,8 +524,8 @@ fn write_report(o: &Options, figures: &[Figure]) -> Result<PathBuf, CommandError
         o.out.display(),
         if o.quick { " --quick" } else { "" },
         o.models.display(),
-        episodes,
-        if episodes == 1 { "" } else { "s" },
+        plural(table),
+        plural(points),
     );
     if o.quick {
         let _ = writeln!(
@@ -542,14 +571,16 @@ fn table1(md: &mut String, f: &Figure) {
         "The masked HetGAT Enc-Dec (`hetgat-encdec-masked-ego`), unchanged \
          from its one-shot training, on every row (each cell: skyfleet / paper), with the fleet \
          reward beside it of the same weights as `hetgat-encdec-masked-ego-stay` (which stays \
-         at its own depot where the mask falls back: row 1's fix, docs/RESULTS.md), of SPEC's \
-         masked Enc-Dec (`hetgat-encdec-masked`) and of the baselines.\n"
+         at its own depot where the mask falls back: row 1's fix, docs/RESULTS.md), of the \
+         unmasked `hetgat-encdec-ego-stay` (which stays there wherever nothing in view is for \
+         it: the one-shot gap's variant), of SPEC's masked Enc-Dec (`hetgat-encdec-masked`) \
+         and of the baselines.\n"
     );
     let _ = writeln!(
         md,
-        "| row | requests | fulfilment % | fleet reward | reward V1 | reward V2 | reward V3 | -stay | SPEC's masked | random | greedy | ODLA |"
+        "| row | requests | fulfilment % | fleet reward | reward V1 | reward V2 | reward V3 | -stay | -ego-stay | SPEC's masked | random | greedy | ODLA |"
     );
-    let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     for row in 1..=6 {
         let at = |label: &str| {
             f.points
@@ -573,7 +604,7 @@ fn table1(md: &mut String, f: &Figure) {
         for (c, (pm, ps)) in cells.iter().zip(paper) {
             let _ = write!(line, " {} / {pm:.1} ± {ps:.1} |", ms(c));
         }
-        for b in [STAYS, SPEC_MASKED, "random", "greedy", "ODLA"] {
+        for b in [STAYS, EGO_STAYS, SPEC_MASKED, "random", "greedy", "ODLA"] {
             let _ = write!(
                 line,
                 " {} |",

@@ -59,7 +59,52 @@ pub struct Launch {
     pub init_seed: u64,
     /// Absent in the launch records of runs before the flag existed.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub init_weights: Option<PathBuf>,
+    pub init_weights: Option<InitWeights>,
+}
+
+/// The weights file a run started from: the same bytes make the same run,
+/// wherever the file now lies.
+#[derive(Debug, PartialEq, Serialize, Deserialize)]
+pub struct InitWeights {
+    pub path: PathBuf,
+    pub crc32: u32,
+}
+
+impl InitWeights {
+    /// `path`, checked to load into `arch`'s network, and its checksum.
+    pub fn check(arch: policy::Architecture, path: &Path) -> Result<InitWeights, TrainRunError> {
+        let refused = |source| TrainRunError::InitWeights {
+            path: path.to_path_buf(),
+            source,
+        };
+        let net = policy::PolicyNet::new(arch, &policy::cpu());
+        policy::load_weights(net, path).map_err(refused)?;
+        let bytes = std::fs::read(path).map_err(|source| {
+            refused(policy::WeightsError::Io {
+                path: path.display().to_string(),
+                source,
+            })
+        })?;
+        Ok(InitWeights {
+            path: path.to_path_buf(),
+            crc32: crc32fast::hash(&bytes),
+        })
+    }
+
+    /// A fresh run clears its `--out` of a run's files: one of them cannot
+    /// be where it starts from.
+    pub fn outside(&self, out: &Path) -> Result<(), TrainRunError> {
+        let (Ok(file), Ok(dir)) = (self.path.canonicalize(), out.canonicalize()) else {
+            return Ok(());
+        };
+        if file.starts_with(&dir) {
+            return Err(TrainRunError::InitWeightsInOut {
+                path: self.path.clone(),
+                out: out.to_path_buf(),
+            });
+        }
+        Ok(())
+    }
 }
 
 const LAUNCH: &str = "launch.json";
@@ -124,6 +169,18 @@ pub enum TrainRunError {
     Differs { flag: String, path: PathBuf },
     #[error("--resume: no whole checkpoint in {}", .0.display())]
     NoCheckpoint(PathBuf),
+    #[error("--init-weights {}: {source}", path.display())]
+    InitWeights {
+        path: PathBuf,
+        #[source]
+        source: policy::WeightsError,
+    },
+    #[error(
+        "--init-weights {} lies in --out {}, which a fresh run clears: copy it elsewhere or choose another --out",
+        path.display(),
+        out.display()
+    )]
+    InitWeightsInOut { path: PathBuf, out: PathBuf },
     #[error("interrupted; the run was stopped (its last checkpoint is kept)")]
     Interrupted,
     #[error("the learner (pid {pid}) stopped with {status}; the run was stopped")]
@@ -189,7 +246,11 @@ pub fn resume_point(out: &Path, launch: &Launch) -> Result<u64, CommandError> {
         ("--envs", before.envs != launch.envs),
         ("--seed", before.seed != launch.seed),
         ("--init-seed", before.init_seed != launch.init_seed),
-        ("--init-weights", before.init_weights != launch.init_weights),
+        (
+            "--init-weights",
+            before.init_weights.as_ref().map(|w| w.crc32)
+                != launch.init_weights.as_ref().map(|w| w.crc32),
+        ),
     ];
     if let Some((flag, _)) = differs.iter().find(|(_, d)| *d) {
         return Err(TrainRunError::Differs {

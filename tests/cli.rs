@@ -597,7 +597,7 @@ fn reproduce_quick_writes_the_report_and_every_figure() {
             .find(|l| l.starts_with(&format!("| {row} |")))
             .unwrap_or_else(|| panic!("Table I row {row}"));
         assert!(line.contains(&format!(" / {paper_reward} ±")), "{line}");
-        assert_eq!(line.matches('|').count(), 13, "every column: {line}");
+        assert_eq!(line.matches('|').count(), 14, "every column: {line}");
     }
     let figures: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("figures.json")).unwrap()).unwrap();
@@ -635,6 +635,7 @@ fn reproduce_quick_writes_the_report_and_every_figure() {
             "Enc-Dec masked (SPEC)",
             "Enc-Dec (SPEC)",
             "Enc-Dec masked, stays",
+            "Enc-Dec, stays",
             "random",
             "greedy",
             "ODLA",

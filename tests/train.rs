@@ -918,22 +918,69 @@ fn a_run_from_init_weights_starts_from_that_file() {
         "the same run either way"
     );
     assert!(final_weights(&shm) != weights_of(&start), "it trained");
+    // The file is `--init-seed 7`'s initialisation: so is that run.
     let seeded = dir.join("seeded");
-    assert!(train(&seeded, &[]).status.success());
-    assert!(weights_of(&seeded.join("initial.bpk")) != weights_of(&start));
+    assert!(train(&seeded, &["--init-seed", "7"]).status.success());
+    assert!(
+        final_weights(&seeded) == final_weights(&shm),
+        "seed 7's run"
+    );
 
-    // Another network's file is refused, naming it, before anything runs.
+    // Refused before anything runs, naming the flag and the file: another
+    // network's file; one in the --out that a fresh run clears; a seed too.
     let refused = dir.join("refused");
     let out = train(&refused, &["--init-weights", other_net.to_str().unwrap()]);
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success() && err.contains("hetgat.bpk"), "{err}");
-    assert!(!refused.join("metrics.jsonl").exists());
-    // A resumed run starts from the same file or is refused.
+    assert!(
+        !out.status.success() && err.contains("--init-weights") && err.contains("hetgat.bpk"),
+        "{err}"
+    );
+    assert!(!refused.exists());
+    let inside = shm.join("final.bpk");
+    let before = weights_of(&inside);
+    let out = train(&shm, &["--init-weights", inside.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("lies in --out"),
+        "{err}"
+    );
+    assert!(weights_of(&inside) == before, "the file is kept");
+    let out = train(
+        &refused,
+        &[
+            "--init-weights",
+            start.to_str().unwrap(),
+            "--init-seed",
+            "1",
+        ],
+    );
+    assert_eq!(
+        out.status.code(),
+        Some(2),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // A resumed run names the same bytes (wherever they now are) or is refused.
     let out = train(&shm, &["--resume"]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
         !out.status.success() && err.contains("--init-weights"),
         "{err}"
+    );
+    let moved = dir.join("moved.bpk");
+    std::fs::rename(&start, &moved).unwrap();
+    let out = train(
+        &shm,
+        &["--resume", "--init-weights", moved.to_str().unwrap()],
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        final_weights(&shm) == final_weights(&serial),
+        "resumed at its end, unchanged"
     );
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -54,7 +54,7 @@ struct Args {
     #[arg(long, default_value = "train-oneshot")]
     preset: String,
     /// A world file (as `skyfleet eval --config`), instead of the preset.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "preset")]
     config: Option<std::path::PathBuf>,
     /// A policy `skyfleet eval` knows, `odla-posg` or `odla-masked`.
     #[arg(long, default_value = "greedy")]
@@ -79,8 +79,9 @@ struct Args {
     #[arg(long)]
     yield_nearer: bool,
     /// With `--explore stay`: stay only this share of the times (drawn
-    /// from the episode, the vehicle and its decision count), else the
-    /// policy's own choice. A stay spends one of the vehicle's T decisions.
+    /// from the episode's index, the vehicle and its decision count, not
+    /// from --seed), else the policy's own choice. A stay spends one of
+    /// the vehicle's T decisions.
     #[arg(long, default_value_t = 1.0)]
     stay_share: f64,
     /// Print the per-episode means as one JSON object.
@@ -272,6 +273,16 @@ fn main() -> std::process::ExitCode {
 
 fn run() -> Result<(), Box<dyn std::error::Error>> {
     let a = Args::parse();
+    if !(0.0..=1.0).contains(&a.stay_share) {
+        return Err(format!(
+            "--stay-share {} is out of range: allowed 0..=1",
+            a.stay_share
+        )
+        .into());
+    }
+    if a.stay_share < 1.0 && !matches!(a.explore, Some(Explore::Stay)) {
+        return Err("--stay-share shares out --explore stay's waits; name it too".into());
+    }
     let cfg = match &a.config {
         Some(path) => Config::from_file(path)?,
         None => Config::preset(&a.preset)?,
@@ -287,16 +298,6 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
         PolicyName::from_name(&a.policy).ok_or(format!("unknown policy {}", a.policy))?
     };
     let mut controller = name.controller(a.weights.as_deref(), "cpu", 0, a.actions)?;
-    if !(0.0..=1.0).contains(&a.stay_share) {
-        return Err(format!(
-            "--stay-share {} is out of range: allowed 0..=1",
-            a.stay_share
-        )
-        .into());
-    }
-    if a.stay_share < 1.0 && !matches!(a.explore, Some(Explore::Stay)) {
-        return Err("--stay-share shares out --explore stay's waits; name it too".into());
-    }
     if a.explore.is_some() && !matches!(controller, Controller::Posg(_)) {
         return Err("--explore probes a POSG policy, not a planner".into());
     }

@@ -34,7 +34,8 @@ struct Args {
     /// Seed of the network's initialisation.
     #[arg(long, default_value_t = 0)]
     init_seed: u64,
-    /// Start from this weights file instead (fine-tuning).
+    /// Start from this weights file instead of `--init-seed`'s
+    /// initialisation (fine-tuning); a resumed run starts from its checkpoint.
     #[arg(long)]
     init_weights: Option<PathBuf>,
     /// Seed of the minibatch shuffles.

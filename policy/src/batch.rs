@@ -136,8 +136,12 @@ pub struct GraphBatch {
     /// [B, N_d]: 1 at the deciding vehicle's own depot where the mask fell
     /// back (nothing it can carry at any depot, every depot in view) and it
     /// is at a depot, so staying is SPEC's free wait; a row of zeros
-    /// elsewhere. What the `-stay` variant plays there.
+    /// elsewhere. What the `-masked-ego-stay` variant plays there.
     pub wait_mask: Tensor<2>,
+    /// [B, N_d]: 1 at the deciding vehicle's own depot where nothing in
+    /// view is for it (no request of P_v it can carry) and it is at a
+    /// depot; a row of zeros elsewhere. What `-ego-stay` plays there.
+    pub idle_mask: Tensor<2>,
 }
 
 /// Whether `device` is burn's CPU backend. There each layer runs fused over
@@ -213,6 +217,7 @@ impl GraphBatch {
         let mut present: [Vec<f32>; 3] = [0, 1, 2].map(|t| vec![0.0; bsz * n[t]]);
         let mut mask = vec![0.0; bsz * nd];
         let mut wait = vec![0.0; bsz * nd];
+        let mut idle = vec![0.0; bsz * nd];
         let ego_width = |t: usize| if with_ego { EGO_WIDTHS[t] } else { 0 };
         let mut ego_feats: [Vec<f32>; 3] = [0, 1, 2].map(|t| vec![0.0; bsz * n[t] * ego_width(t)]);
         for (b, o) in obs.iter().enumerate() {
@@ -230,8 +235,11 @@ impl GraphBatch {
                 present[DEPOT][b * nd + i] = 1.0;
                 mask[b * nd + i] = o.action_mask()[i] as f32;
             }
-            if let Some(own) = free_wait(o) {
-                wait[b * nd + own] = 1.0;
+            if let Some(own) = own_depot_with_nothing_in_view(o) {
+                idle[b * nd + own] = 1.0;
+                if o.header().flags & shm_schemas::FLAG_MASK_FALLBACK != 0 {
+                    wait[b * nd + own] = 1.0;
+                }
             }
             for (i, f) in o.payload_features().iter().enumerate() {
                 let w = FEATURES[PAYLOAD];
@@ -357,18 +365,21 @@ impl GraphBatch {
             decoder_edges,
             action_mask: t2(mask, nd),
             wait_mask: t2(wait, nd),
+            idle_mask: t2(idle, nd),
         }
     }
 }
 
-/// The depot the deciding vehicle stands at, where the mask fell back.
-fn free_wait(o: &ObsReader<'_>) -> Option<usize> {
-    if o.header().flags & shm_schemas::FLAG_MASK_FALLBACK == 0 {
-        return None;
-    }
+/// The depot the deciding vehicle stands at, where no request in view is
+/// one it can carry (P_v holds every request queued at D_v). A fallen-back
+/// mask implies it: nothing it can carry at any depot.
+fn own_depot_with_nothing_in_view(o: &ObsReader<'_>) -> Option<usize> {
     // Idle: both ends of its leg are where it is; a depot's position is
     // normalised by the same division, so equal places are equal floats.
     let ego = o.vehicle_features().first()?;
+    if o.payload_features().iter().any(|p| p[3] <= ego[4]) {
+        return None;
+    }
     o.depot_features()
         .iter()
         .position(|d| d[0] == ego[2] && d[1] == ego[3])

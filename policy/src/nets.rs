@@ -31,11 +31,18 @@ pub enum Architecture {
     /// trained where some depot is always out of view never meets that
     /// state (docs/RESULTS.md, row 1); not the paper's architecture.
     EncDecMaskedEgoStay,
+    /// `-ego` (no mask) that, where nothing in view is for the vehicle and
+    /// it stands at a depot, stays there: the unmasked action space's wait
+    /// without a penalty ([`GraphBatch::idle_mask`]), which PPO on each
+    /// vehicle's own reward does not choose (docs/RESULTS.md, "Fig. 10's
+    /// larger fleets and the one-shot gap"); elsewhere `-ego`'s choice. Not
+    /// the paper's architecture.
+    EncDecEgoStay,
 }
 
 impl Architecture {
     /// Every network, in wire-index order.
-    pub const ALL: [Architecture; 9] = [
+    pub const ALL: [Architecture; 10] = [
         Architecture::EncDec,
         Architecture::EncDecMasked,
         Architecture::HetGat,
@@ -45,8 +52,9 @@ impl Architecture {
         Architecture::EncDecEgo,
         Architecture::EncDecMaskedEgo,
         Architecture::EncDecMaskedEgoStay,
+        Architecture::EncDecEgoStay,
     ];
-    pub const NAMES: [&'static str; 9] = [
+    pub const NAMES: [&'static str; 10] = [
         "hetgat-encdec",
         "hetgat-encdec-masked",
         "hetgat",
@@ -56,6 +64,7 @@ impl Architecture {
         "hetgat-encdec-ego",
         "hetgat-encdec-masked-ego",
         "hetgat-encdec-masked-ego-stay",
+        "hetgat-encdec-ego-stay",
     ];
 
     pub fn from_name(name: &str) -> Option<Architecture> {
@@ -83,6 +92,7 @@ impl Architecture {
                 | Architecture::EncDecEgo
                 | Architecture::EncDecMaskedEgo
                 | Architecture::EncDecMaskedEgoStay
+                | Architecture::EncDecEgoStay
         )
     }
 
@@ -93,12 +103,8 @@ impl Architecture {
             Architecture::EncDecEgo
                 | Architecture::EncDecMaskedEgo
                 | Architecture::EncDecMaskedEgoStay
+                | Architecture::EncDecEgoStay
         )
-    }
-
-    /// Stays at its own depot where the mask fell back (the `-stay` variant).
-    pub fn stays_when_nothing_in_view(self) -> bool {
-        self == Architecture::EncDecMaskedEgoStay
     }
 
     /// The index that names the network on the wire (`WeightsHeader::arch`).
@@ -114,7 +120,10 @@ impl Architecture {
     pub fn masked(self) -> bool {
         !matches!(
             self,
-            Architecture::EncDec | Architecture::EncDecSelf | Architecture::EncDecEgo
+            Architecture::EncDec
+                | Architecture::EncDecSelf
+                | Architecture::EncDecEgo
+                | Architecture::EncDecEgoStay
         )
     }
 }
@@ -354,15 +363,17 @@ impl PolicyNet {
             let value = self.value.forward(x[VAL].clone().squeeze_dim::<2>(1));
             (scores, value)
         };
-        let allowed = if self.architecture().stays_when_nothing_in_view() {
-            // A row with a free wait allows only it; the others keep the mask.
-            let waits = batch.wait_mask.clone().sum_dim(1);
-            (batch.action_mask.clone() * (-waits + 1.0) + batch.wait_mask.clone())
-                * batch.present[DEPOT].clone()
-        } else if self.architecture().masked() {
-            batch.action_mask.clone() * batch.present[DEPOT].clone()
-        } else {
-            batch.present[DEPOT].clone()
+        let present = batch.present[DEPOT].clone();
+        // A row with a wait allows only it; the others keep what they had.
+        let only = |wait: &Tensor<2>, other: Tensor<2>| {
+            let waits = wait.clone().sum_dim(1);
+            (other * (-waits + 1.0) + wait.clone()) * present.clone()
+        };
+        let allowed = match self.architecture() {
+            Architecture::EncDecMaskedEgoStay => only(&batch.wait_mask, batch.action_mask.clone()),
+            Architecture::EncDecEgoStay => only(&batch.idle_mask, present.clone()),
+            a if a.masked() => batch.action_mask.clone() * present,
+            _ => present,
         };
         let logits = scores + (allowed - 1.0) * 1e9;
         PolicyOutput {

@@ -13,17 +13,19 @@ use world::world::{Decision, World};
 fn observations(preset: &str, n: usize, configure: impl Fn(&mut Config)) -> Vec<ObsBuffer> {
     observations_at(preset, n, configure)
         .into_iter()
-        .map(|(b, _)| b)
+        .map(|(b, _, _)| b)
         .collect()
 }
 
 /// As [`observations`], each with the depot its decider stands at (read
-/// from the world, not the observation), if it stands at one.
+/// from the world, not the observation), if it stands at one, and whether
+/// no depot in its view queues a request it can carry (the queues read
+/// from the world).
 fn observations_at(
     preset: &str,
     n: usize,
     configure: impl Fn(&mut Config),
-) -> Vec<(ObsBuffer, Option<usize>)> {
+) -> Vec<(ObsBuffer, Option<usize>, bool)> {
     let mut cfg = Config::preset(preset).unwrap();
     configure(&mut cfg);
     cfg.validate().unwrap();
@@ -42,7 +44,15 @@ fn observations_at(
                 w.observe(v, &mut wr, &mut scratch);
                 // Depots are the first nodes: a node id below their count is one.
                 let node = w.vehicles()[v as usize].node as usize;
-                out.push((b, (node < cfg.world.depots as usize).then_some(node)));
+                let cap = w.vehicles()[v as usize].capacity;
+                let in_view = b.reader().unwrap().depot_in_view().to_vec();
+                let nothing = w
+                    .depots()
+                    .iter()
+                    .zip(in_view)
+                    .all(|(d, seen)| seen == 0 || d.queue.iter().all(|r| r.size > cap));
+                let at = (node < cfg.world.depots as usize).then_some(node);
+                out.push((b, at, nothing));
             }
             play_on(&mut w, &d);
             if out.len() >= n {
@@ -645,6 +655,7 @@ fn the_stay_variant_waits_only_where_the_mask_fell_back() {
     let (bufs, at): (Vec<ObsBuffer>, Vec<Option<usize>>) =
         observations_at("table1-row1", 400, |_| {})
             .into_iter()
+            .map(|(b, at, _)| (b, at))
             .unzip();
     let obs = readers(&bufs);
     let ego = PolicyNet::new(Architecture::EncDecMaskedEgo, &dev).map(&mut FixedWeights(0));
@@ -667,6 +678,46 @@ fn the_stay_variant_waits_only_where_the_mask_fell_back() {
     assert!(
         waits >= 5,
         "only {waits} fallbacks at a depot in {} observations",
+        obs.len()
+    );
+}
+
+/// `-ego-stay` is `-ego` (same weights, no mask) except where nothing in
+/// view is for the vehicle and it stands at a depot: there all its
+/// probability is on staying, and only there.
+#[test]
+fn the_unmasked_stay_variant_waits_only_where_nothing_in_view_is_for_it() {
+    let dev = Device::flex();
+    // Fig. 10's crowded fleet: many deciders with nothing in view.
+    let mut bufs = Vec::new();
+    let mut seen = Vec::new();
+    for (b, at, nothing) in observations_at("table1-row2", 400, |c| c.world.fleet = [5, 5, 5]) {
+        bufs.push(b);
+        seen.push((at, nothing));
+    }
+    let obs = readers(&bufs);
+    let ego = PolicyNet::new(Architecture::EncDecEgo, &dev).map(&mut FixedWeights(0));
+    let stay = PolicyNet::new(Architecture::EncDecEgoStay, &dev).map(&mut FixedWeights(0));
+    let (p_ego, v_ego, nd) = probs_of(&ego, &obs, &dev);
+    let (p_stay, v_stay, _) = probs_of(&stay, &obs, &dev);
+    assert_eq!(v_ego, v_stay, "the value is the same network's");
+    let (mut waits, mut chose) = (0, 0);
+    for (b, (at, nothing)) in seen.iter().enumerate() {
+        let (pe, ps) = (&p_ego[b * nd..][..nd], &p_stay[b * nd..][..nd]);
+        match (nothing, at) {
+            (true, Some(d)) => {
+                waits += 1;
+                assert_eq!(ps[*d], 1.0, "graph {b}: {ps:?}");
+            }
+            _ => {
+                chose += 1;
+                assert_eq!(pe, ps, "graph {b}");
+            }
+        }
+    }
+    assert!(
+        waits >= 20 && chose >= 20,
+        "{waits} waits and {chose} choices in {} observations",
         obs.len()
     );
 }

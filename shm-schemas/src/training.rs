@@ -65,7 +65,7 @@ pub struct WeightsHeader {
     pub magic: u32,
     /// `policy::Architecture` index (0 Enc-Dec, 1 Enc-Dec masked, 2 HetGAT,
     /// 3 HetGCN, 4 Enc-Dec -dself, 5 Enc-Dec masked -dself, 6 Enc-Dec -ego,
-    /// 7 Enc-Dec masked -ego, 8 Enc-Dec masked -ego -stay).
+    /// 7 Enc-Dec masked -ego, 8 Enc-Dec masked -ego -stay, 9 Enc-Dec -ego -stay).
     pub arch: u32,
     pub version: u64,
     pub n_params: u64,

@@ -110,13 +110,19 @@ fn plan(args: &TrainArgs) -> Result<(train::Training, learner::TrainConfig), Com
         None => learner::TrainConfig::default(),
     };
     check(args)?;
+    // A file that does not fit the network, or a damaged one, is refused
+    // before anything starts.
+    let init_weights = match &args.init_weights {
+        Some(path) => Some(train::InitWeights::check(args.policy, path)?),
+        None => None,
+    };
     let launch = train::Launch {
         policy: args.policy.name().to_string(),
         world_args: world_args.clone(),
         envs: args.envs,
         seed: args.seed,
         init_seed: args.init_seed,
-        init_weights: args.init_weights.clone(),
+        init_weights,
     };
     let resume = if args.resume {
         // The learner checks these too, but only once every process runs.
@@ -129,6 +135,9 @@ fn plan(args: &TrainArgs) -> Result<(train::Training, learner::TrainConfig), Com
         )?;
         Some(train::resume_point(&args.out, &launch)?)
     } else {
+        if let Some(w) = &launch.init_weights {
+            w.outside(&args.out)?;
+        }
         train::fresh_out(&args.out, &launch)?;
         None
     };
@@ -159,13 +168,6 @@ fn plan(args: &TrainArgs) -> Result<(train::Training, learner::TrainConfig), Com
 fn check(args: &TrainArgs) -> Result<(), CommandError> {
     use shm_schemas::run::{MAX_SHARDS, MAX_WORLDS};
     policy::device(&args.device)?;
-    if let Some(path) = &args.init_weights {
-        // A file of another network, or a damaged one, refused before anything starts.
-        policy::load_weights(
-            policy::PolicyNet::seeded(args.policy, &policy::cpu(), 0),
-            path,
-        )?;
-    }
     shm_schemas::run::check_stall_timeout(
         args.stall_timeout_ms,
         shm_schemas::run::ACTION_TIMEOUT_MS,
