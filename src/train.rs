@@ -97,7 +97,11 @@ impl InitWeights {
         let (Ok(file), Ok(dir)) = (self.path.canonicalize(), out.canonicalize()) else {
             return Ok(());
         };
-        if file.starts_with(&dir) {
+        let run_file = file.parent() == Some(dir.as_path())
+            && file
+                .file_name()
+                .is_some_and(|n| cleared_by_a_fresh_run(&n.to_string_lossy()));
+        if run_file || file.starts_with(dir.join("checkpoints")) {
             return Err(TrainRunError::InitWeightsInOut {
                 path: self.path.clone(),
                 out: out.to_path_buf(),
@@ -125,6 +129,11 @@ const RUN_FILES: [&str; 11] = [
     "curve.svg",
 ];
 
+/// A file of `--out` that a fresh run removes (besides `checkpoints/`).
+fn cleared_by_a_fresh_run(name: &str) -> bool {
+    RUN_FILES.contains(&name) || name.starts_with("events.out.tfevents.")
+}
+
 /// A fresh run in `out`: what an earlier run wrote there is removed (its
 /// checkpoints, so a later `--resume` cannot mix two runs; its weights,
 /// metrics and event files, so none is taken for this run's). Nothing else
@@ -137,8 +146,7 @@ pub fn fresh_out(out: &Path, launch: &Launch) -> Result<(), CommandError> {
     }
     if let Ok(entries) = std::fs::read_dir(out) {
         for e in entries.flatten() {
-            let name = e.file_name().to_string_lossy().into_owned();
-            if RUN_FILES.contains(&name.as_str()) || name.starts_with("events.out.tfevents.") {
+            if cleared_by_a_fresh_run(&e.file_name().to_string_lossy()) {
                 std::fs::remove_file(e.path()).map_err(crate::error::io("removing", &e.path()))?;
             }
         }
@@ -176,7 +184,7 @@ pub enum TrainRunError {
         source: policy::WeightsError,
     },
     #[error(
-        "--init-weights {} lies in --out {}, which a fresh run clears: copy it elsewhere or choose another --out",
+        "--init-weights {} is a file of the run in --out {}, which a fresh run removes: copy it elsewhere or choose another --out",
         path.display(),
         out.display()
     )]

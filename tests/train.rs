@@ -861,6 +861,24 @@ fn a_serial_run_is_the_shared_memory_run() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// A command that must have succeeded, its stderr shown if not.
+fn succeeded(out: &std::process::Output) {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// A command that must have failed, its stderr saying each of `words`.
+fn failed_saying(out: &std::process::Output, words: &[&str]) {
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && words.iter().all(|w| err.contains(w)),
+        "{err}"
+    );
+}
+
 /// The flattened weights of a HetGCN weights file.
 fn weights_of(path: &Path) -> Vec<f32> {
     let device = policy::device("cpu").unwrap();
@@ -879,11 +897,7 @@ fn a_run_from_init_weights_starts_from_that_file() {
             .arg(file)
             .output()
             .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        succeeded(&out);
     };
     let (start, other_net) = (dir.join("start.bpk"), dir.join("hetgat.bpk"));
     init("hetgcn", "7", &start);
@@ -903,11 +917,7 @@ fn a_run_from_init_weights_starts_from_that_file() {
             d,
             &[extra, &["--init-weights", start.to_str().unwrap()]].concat(),
         );
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        succeeded(&out);
         assert!(
             weights_of(&d.join("initial.bpk")) == weights_of(&start),
             "initial.bpk is the file"
@@ -930,21 +940,21 @@ fn a_run_from_init_weights_starts_from_that_file() {
     // network's file; one in the --out that a fresh run clears; a seed too.
     let refused = dir.join("refused");
     let out = train(&refused, &["--init-weights", other_net.to_str().unwrap()]);
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        !out.status.success() && err.contains("--init-weights") && err.contains("hetgat.bpk"),
-        "{err}"
-    );
+    failed_saying(&out, &["--init-weights", "hetgat.bpk"]);
     assert!(!refused.exists());
     let inside = shm.join("final.bpk");
     let before = weights_of(&inside);
     let out = train(&shm, &["--init-weights", inside.to_str().unwrap()]);
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        !out.status.success() && err.contains("lies in --out"),
-        "{err}"
-    );
+    failed_saying(&out, &["is a file of the run in --out"]);
     assert!(weights_of(&inside) == before, "the file is kept");
+    // Another file in --out is not the run's: it stays, and serves.
+    let mine = seeded.join("mine.bpk");
+    std::fs::copy(&start, &mine).unwrap();
+    succeeded(&train(&seeded, &["--init-weights", mine.to_str().unwrap()]));
+    assert!(
+        final_weights(&seeded) == final_weights(&shm),
+        "from a file in --out"
+    );
     let out = train(
         &refused,
         &[
@@ -962,22 +972,14 @@ fn a_run_from_init_weights_starts_from_that_file() {
     );
     // A resumed run names the same bytes (wherever they now are) or is refused.
     let out = train(&shm, &["--resume"]);
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        !out.status.success() && err.contains("--init-weights"),
-        "{err}"
-    );
+    failed_saying(&out, &["--init-weights"]);
     let moved = dir.join("moved.bpk");
     std::fs::rename(&start, &moved).unwrap();
     let out = train(
         &shm,
         &["--resume", "--init-weights", moved.to_str().unwrap()],
     );
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    succeeded(&out);
     assert!(
         final_weights(&shm) == final_weights(&serial),
         "resumed at its end, unchanged"

@@ -36,9 +36,9 @@ pub struct TrainArgs {
     /// Seeds the network's initialisation.
     #[arg(long, default_value_t = 0)]
     pub init_seed: u64,
-    /// Start from this weights file of the same network instead of the
-    /// seeded initialisation: a curriculum's later stage (fine-tuning a
-    /// trained network on another world).
+    /// Start from this weights file instead of the seeded initialisation:
+    /// a curriculum's later stage (fine-tuning a trained network on another
+    /// world). Its parameters must fit --policy's network.
     #[arg(long, conflicts_with = "init_seed")]
     pub init_weights: Option<PathBuf>,
     /// The training config (TOML; see `skyfleet train-config`); SPEC's settings where left out.
