@@ -620,18 +620,28 @@ fn points_table(md: &mut String, f: &Figure) {
     let first = if f.bars { "world" } else { f.x_label.as_str() };
     let _ = writeln!(
         md,
-        "| {first} | policy | fleet reward | fulfilment % | requests |"
+        "| {first} | policy | fleet reward | % of ODLA's | fulfilment % | requests |"
     );
-    let _ = writeln!(md, "|---|---|---|---|---|");
+    let _ = writeln!(md, "|---|---|---|---|---|---|");
     for p in &f.points {
         let x = if f.bars {
             p.world.clone()
         } else {
             format!("{:.0}", p.x)
         };
+        // The share the paper's figures and issue 29's targets are read in.
+        let odla = f
+            .points
+            .iter()
+            .find(|o| o.series == "ODLA" && o.world == p.world)
+            .map(|o| o.report.fleet_reward.mean);
+        let share = match odla {
+            Some(o) if o > 0.0 => format!("{:.1}", 100.0 * p.report.fleet_reward.mean / o),
+            _ => "-".into(),
+        };
         let _ = writeln!(
             md,
-            "| {x} | {} | {} | {} | {} |",
+            "| {x} | {} | {} | {share} | {} | {} |",
             p.series,
             ms(&p.report.fleet_reward),
             ms(&p.report.fulfilment_pct),

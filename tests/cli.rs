@@ -599,6 +599,20 @@ fn reproduce_quick_writes_the_report_and_every_figure() {
         assert!(line.contains(&format!(" / {paper_reward} ±")), "{line}");
         assert_eq!(line.matches('|').count(), 14, "every column: {line}");
     }
+    // Each figure's rows give their share of ODLA's fleet reward at their point.
+    let odla_rows: Vec<&str> = report
+        .lines()
+        .filter(|l| l.contains(" | ODLA | "))
+        .collect();
+    assert!(!odla_rows.is_empty());
+    for l in &odla_rows {
+        let cells: Vec<&str> = l.split('|').map(str::trim).collect();
+        assert!(cells[4] == "100.0" || cells[4] == "-", "{l}");
+    }
+    assert!(
+        odla_rows.iter().any(|l| l.contains("| 100.0 |")),
+        "{report}"
+    );
     let figures: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("figures.json")).unwrap()).unwrap();
     let figures = figures.as_array().unwrap();
