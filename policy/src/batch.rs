@@ -136,12 +136,29 @@ pub struct GraphBatch {
     /// [B, N_d]: 1 at the deciding vehicle's own depot where the mask fell
     /// back (nothing it can carry at any depot, every depot in view) and it
     /// is at a depot, so staying is SPEC's free wait; a row of zeros
-    /// elsewhere. What the `-masked-ego-stay` variant plays there.
-    pub wait_mask: Tensor<2>,
+    /// elsewhere. What the `-masked-ego-stay` variant plays there. `None`
+    /// in a batch built [`GraphBatch::for_network`] for a network that
+    /// does not stay.
+    pub wait_mask: Option<Tensor<2>>,
     /// [B, N_d]: 1 at the deciding vehicle's own depot where nothing in
     /// view is for it (no request of P_v it can carry) and it is at a
     /// depot; a row of zeros elsewhere. What `-ego-stay` plays there.
-    pub idle_mask: Tensor<2>,
+    /// `None` as `wait_mask` is.
+    pub idle_mask: Option<Tensor<2>>,
+}
+
+/// Which of the inputs only some networks read a batch is built with.
+#[derive(Clone, Copy)]
+struct Extras {
+    ego: bool,
+    waits: bool,
+}
+
+impl Extras {
+    const ALL: Extras = Extras {
+        ego: true,
+        waits: true,
+    };
 }
 
 /// Whether `device` is burn's CPU backend. There each layer runs fused over
@@ -190,23 +207,29 @@ impl GraphBatch {
     /// Pads to the largest graph of the batch; edges in the form the device
     /// runs fastest. Every input any network reads is built.
     pub fn from_observations(obs: &[ObsReader<'_>], device: &Device) -> GraphBatch {
-        GraphBatch::build(obs, device, fastest_form(device), true)
+        GraphBatch::build(obs, device, fastest_form(device), Extras::ALL)
     }
 
     /// As [`GraphBatch::from_observations`], with only the inputs `arch`
     /// reads: the ego-relative rows cost a small network about a tenth of
-    /// its decisions/s, so the networks that ignore them skip them.
+    /// its decisions/s, so the networks that ignore them skip them, and
+    /// the wait masks are built for the `-stay` variants alone.
     pub fn for_network(arch: Architecture, obs: &[ObsReader<'_>], device: &Device) -> GraphBatch {
-        GraphBatch::build(obs, device, fastest_form(device), arch.ego_inputs())
+        let extras = Extras {
+            ego: arch.ego_inputs(),
+            waits: arch.stays(),
+        };
+        GraphBatch::build(obs, device, fastest_form(device), extras)
     }
 
     /// As [`GraphBatch::from_observations`], with the edges in `form` (dense
     /// on the CPU runs the layers composed of burn operations, as on a GPU).
     pub fn with_edge_form(obs: &[ObsReader<'_>], device: &Device, form: EdgeForm) -> GraphBatch {
-        GraphBatch::build(obs, device, form, true)
+        GraphBatch::build(obs, device, form, Extras::ALL)
     }
 
-    fn build(obs: &[ObsReader<'_>], device: &Device, form: EdgeForm, with_ego: bool) -> GraphBatch {
+    fn build(obs: &[ObsReader<'_>], device: &Device, form: EdgeForm, extras: Extras) -> GraphBatch {
+        let with_ego = extras.ego;
         let bsz = obs.len().max(1);
         let max = |f: &dyn Fn(&ObsReader<'_>) -> usize| obs.iter().map(f).max().unwrap_or(0).max(1);
         let nv = max(&|o| o.header().n_vehicles as usize);
@@ -216,8 +239,8 @@ impl GraphBatch {
         let mut feats: [Vec<f32>; 3] = [0, 1, 2].map(|t| vec![0.0; bsz * n[t] * FEATURES[t]]);
         let mut present: [Vec<f32>; 3] = [0, 1, 2].map(|t| vec![0.0; bsz * n[t]]);
         let mut mask = vec![0.0; bsz * nd];
-        let mut wait = vec![0.0; bsz * nd];
-        let mut idle = vec![0.0; bsz * nd];
+        let waits_len = if extras.waits { bsz * nd } else { 0 };
+        let (mut wait, mut idle) = (vec![0.0; waits_len], vec![0.0; waits_len]);
         let ego_width = |t: usize| if with_ego { EGO_WIDTHS[t] } else { 0 };
         let mut ego_feats: [Vec<f32>; 3] = [0, 1, 2].map(|t| vec![0.0; bsz * n[t] * ego_width(t)]);
         for (b, o) in obs.iter().enumerate() {
@@ -235,7 +258,11 @@ impl GraphBatch {
                 present[DEPOT][b * nd + i] = 1.0;
                 mask[b * nd + i] = o.action_mask()[i] as f32;
             }
-            if let Some(own) = own_depot_with_nothing_in_view(o) {
+            if let Some(own) = extras
+                .waits
+                .then(|| own_depot_with_nothing_in_view(o))
+                .flatten()
+            {
                 idle[b * nd + own] = 1.0;
                 if o.header().flags & shm_schemas::FLAG_MASK_FALLBACK != 0 {
                     wait[b * nd + own] = 1.0;
@@ -364,8 +391,8 @@ impl GraphBatch {
             extra_edges,
             decoder_edges,
             action_mask: t2(mask, nd),
-            wait_mask: t2(wait, nd),
-            idle_mask: t2(idle, nd),
+            wait_mask: extras.waits.then(|| t2(wait, nd)),
+            idle_mask: extras.waits.then(|| t2(idle, nd)),
         }
     }
 }

@@ -107,6 +107,15 @@ impl Architecture {
         )
     }
 
+    /// Stays at its own depot by a rule (the `-stay` variants), reading
+    /// [`GraphBatch::wait_mask`] or [`GraphBatch::idle_mask`].
+    pub fn stays(self) -> bool {
+        matches!(
+            self,
+            Architecture::EncDecMaskedEgoStay | Architecture::EncDecEgoStay
+        )
+    }
+
     /// The index that names the network on the wire (`WeightsHeader::arch`).
     pub fn index(self) -> u32 {
         self as u32
@@ -365,9 +374,12 @@ impl PolicyNet {
         };
         let present = batch.present[DEPOT].clone();
         // A row with a wait allows only it; the others keep what they had.
-        let only = |wait: &Tensor<2>, other: Tensor<2>| {
+        let only = |wait: &Option<Tensor<2>>, other: Tensor<2>| {
+            let wait = wait.clone().expect(
+                "a -stay network needs a batch with its wait masks (GraphBatch::for_network)",
+            );
             let waits = wait.clone().sum_dim(1);
-            (other * (-waits + 1.0) + wait.clone()) * present.clone()
+            (other * (-waits + 1.0) + wait) * present.clone()
         };
         let allowed = match self.architecture() {
             Architecture::EncDecMaskedEgoStay => only(&batch.wait_mask, batch.action_mask.clone()),
