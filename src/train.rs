@@ -77,14 +77,14 @@ impl InitWeights {
             path: path.to_path_buf(),
             source,
         };
-        let net = policy::PolicyNet::new(arch, &policy::cpu());
-        policy::load_weights(net, path).map_err(refused)?;
         let bytes = std::fs::read(path).map_err(|source| {
             refused(policy::WeightsError::Io {
                 path: path.display().to_string(),
                 source,
             })
         })?;
+        let net = policy::PolicyNet::new(arch, &policy::cpu());
+        policy::load_weights_bytes(net, path, &bytes).map_err(refused)?;
         Ok(InitWeights {
             path: path.to_path_buf(),
             crc32: crc32fast::hash(&bytes),

@@ -199,7 +199,17 @@ pub enum RecordError {
 /// Loads `path` into `net`, refusing a damaged file or one of another network.
 pub fn load_weights(net: PolicyNet, path: &Path) -> Result<PolicyNet, WeightsError> {
     let bytes = std::fs::read(path).map_err(io(path))?;
-    let record = record_file::open(&bytes).map_err(damaged(path))?;
+    load_weights_bytes(net, path, &bytes)
+}
+
+/// As [`load_weights`], from the file's bytes already read (`path` names
+/// it in the errors).
+pub fn load_weights_bytes(
+    net: PolicyNet,
+    path: &Path,
+    bytes: &[u8],
+) -> Result<PolicyNet, WeightsError> {
+    let record = record_file::open(bytes).map_err(damaged(path))?;
     load_record(net, record).map_err(other_network(path))
 }
 
