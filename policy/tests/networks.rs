@@ -644,12 +644,43 @@ fn outputs_match_the_recorded_ones() {
     }
 }
 
+/// `stay` plays `base`'s network (the same weights and value) except on
+/// the graphs where `wait_at` names a depot: there all its probability is
+/// on it. Returns how many graphs waited and how many chose as `base`.
+fn assert_stays_only_where(
+    base: Architecture,
+    stay: Architecture,
+    obs: &[ObsReader<'_>],
+    wait_at: &[Option<usize>],
+) -> (usize, usize) {
+    let dev = Device::flex();
+    let base = PolicyNet::new(base, &dev).map(&mut FixedWeights(0));
+    let stay = PolicyNet::new(stay, &dev).map(&mut FixedWeights(0));
+    let (p_base, v_base, nd) = probs_of(&base, obs, &dev);
+    let (p_stay, v_stay, _) = probs_of(&stay, obs, &dev);
+    assert_eq!(v_base, v_stay, "the value is the same network's");
+    let (mut waits, mut chose) = (0, 0);
+    for (b, at) in wait_at.iter().enumerate() {
+        let (pb, ps) = (&p_base[b * nd..][..nd], &p_stay[b * nd..][..nd]);
+        match at {
+            Some(d) => {
+                waits += 1;
+                assert_eq!(ps[*d], 1.0, "graph {b}: {ps:?}");
+            }
+            None => {
+                chose += 1;
+                assert_eq!(pb, ps, "graph {b}");
+            }
+        }
+    }
+    (waits, chose)
+}
+
 /// `-stay` is `-masked-ego` (same weights) except where the mask fell
 /// back with the vehicle at a depot: there all its probability is on
 /// staying (SPEC's free wait), and only there.
 #[test]
 fn the_stay_variant_waits_only_where_the_mask_fell_back() {
-    let dev = Device::flex();
     // Row 1: 5 depots and k_d = 5, so a vehicle with nothing it can carry
     // anywhere sees every depot and the mask falls back.
     let (bufs, at): (Vec<ObsBuffer>, Vec<Option<usize>>) =
@@ -658,23 +689,17 @@ fn the_stay_variant_waits_only_where_the_mask_fell_back() {
             .map(|(b, at, _)| (b, at))
             .unzip();
     let obs = readers(&bufs);
-    let ego = PolicyNet::new(Architecture::EncDecMaskedEgo, &dev).map(&mut FixedWeights(0));
-    let stay = PolicyNet::new(Architecture::EncDecMaskedEgoStay, &dev).map(&mut FixedWeights(0));
-    let (p_ego, v_ego, nd) = probs_of(&ego, &obs, &dev);
-    let (p_stay, v_stay, _) = probs_of(&stay, &obs, &dev);
-    assert_eq!(v_ego, v_stay, "the value is the same network's");
-    let mut waits = 0;
-    for (b, o) in obs.iter().enumerate() {
-        let fell_back = o.header().flags & shm_schemas::FLAG_MASK_FALLBACK != 0;
-        let (pe, ps) = (&p_ego[b * nd..][..nd], &p_stay[b * nd..][..nd]);
-        match (fell_back, at[b]) {
-            (true, Some(d)) => {
-                waits += 1;
-                assert_eq!(ps[d], 1.0, "graph {b}: {ps:?}");
-            }
-            _ => assert_eq!(pe, ps, "graph {b}"),
-        }
-    }
+    let wait_at: Vec<Option<usize>> = obs
+        .iter()
+        .zip(at)
+        .map(|(o, at)| at.filter(|_| o.header().flags & shm_schemas::FLAG_MASK_FALLBACK != 0))
+        .collect();
+    let (waits, _) = assert_stays_only_where(
+        Architecture::EncDecMaskedEgo,
+        Architecture::EncDecMaskedEgoStay,
+        &obs,
+        &wait_at,
+    );
     assert!(
         waits >= 5,
         "only {waits} fallbacks at a depot in {} observations",
@@ -687,34 +712,20 @@ fn the_stay_variant_waits_only_where_the_mask_fell_back() {
 /// probability is on staying, and only there.
 #[test]
 fn the_unmasked_stay_variant_waits_only_where_nothing_in_view_is_for_it() {
-    let dev = Device::flex();
     // Fig. 10's crowded fleet: many deciders with nothing in view.
     let mut bufs = Vec::new();
-    let mut seen = Vec::new();
+    let mut wait_at = Vec::new();
     for (b, at, nothing) in observations_at("table1-row2", 400, |c| c.world.fleet = [5, 5, 5]) {
         bufs.push(b);
-        seen.push((at, nothing));
+        wait_at.push(at.filter(|_| nothing));
     }
     let obs = readers(&bufs);
-    let ego = PolicyNet::new(Architecture::EncDecEgo, &dev).map(&mut FixedWeights(0));
-    let stay = PolicyNet::new(Architecture::EncDecEgoStay, &dev).map(&mut FixedWeights(0));
-    let (p_ego, v_ego, nd) = probs_of(&ego, &obs, &dev);
-    let (p_stay, v_stay, _) = probs_of(&stay, &obs, &dev);
-    assert_eq!(v_ego, v_stay, "the value is the same network's");
-    let (mut waits, mut chose) = (0, 0);
-    for (b, (at, nothing)) in seen.iter().enumerate() {
-        let (pe, ps) = (&p_ego[b * nd..][..nd], &p_stay[b * nd..][..nd]);
-        match (nothing, at) {
-            (true, Some(d)) => {
-                waits += 1;
-                assert_eq!(ps[*d], 1.0, "graph {b}: {ps:?}");
-            }
-            _ => {
-                chose += 1;
-                assert_eq!(pe, ps, "graph {b}");
-            }
-        }
-    }
+    let (waits, chose) = assert_stays_only_where(
+        Architecture::EncDecEgo,
+        Architecture::EncDecEgoStay,
+        &obs,
+        &wait_at,
+    );
     assert!(
         waits >= 20 && chose >= 20,
         "{waits} waits and {chose} choices in {} observations",
