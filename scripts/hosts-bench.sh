@@ -23,49 +23,20 @@ while [ $# -gt 0 ]; do
     *) echo "hosts-bench: unknown flag $1" >&2; exit 2 ;;
   esac
 done
-[ "$(id -u)" = 0 ] || { echo "hosts-bench: needs root (network and mount namespaces)" >&2; exit 1; }
-target="${CARGO_TARGET_DIR:-target}"
-cargo build -q --release --workspace
-cargo build -q --release --manifest-path hosts/Cargo.toml --target-dir "$target"
-bin="$(cd "$target/release" && pwd)"
-case "$bin" in /tmp/*) echo "hosts-bench: the binaries are under /tmp, which each host replaces" >&2; exit 1 ;; esac
-tag="sfb$$"
-work="$(mktemp -d -p "$(cd "$target" && pwd)")"
-cleanup() {
-  for ns in "${tag}l" "${tag}h"; do
-    ip netns pids "$ns" 2>/dev/null | xargs -r kill -9
-    ip netns del "$ns" 2>/dev/null || true
-  done
-  rm -rf "$work"
-}
-trap cleanup EXIT
-ip netns add "${tag}l"; ip netns add "${tag}h"
-ip -n "${tag}l" link set lo up; ip -n "${tag}h" link set lo up
-ip link add "${tag}a" type veth peer name "${tag}b"
-ip link set "${tag}a" netns "${tag}l"; ip link set "${tag}b" netns "${tag}h"
-ip -n "${tag}l" addr add 10.250.77.1/24 dev "${tag}a"; ip -n "${tag}l" link set "${tag}a" up
-ip -n "${tag}h" addr add 10.250.77.2/24 dev "${tag}b"; ip -n "${tag}h" link set "${tag}b" up
-on() { ns=$1; shift; ip netns exec "$ns" unshare --mount --propagation private sh -c 'mount -t tmpfs none /dev/shm && mount -t tmpfs none /tmp && exec "$@"' sh "$@"; }
-# Runs a command, then prints the CPU seconds (user + system) of it and its
-# children as stderr's last line.
-cpu_py='import resource, subprocess, sys
-r = subprocess.run(sys.argv[1:])
-u = resource.getrusage(resource.RUSAGE_CHILDREN)
-print("cpu", u.ru_utime + u.ru_stime, file=sys.stderr)
-sys.exit(r.returncode)'
+. scripts/netns-hosts.sh
+hosts_setup hosts-bench 1
 run=(--preset "$preset" --policy random --episodes "$episodes" --seed 1)
-now() { date +%s.%N; }
 
 if [ -n "$remote" ]; then
   t0=$(now)
-  on "${tag}h" "$bin/skyfleet" rollout "${run[@]}" --envs "$envs" --workers "$workers" --json > "$work/local.json"
+  on "${tag}h0" "$bin/skyfleet" rollout "${run[@]}" --envs "$envs" --workers "$workers" --json > "$work/local.json"
   t1=$(now)
   on "${tag}l" "$bin/skyfleet-hosts" agent-host --listen tcp/0.0.0.0:7448 --secret-file "$work/agents.secret" \
     --runs 1 -- "$bin/agent-worker" --policy random 2> "$work/agents.err" &
   agents=$!
   while [ ! -f "$work/agents.secret" ]; do sleep 0.02; done
   t2=$(now)
-  on "${tag}h" "$bin/skyfleet" rollout "${run[@]}" --envs "$envs" --workers "$workers" --json \
+  on "${tag}h0" "$bin/skyfleet" rollout "${run[@]}" --envs "$envs" --workers "$workers" --json \
     --remote-agent tcp/10.250.77.1:7448 --secret-file "$work/agents.secret" > "$work/remote.json" 2> "$work/remote.err"
   t3=$(now)
   wait "$agents"
@@ -96,14 +67,14 @@ EOF
 fi
 
 t0=$(now)
-on "${tag}h" "$bin/skyfleet" rollout "${run[@]}" --envs "$envs" --workers "$workers" --json > "$work/local.json"
+on "${tag}h0" "$bin/skyfleet" rollout "${run[@]}" --envs "$envs" --workers "$workers" --json > "$work/local.json"
 t1=$(now)
-on "${tag}l" python3 -c "$cpu_py" "$bin/skyfleet-hosts" rollout --listen tcp/0.0.0.0:7447 \
+on "${tag}l" python3 "$work/cpu.py" "$bin/skyfleet-hosts" rollout --listen tcp/0.0.0.0:7447 \
   --secret-file "$work/run.secret" "${run[@]}" --part "$part" --json > "$work/bridge.json" 2> "$work/listener.err" &
 listener=$!
 while [ ! -f "$work/run.secret" ]; do sleep 0.02; done
 t2=$(now)
-on "${tag}h" "$bin/skyfleet-hosts" actor --connect tcp/10.250.77.1:7447 --secret-file "$work/run.secret" \
+on "${tag}h0" "$bin/skyfleet-hosts" actor --connect tcp/10.250.77.1:7447 --secret-file "$work/run.secret" \
   --envs "$envs" --workers "$workers" --name bench 2> "$work/actor.err"
 wait "$listener"
 t3=$(now)

@@ -54,6 +54,8 @@ enum Command {
     /// Add the checksum trailer to a weights file an older skyfleet wrote
     /// (after checking that it loads into the network named).
     SealWeights(commands::weights::SealWeightsArgs),
+    /// A digest of each weights file's parameters: equal digests, equal networks.
+    WeightsDigest(commands::weights::DigestWeightsArgs),
     /// Train a network with PPO over shared memory: env-daemon, W agent
     /// processes and the learner.
     Train(commands::train::TrainArgs),
@@ -87,6 +89,7 @@ fn main() -> ExitCode {
         Command::Schema(args) => commands::schema::run(args),
         Command::InitWeights(args) => commands::weights::init(args),
         Command::SealWeights(args) => commands::weights::seal(args),
+        Command::WeightsDigest(args) => commands::weights::digest(args),
         Command::Train(args) => commands::train::run(args),
         Command::Curves(args) => commands::curves::run(args),
     };

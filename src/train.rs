@@ -45,6 +45,9 @@ pub struct Training {
     /// The learner printing no line (progress, or its `alive`) for this
     /// long is hung.
     pub learner_timeout: Duration,
+    /// Over rollout hosts: the Zenoh endpoint to listen on and the run's
+    /// secret; the worlds and agents are theirs, this host runs the learner.
+    pub listen: Option<(String, PathBuf)>,
 }
 
 /// What makes a run the same run: a resumed one must match the interrupted
@@ -112,11 +115,14 @@ impl InitWeights {
 }
 
 const LAUNCH: &str = "launch.json";
+/// What each rollout host did (a run with `--listen`).
+const HOSTS: &str = "hosts.json";
 
 /// What a training run writes into its `--out`, besides `checkpoints/` and
 /// TensorBoard's `events.out.tfevents.*`.
-const RUN_FILES: [&str; 11] = [
+const RUN_FILES: [&str; 12] = [
     LAUNCH,
+    HOSTS,
     "train-config.toml",
     "world.toml",
     "metrics.csv",
@@ -191,6 +197,9 @@ pub enum TrainRunError {
     InitWeightsInOut { path: PathBuf, out: PathBuf },
     #[error("interrupted; the run was stopped (its last checkpoint is kept)")]
     Interrupted,
+    /// Over rollout hosts: one lost or failed, or the hosts never came.
+    #[error("{0}")]
+    HostsStopped(String),
     #[error("the learner (pid {pid}) stopped with {status}; the run was stopped")]
     LearnerFailed { pid: u32, status: String },
     #[error("the learner ended without a result")]
@@ -313,37 +322,51 @@ pub fn run(
     let token = shm_schemas::run::fresh_run_token()?;
     let _ = ctrlc::set_handler(|| INTERRUPTED.store(true, Ordering::SeqCst));
     let mut children: Vec<(String, Child)> = Vec::new();
-    let mut daemon = Command::new(binary("env-daemon")?);
-    daemon
-        .args(["--run-id", &run_id])
-        .args(&t.world_args)
-        .args([
-            "--workers",
-            &t.workers.to_string(),
-            "--envs",
-            &t.envs.to_string(),
-        ])
-        .args(["--seed", &t.seed.to_string(), "--policy-name", &t.policy])
-        .args(["--train-batch", &t.batch.to_string()])
-        .args([
-            "--stall-timeout-ms",
-            &t.stall_timeout.as_millis().to_string(),
-        ])
-        .env(shm_schemas::run::RUN_TOKEN_ENV, &token)
-        .stdout(Stdio::null());
-    if t.checkpoint_every > 0 {
+    if let Some((endpoint, secret)) = &t.listen {
+        let mirror = start_mirror(t, &run_id, endpoint, secret)?;
+        children.push((
+            "the rollout hosts' side (skyfleet-hosts train-listen)".into(),
+            mirror,
+        ));
+        if let Err(e) = await_mirror(&mut children[0].1, &t.out) {
+            end_run(&mut children, &run_id, None);
+            return Err(e);
+        }
+    } else {
+        let mut daemon = Command::new(binary("env-daemon")?);
         daemon
-            .arg("--checkpoint-dir")
-            .arg(t.out.join("checkpoints"))
-            .args(["--checkpoint-every", &t.checkpoint_every.to_string()]);
+            .args(["--run-id", &run_id])
+            .args(&t.world_args)
+            .args([
+                "--workers",
+                &t.workers.to_string(),
+                "--envs",
+                &t.envs.to_string(),
+            ])
+            .args(["--seed", &t.seed.to_string(), "--policy-name", &t.policy])
+            .args(["--train-batch", &t.batch.to_string()])
+            .args([
+                "--stall-timeout-ms",
+                &t.stall_timeout.as_millis().to_string(),
+            ])
+            .env(shm_schemas::run::RUN_TOKEN_ENV, &token)
+            .stdout(Stdio::null());
+        if t.checkpoint_every > 0 {
+            daemon
+                .arg("--checkpoint-dir")
+                .arg(t.out.join("checkpoints"))
+                .args(["--checkpoint-every", &t.checkpoint_every.to_string()]);
+        }
+        if let Some(v) = t.resume {
+            daemon.args(["--resume-version", &v.to_string()]);
+        }
+        children.push(("env-daemon".into(), spawn(&mut daemon, "env-daemon")?));
     }
-    if let Some(v) = t.resume {
-        daemon.args(["--resume-version", &v.to_string()]);
-    }
-    children.push(("env-daemon".into(), spawn(&mut daemon, "env-daemon")?));
     let started = (|| -> Result<mpsc::Receiver<LearnerLine>, CommandError> {
         let worker = binary("agent-worker")?;
-        for shard in 0..t.workers {
+        // Over rollout hosts, their agents play.
+        let local_agents = if t.listen.is_some() { 0 } else { t.workers };
+        for shard in 0..local_agents {
             let mut c = Command::new(&worker);
             c.args([
                 "--run-id",
@@ -431,8 +454,110 @@ pub fn run(
         }
         Err(e) => (Err(e), None),
     };
+    // Over rollout hosts, a failure most often starts there: named as the
+    // mirror saw it (the learner then only saw its daemon go).
+    let outcome = match outcome {
+        Err(e) if t.listen.is_some() => Err(mirror_said(&mut children[0].1, &t.out).unwrap_or(e)),
+        o => o,
+    };
     end_run(&mut children, &run_id, heartbeat.as_ref());
     outcome
+}
+
+/// The mirror's failure, if it failed (given a second to end).
+fn mirror_said(mirror: &mut Child, out: &Path) -> Option<CommandError> {
+    let t0 = Instant::now();
+    loop {
+        match mirror.try_wait() {
+            Ok(Some(status)) if !status.success() => {
+                return Some(mirror_failed(out, mirror.id(), status));
+            }
+            Ok(None) if t0.elapsed() < Duration::from_secs(1) => {
+                std::thread::sleep(Duration::from_millis(10))
+            }
+            _ => return None,
+        }
+    }
+}
+
+/// skyfleet-hosts' side of a run over rollout hosts: it takes the hosts'
+/// worlds and mirrors them here as the learner's daemon.
+fn start_mirror(
+    t: &Training,
+    run_id: &str,
+    endpoint: &str,
+    secret: &Path,
+) -> Result<Child, CommandError> {
+    let mut cmd = Command::new(crate::commands::hosts::hosts_binary()?);
+    cmd.args(["train-listen", "--listen", endpoint, "--run-id", run_id])
+        .arg("--secret-file")
+        .arg(secret)
+        .args(&t.world_args)
+        .args(["--policy", &t.policy, "--envs", &t.envs.to_string()])
+        .args(["--seed", &t.seed.to_string()])
+        .args(["--train-batch", &t.batch.to_string()])
+        .args([
+            "--stall-timeout-ms",
+            &t.stall_timeout.as_millis().to_string(),
+        ])
+        .arg("--books")
+        .arg(t.out.join(HOSTS))
+        .stdout(Stdio::piped());
+    if t.checkpoint_every > 0 {
+        cmd.arg("--checkpoint-dir")
+            .arg(t.out.join("checkpoints"))
+            .args(["--checkpoint-every", &t.checkpoint_every.to_string()]);
+    }
+    if let Some(v) = t.resume {
+        cmd.args(["--resume-version", &v.to_string()]);
+    }
+    spawn(&mut cmd, "skyfleet-hosts train-listen")
+}
+
+/// Waits until every world is hosted (the mirror says `ready`), or the
+/// mirror ends, or the run is interrupted.
+fn await_mirror(mirror: &mut Child, out: &Path) -> Result<(), CommandError> {
+    let stdout = mirror.stdout.take().expect("piped");
+    let (tx, rx) = mpsc::channel();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stdout)
+            .lines()
+            .map_while(Result::ok)
+        {
+            if line == "ready" {
+                let _ = tx.send(());
+            }
+        }
+    });
+    loop {
+        if rx.recv_timeout(Duration::from_millis(50)).is_ok() {
+            return Ok(());
+        }
+        if INTERRUPTED.load(Ordering::SeqCst) {
+            return Err(TrainRunError::Interrupted.into());
+        }
+        if let Ok(Some(status)) = mirror.try_wait() {
+            return Err(mirror_failed(out, mirror.id(), status));
+        }
+    }
+}
+
+/// The mirror's end, in its own words where it wrote them (hosts.json's
+/// `stopped`: the host lost, failed or never come).
+fn mirror_failed(out: &Path, pid: u32, status: std::process::ExitStatus) -> CommandError {
+    let said = std::fs::read_to_string(out.join(HOSTS))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v["stopped"].as_str().map(str::to_string));
+    match said {
+        Some(why) => TrainRunError::HostsStopped(why).into(),
+        None => TrainRunError::Failed {
+            who: "the rollout hosts' side (skyfleet-hosts train-listen)".into(),
+            pid,
+            status: describe(status),
+        }
+        .into(),
+    }
 }
 
 fn supervise(

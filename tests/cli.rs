@@ -834,3 +834,48 @@ fn reward_breakdown_probes_change_only_what_they_name() {
         assert!(!out.status.success() && err.contains(says), "{err}");
     }
 }
+
+#[test]
+fn a_weights_digest_tells_equal_networks_from_others() {
+    let dir = std::env::temp_dir().join(format!("skyfleet-digest-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = |name: &str, seed: &str| {
+        let f = dir.join(name);
+        let out = skyfleet(&[
+            "init-weights",
+            "--policy",
+            "hetgcn",
+            "--init-seed",
+            seed,
+            "--out",
+            f.to_str().unwrap(),
+        ]);
+        assert!(out.status.success());
+        f
+    };
+    let (a, b, c) = (file("a.bpk", "7"), file("b.bpk", "7"), file("c.bpk", "8"));
+    // The same network twice: other bytes (burn's random tensor ids).
+    assert_ne!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+    let paths = [&a, &b, &c].map(|p| p.to_str().unwrap().to_string());
+    let mut args = vec!["weights-digest", "--policy", "hetgcn"];
+    args.extend(paths.iter().map(String::as_str));
+    let out = skyfleet(&args);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let digests: Vec<String> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| l.split_whitespace().next().unwrap().to_string())
+        .collect();
+    assert_eq!(digests.len(), 3);
+    assert_eq!(digests[0], digests[1]);
+    assert_ne!(digests[0], digests[2]);
+    // A damaged file is refused, not digested.
+    let bytes = std::fs::read(&a).unwrap();
+    std::fs::write(&a, &bytes[..bytes.len() / 2]).unwrap();
+    let out = skyfleet(&["weights-digest", "--policy", "hetgcn", &paths[0]]);
+    assert!(!out.status.success());
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -60,6 +60,12 @@ pub struct WorkerArgs {
     /// Spin instead of sleeping on events (benchmarks only).
     #[arg(long)]
     pub busy_poll: bool,
+    /// Benchmarks of the training windows only: a fixed policy (random,
+    /// greedy) answers a training run, each answer stamped with the version
+    /// its observation asks for. A learner would train on another policy's
+    /// samples, so without this flag such an agent is refused.
+    #[arg(long)]
+    pub fixed_in_training: bool,
 }
 
 /// What a wrapping agent may change of what [`serve`] says. The shipped
@@ -259,7 +265,9 @@ fn join(
         &args.run_id,
         Duration::from_millis(run::HELLO_TIMEOUT_MS),
     )?;
-    let follower = if meta.trains {
+    let follower = if meta.trains && args.fixed_in_training && matches!(acting, Acting::Fixed(_)) {
+        None
+    } else if meta.trains {
         if !matches!(acting, Acting::Net(_)) {
             return Err(WorkerError::NotANetwork {
                 run_id: meta.run_id,
@@ -359,6 +367,11 @@ pub fn serve(args: &WorkerArgs, tamper: &mut impl Tamper) -> Result<u64, WorkerE
         {
             version = r.header().policy_version;
             f.ensure(&node, net, version as u64)?;
+        } else if meta.trains
+            && let Some(r) = readers.first()
+        {
+            // A fixed policy in a training run (--fixed-in-training).
+            version = r.header().policy_version;
         }
         acting.policy().act_batch(&readers, &draws, &mut choices);
         let mut records: Vec<ActionRecord> = readers

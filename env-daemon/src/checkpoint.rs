@@ -103,8 +103,20 @@ pub fn load(
     worlds: u32,
     config: &Config,
 ) -> Result<Resumed, DaemonError> {
+    load_range(dir, version, 0..worlds, worlds, config)
+}
+
+/// [`load`] for the worlds `range` of a run of `worlds` (a host's share of
+/// a run spread over hosts).
+pub fn load_range(
+    dir: &Path,
+    version: u64,
+    range: std::ops::Range<u32>,
+    worlds: u32,
+    config: &Config,
+) -> Result<Resumed, DaemonError> {
     let mut states = HashMap::new();
-    for w in 0..worlds {
+    for w in range {
         let path = world_file(dir, version, w);
         let text = std::fs::read_to_string(&path).map_err(|source| DaemonError::ResumeRead {
             path: path.clone(),

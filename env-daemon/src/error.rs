@@ -14,6 +14,16 @@ pub enum DaemonError {
         value: u64,
         allowed: String,
     },
+    /// A host's share of the run's worlds that is no share of them.
+    #[error(
+        "--world-range = {first}..{end} is out of range: allowed A..B within 0..{worlds}, at least {shards} worlds (one per worker)"
+    )]
+    WorldRange {
+        first: u32,
+        end: u32,
+        worlds: u32,
+        shards: u32,
+    },
     #[error("run id `{0}` must be 1 to 32 characters of [A-Za-z0-9_-]")]
     RunId(String),
     #[error(transparent)]

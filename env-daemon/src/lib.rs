@@ -37,7 +37,11 @@ pub struct RunPlan {
     pub config: Config,
     pub layout: ObsLayout,
     pub shards: u32,
+    /// The run's worlds: world w plays the series w, w + worlds, ...
     pub worlds: u32,
+    /// The worlds this daemon steps (all of them, unless the run is spread
+    /// over hosts: each host's daemon steps its range).
+    pub world_range: std::ops::Range<u32>,
     pub threads: u32,
     pub episodes: u64,
     pub seed: u64,
@@ -301,6 +305,7 @@ impl RunPlan {
             config,
             shards,
             worlds,
+            world_range: 0..worlds,
             threads: 1,
             episodes: 1,
             seed: 0,
@@ -321,6 +326,23 @@ impl RunPlan {
             record: None,
             episode_log: None,
         })
+    }
+}
+
+impl RunPlan {
+    /// Steps only the worlds `first..end` of the run's (a host's share of a
+    /// run spread over hosts), at least one a shard.
+    pub fn with_world_range(mut self, first: u32, end: u32) -> Result<RunPlan, DaemonError> {
+        if first >= end || end > self.worlds || end - first < self.shards {
+            return Err(DaemonError::WorldRange {
+                first,
+                end,
+                worlds: self.worlds,
+                shards: self.shards,
+            });
+        }
+        self.world_range = first..end;
+        Ok(self)
     }
 }
 
@@ -766,6 +788,24 @@ mod tests {
         h.schema_version = schema;
         h.token = token.into();
         serde_json::to_vec(&h).unwrap()
+    }
+
+    #[test]
+    fn a_world_range_is_a_share_of_the_runs_worlds_one_a_shard_at_least() {
+        let run = |shards| RunPlan::new(Config::preset("table1-row2").unwrap(), "r", shards, 16);
+        let p = run(2).unwrap().with_world_range(8, 16).unwrap();
+        assert_eq!((p.world_range.clone(), p.worlds), (8..16, 16));
+        for (first, end, shards) in [(8, 8, 1), (9, 8, 1), (0, 17, 1), (15, 16, 2)] {
+            let err = run(shards)
+                .unwrap()
+                .with_world_range(first, end)
+                .unwrap_err();
+            assert!(
+                err.to_string()
+                    .starts_with(&format!("--world-range = {first}..{end} is out of range")),
+                "{err}"
+            );
+        }
     }
 
     #[test]

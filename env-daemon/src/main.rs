@@ -70,6 +70,11 @@ struct Args {
     /// back to back) and the `outcomes` stream: for batched agents.
     #[arg(long, conflicts_with = "train_batch")]
     batched: bool,
+    /// Training across hosts: step only the worlds A..B of the run's
+    /// `--envs` (each host's daemon its own range; series and window shares
+    /// stay the whole run's).
+    #[arg(long, value_parser = parse_range, requires = "train_batch")]
+    world_range: Option<(u32, u32)>,
     /// The index of the first episode played.
     #[arg(long, default_value_t = 0)]
     first_episode: u64,
@@ -84,6 +89,15 @@ struct Args {
     /// each: a host's part of a rollout spread over hosts.
     #[arg(long, conflicts_with = "train_batch")]
     episode_log: Option<PathBuf>,
+}
+
+/// `A..B`, two world indices.
+fn parse_range(s: &str) -> Result<(u32, u32), String> {
+    let (a, b) = s
+        .split_once("..")
+        .ok_or_else(|| format!("`{s}` is not A..B"))?;
+    let n = |x: &str| x.parse::<u32>().map_err(|e| format!("`{x}` in `{s}`: {e}"));
+    Ok((n(a)?, n(b)?))
 }
 
 fn main() -> ExitCode {
@@ -102,6 +116,15 @@ fn main() -> ExitCode {
             return ExitCode::from(2);
         }
     };
+    if let Some((first, end)) = a.world_range {
+        plan = match plan.with_world_range(first, end) {
+            Ok(p) => p,
+            Err(e) => {
+                eprintln!("env-daemon: {e}");
+                return ExitCode::from(2);
+            }
+        };
+    }
     plan.threads = a.threads.max(1);
     plan.episodes = a.episodes;
     plan.seed = a.seed;
@@ -159,7 +182,8 @@ fn main() -> ExitCode {
             every: a.checkpoint_every,
         });
         if let Some(v) = a.resume_version {
-            match env_daemon::checkpoint::load(dir, v, plan.worlds, &plan.config) {
+            let range = plan.world_range.clone();
+            match env_daemon::checkpoint::load_range(dir, v, range, plan.worlds, &plan.config) {
                 Ok(r) => plan.resume = Some(r),
                 Err(e) => {
                     eprintln!("env-daemon: {e}");

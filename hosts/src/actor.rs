@@ -88,6 +88,8 @@ pub fn run(args: &ActorArgs) -> Result<(), ActorError> {
     let mut weights: Option<PathBuf> = None;
     let mut request = WorkRequest {
         host: name.clone(),
+        envs: Some(args.envs.max(args.workers)),
+        workers: Some(args.workers.max(1)),
         done: None,
         failed: None,
     };
@@ -96,8 +98,28 @@ pub fn run(args: &ActorArgs) -> Result<(), ActorError> {
         request.done = None;
         match reply {
             WorkReply::Finished => return Ok(()),
-            WorkReply::Refused { why } => return Err(ActorError::Refused(why)),
+            WorkReply::Refused { why } => return Err(ActorError::NotTaken(why)),
             WorkReply::Wait { ms } => pause(Duration::from_millis(ms.min(5_000)), &mut watch)?,
+            WorkReply::Train { share } => {
+                let workers = args.workers.max(1);
+                let played = crate::train_host::play(
+                    s,
+                    &secret.run,
+                    &name,
+                    workers,
+                    &share,
+                    &scratch,
+                    &mut watch,
+                );
+                if let Err(e) = played {
+                    // Said and gone at once: closing a session whose link
+                    // was cut while busy waits for its socket's linger (10 s).
+                    eprintln!("skyfleet-hosts actor: {e}");
+                    drop(scratch);
+                    std::process::exit(2);
+                }
+                return Ok(());
+            }
             WorkReply::Play { part, spec } => {
                 spec.check().map_err(ActorError::Refused)?;
                 if let (Some(bytes), None) = (spec.weights_bytes, &weights) {
@@ -126,10 +148,10 @@ pub fn run(args: &ActorArgs) -> Result<(), ActorError> {
 }
 
 /// The listener's liveliness, as this host sees it.
-struct ListenerWatch(Liveliness);
+pub(crate) struct ListenerWatch(Liveliness);
 
 impl ListenerWatch {
-    fn check(&mut self) -> Result<(), ActorError> {
+    pub(crate) fn check(&mut self) -> Result<(), ActorError> {
         if INTERRUPTED.load(Ordering::SeqCst) {
             return Err(ActorError::Interrupted);
         }
@@ -308,8 +330,8 @@ fn hostname() -> String {
 
 /// This process's private files (the world, the weights, the episode
 /// logs), removed with it.
-struct Scratch {
-    dir: PathBuf,
+pub(crate) struct Scratch {
+    pub(crate) dir: PathBuf,
 }
 
 impl Scratch {
@@ -327,7 +349,7 @@ impl Scratch {
         Ok(Scratch { dir })
     }
 
-    fn write(&self, path: &Path, data: &[u8]) -> Result<(), ActorError> {
+    pub(crate) fn write(&self, path: &Path, data: &[u8]) -> Result<(), ActorError> {
         use std::io::Write;
         let io = |source| ActorError::Io {
             what: "writing",

@@ -17,7 +17,6 @@ use crate::export::say_ready;
 use crate::link::{self, Liveliness, Side, declaring};
 use crate::secret::{Secret, random_hex};
 use crate::wire::{self, OBS_BATCH, OBS_STOP, OpenShard, ShardOpened};
-use iceoryx2::port::update_connections::UpdateConnections as _;
 use iceoryx2::prelude::*;
 use shm_schemas::run::{self, EVENT_OBS_READY, EVENT_STOP, Hello, RunMeta};
 use shm_schemas::transport::{self, ShardSizes, TransportError};
@@ -186,7 +185,7 @@ struct RunMirror {
     heartbeat: transport::HeartbeatWriter,
     shards: Vec<ShardMirror>,
     bad_hellos: u64,
-    meta_pub: (transport::BytesService, transport::BytesPublisher),
+    meta_pub: transport::MetaPublisher,
     _hello: transport::BytesService,
 }
 
@@ -196,14 +195,7 @@ impl RunMirror {
         let node = transport::node(&run::daemon_node(&run_id))?;
         transport::cleanup_dead_nodes(&node);
         let agents = meta.shards as usize;
-        let meta_service = transport::create_meta(&node, &run_id, agents)?;
-        let text = serde_json::to_vec(&meta).expect("metadata serialises");
-        let meta_pub = meta_service
-            .publisher_builder()
-            .initial_max_slice_len(text.len())
-            .create()
-            .map_err(transport::ctx("metadata publisher"))?;
-        transport::send_bytes(&meta_pub, &text)?;
+        let meta_pub = transport::MetaPublisher::publish(&node, &meta, agents)?;
         let heartbeat = transport::HeartbeatWriter::create(&node, &run_id, agents)?;
         let hello_service = transport::create_hello(&node, &run_id, agents)?;
         let hello = hello_service
@@ -223,7 +215,7 @@ impl RunMirror {
             heartbeat,
             shards: Vec::new(),
             bad_hellos: 0,
-            meta_pub: (meta_service, meta_pub),
+            meta_pub,
             _hello: hello_service,
         })
     }
@@ -236,7 +228,7 @@ impl RunMirror {
     fn tick(&mut self, s: &zenoh::Session, run: &str) -> Result<(), AgentHostError> {
         self.heartbeat.beat()?;
         // A new subscriber gets the metadata from history once we update.
-        let _ = self.meta_pub.1.update_connections();
+        self.meta_pub.offer();
         while let Some(sample) = self
             .hello
             .receive()

@@ -66,10 +66,12 @@ pub enum ActorError {
     Name(String),
     #[error("no listener of run {run} answered within {secs} s")]
     NoListener { run: String, secs: u64 },
-    #[error("the listener's host is lost (its liveliness ended): stopping")]
+    #[error("the listener's host is lost (its session or its beat ended): stopping")]
     ListenerLost,
     #[error("the listener sent what this host refuses: {0}")]
     Refused(String),
+    #[error("the listener refused this host: {0}")]
+    NotTaken(String),
     #[error(
         "this host's rollout of part {part} failed ({why}): the listener gives the part to another host"
     )]
@@ -78,6 +80,63 @@ pub enum ActorError {
     Garbled(#[source] serde_json::Error),
     #[error("asking the listener for work: {0}")]
     Query(#[source] zenoh::Error),
+    #[error("{what} {}: {source}", path.display())]
+    Io {
+        what: &'static str,
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("this host's part of the training run failed: {0}")]
+    TrainFailed(String),
+    #[error("sending to the learner's host: {source}")]
+    Send { source: zenoh::Error },
+    #[error(transparent)]
+    Transport(#[from] shm_schemas::transport::TransportError),
+    #[error("interrupted (SIGINT or SIGTERM)")]
+    Interrupted,
+}
+
+/// What ends the learner's host of a training run over rollout hosts.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainListenError {
+    #[error(transparent)]
+    Link(#[from] LinkError),
+    #[error(transparent)]
+    Transport(#[from] shm_schemas::transport::TransportError),
+    #[error(transparent)]
+    Config(#[from] world::ConfigError),
+    #[error("--{flag} = {value} is out of range: allowed {allowed}")]
+    OutOfRange {
+        flag: &'static str,
+        value: String,
+        allowed: String,
+    },
+    #[error(
+        "the rollout hosts took {taken} of the run's {worlds} worlds within {secs} s (skyfleet actor --connect ... --envs N on each)"
+    )]
+    NotHosted { taken: u32, worlds: u32, secs: u64 },
+    #[error("rollout host {host} was given its worlds but did not start within {secs} s")]
+    NotReady { host: String, secs: u64 },
+    #[error("rollout host {host} sent what this side cannot read: {why}")]
+    Garbled { host: String, why: String },
+    #[error(
+        "rollout host {host} failed: {why}; the run was stopped (skyfleet train --resume goes on from its last checkpoint)"
+    )]
+    HostFailed { host: String, why: String },
+    #[error(
+        "rollout host {host} (worlds {first}..{end}) is lost{}; the run was stopped: skyfleet train --resume with the same flags goes on from its last checkpoint",
+        .window.map(|w| format!(" in window {w}")).unwrap_or_default()
+    )]
+    HostLost {
+        host: String,
+        first: u32,
+        end: u32,
+        window: Option<u64>,
+    },
+    #[error("the learner {0}")]
+    Learner(String),
+    #[error("sending the weights to the rollout hosts: {source}")]
+    Send { source: zenoh::Error },
     #[error("{what} {}: {source}", path.display())]
     Io {
         what: &'static str,

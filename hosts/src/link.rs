@@ -12,6 +12,10 @@ use zenoh::Wait;
 /// A link's lease (ms): a host whose link is cut is noticed within it.
 pub const LEASE_MS: u64 = 3_000;
 
+/// The longest a send may wait for room in a link's queue (ms) before the
+/// link is taken for dead.
+pub const BLOCK_BEFORE_CLOSE_MS: u64 = 2_000;
+
 /// An open session and the dictionary file it checks credentials against.
 pub struct Link {
     pub session: zenoh::Session,
@@ -46,6 +50,13 @@ pub fn open(side: Side<'_>, secret: &Secret) -> Result<Link, LinkError> {
     set(&mut c, "scouting/multicast/enabled", "false".into())?;
     set(&mut c, "scouting/gossip/enabled", "false".into())?;
     set(&mut c, "transport/link/tx/lease", LEASE_MS.to_string())?;
+    // A blocked send (a full queue on a cut link) closes the session after
+    // this long, not Zenoh's 5 s: the loss is then noticed within 5 s.
+    set(
+        &mut c,
+        "transport/link/tx/queue/congestion_control/block/wait_before_close",
+        (BLOCK_BEFORE_CLOSE_MS * 1000).to_string(),
+    )?;
     set(&mut c, "transport/auth/usrpwd/user", json(USER))?;
     set(
         &mut c,
@@ -211,5 +222,84 @@ impl Liveliness {
     pub fn gone(&mut self) -> bool {
         self.look();
         self.lost
+    }
+}
+
+/// How often a training run's sides beat to each other (ms).
+pub const BEAT_MS: u64 = 500;
+
+/// Beats on a key every [`BEAT_MS`], from a thread of its own, until
+/// dropped. A side that hears no beat for [`LEASE_MS`] takes the other for
+/// lost: Zenoh's own notice of a cut link can wait for a socket's linger
+/// (10 s) when the link was busy as it went down.
+pub struct Beating {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Beating {
+    pub fn start(s: &zenoh::Session, key: String) -> Result<Beating, LinkError> {
+        let publisher = s
+            .declare_publisher(key.clone())
+            // A beat never waits for room: one lost to a full queue is silence.
+            .congestion_control(zenoh::qos::CongestionControl::Drop)
+            .wait()
+            .map_err(declaring(format!("the beat on {key}")))?;
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let stopping = stop.clone();
+        let thread = std::thread::spawn(move || {
+            while !stopping.load(Ordering::SeqCst) {
+                let _ = publisher.put(Vec::<u8>::new()).wait();
+                std::thread::sleep(std::time::Duration::from_millis(BEAT_MS));
+            }
+        });
+        Ok(Beating {
+            stop,
+            thread: Some(thread),
+        })
+    }
+}
+
+impl Drop for Beating {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::SeqCst);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// When the other side's beats last came (kept by Zenoh's own thread, so
+/// a busy reader is never taken for a silent peer).
+pub struct Heard {
+    /// Milliseconds after `t0` of the last beat; 0 before the first.
+    last_ms: std::sync::Arc<AtomicU64>,
+    t0: std::time::Instant,
+    _sub: zenoh::pubsub::Subscriber<()>,
+}
+
+impl Heard {
+    pub fn listen(s: &zenoh::Session, key: &str) -> Result<Heard, LinkError> {
+        let last_ms = std::sync::Arc::new(AtomicU64::new(0));
+        let t0 = std::time::Instant::now();
+        let last = last_ms.clone();
+        let sub = s
+            .declare_subscriber(key)
+            .callback(move |_| {
+                last.store((t0.elapsed().as_millis() as u64).max(1), Ordering::SeqCst);
+            })
+            .wait()
+            .map_err(declaring(format!("the beats on {key}")))?;
+        Ok(Heard {
+            last_ms,
+            t0,
+            _sub: sub,
+        })
+    }
+
+    /// Whether beats came and then none for [`LEASE_MS`].
+    pub fn lost(&self) -> bool {
+        let last = self.last_ms.load(Ordering::SeqCst);
+        last > 0 && (self.t0.elapsed().as_millis() as u64).saturating_sub(last) > LEASE_MS
     }
 }

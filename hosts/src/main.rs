@@ -10,6 +10,8 @@ mod export;
 mod link;
 mod listen;
 mod secret;
+mod train_host;
+mod train_listen;
 mod wire;
 
 use clap::{Parser, Subcommand};
@@ -30,6 +32,9 @@ struct Cli {
 enum Command {
     /// Share a rollout's episodes among the actor hosts that connect; print one report.
     Rollout(listen::ListenArgs),
+    /// The learner's host of a training run over rollout hosts (`skyfleet
+    /// train --listen` starts it): mirrors the hosts' worlds here for the learner.
+    TrainListen(train_listen::TrainListenArgs),
     /// Play parts of a run whose listener is on another host.
     Actor(actor::ActorArgs),
     /// The daemon's side of a shard whose agent is on another host (the
@@ -44,6 +49,10 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let (who, result): (&str, Result<(), Box<dyn std::error::Error>>) = match &cli.command {
         Command::Rollout(a) => ("skyfleet-hosts", listen::run(a).map_err(Into::into)),
+        Command::TrainListen(a) => (
+            "skyfleet-hosts train-listen",
+            train_listen::run(a).map_err(Into::into),
+        ),
         Command::Actor(a) => ("skyfleet-hosts actor", actor::run(a).map_err(Into::into)),
         Command::ExportShard(a) => (
             "skyfleet-hosts export-shard",

@@ -79,13 +79,19 @@ impl PlaySpec {
             ("device", &self.device),
             ("actions", &self.actions),
         ] {
-            let word = !v.is_empty()
-                && v.len() <= 64
-                && !v.starts_with('-')
-                && v.chars().all(|c| c.is_ascii_alphanumeric() || c == '-');
-            if !word {
-                return Err(format!("{what} `{v}` is not a word"));
-            }
+            Self::check_word(what, v)?;
+        }
+        Ok(())
+    }
+
+    /// `v` is a word of [A-Za-z0-9-], not a flag.
+    pub fn check_word(what: &str, v: &str) -> Result<(), String> {
+        let word = !v.is_empty()
+            && v.len() <= 64
+            && !v.starts_with('-')
+            && v.chars().all(|c| c.is_ascii_alphanumeric() || c == '-');
+        if !word {
+            return Err(format!("{what} `{v}` is not a word"));
         }
         Ok(())
     }
@@ -111,6 +117,12 @@ pub struct PartFailed {
 #[serde(deny_unknown_fields)]
 pub struct WorkRequest {
     pub host: String,
+    /// The worlds and agent processes this host offers (a training run
+    /// gives it a range of at most `envs` worlds).
+    #[serde(default)]
+    pub envs: Option<u32>,
+    #[serde(default)]
+    pub workers: Option<u32>,
     #[serde(default)]
     pub done: Option<PartDone>,
     /// A host that reports a failure leaves the run after this request.
@@ -132,10 +144,143 @@ pub enum WorkReply {
     },
     /// Every episode is in: leave.
     Finished,
+    /// A training run: this host steps the worlds of its share until the
+    /// learner's last version.
+    Train {
+        share: Box<TrainShare>,
+    },
     /// The request was refused (and counted); `why` says what was wrong.
     Refused {
         why: String,
     },
+}
+
+// Training over rollout hosts (`skyfleet train --listen`, `skyfleet
+// actor`): a host asks `work` as for a rollout and is answered `Train`
+// with its share of the run's worlds; then its daemon's streams go up on
+// `skyfleet/<run>/train/up/<host>` (one ordered stream of frames, below)
+// and the learner's weights come down on `skyfleet/<run>/train/weights`.
+
+pub fn train_up_key(run: &str, host: &str) -> String {
+    format!("skyfleet/{run}/train/up/{host}")
+}
+
+pub fn train_weights_key(run: &str) -> String {
+    format!("skyfleet/{run}/train/weights")
+}
+
+/// The learner's host's beat, and a rollout host's (`link::Beating`).
+pub fn train_beat_key(run: &str) -> String {
+    format!("skyfleet/{run}/train/beat")
+}
+
+pub fn train_host_beat_key(run: &str, host: &str) -> String {
+    format!("skyfleet/{run}/train/beat/{host}")
+}
+
+/// How every rollout host of a training run plays.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainSpec {
+    /// The world's whole config as TOML.
+    pub world_toml: String,
+    /// The network the agents run (a word: `PlaySpec::check`'s rule).
+    pub policy: String,
+    pub seed: u64,
+    /// Decisions a window, the whole run's.
+    pub batch: u64,
+    /// The run's worlds: world w plays the series w, w + worlds, ...
+    pub worlds: u32,
+    pub checkpoint_every: u64,
+    pub stall_timeout_ms: u64,
+    /// The observation block's words, checked against this host's build.
+    pub obs_words: u64,
+}
+
+/// A host's share of a training run: the worlds `first..end`, and their
+/// states when the run resumes.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainShare {
+    pub spec: TrainSpec,
+    pub first: u32,
+    pub end: u32,
+    /// The checkpoint the run resumes from: its version and each world's
+    /// file (sealed JSON, as the daemon wrote it).
+    pub resume: Option<(u64, Vec<(u32, String)>)>,
+}
+
+/// Frames of a host's up stream: a tag, the payload's length in words,
+/// the payload. A message holds any number, in the order they happened.
+pub mod frame {
+    /// Observation blocks, back to back, as the daemon published them.
+    pub const OBS: u64 = 1;
+    /// Action records, as the agents published them.
+    pub const ACTIONS: u64 = 2;
+    /// Boundary observation blocks.
+    pub const BOUNDARY: u64 = 3;
+    /// Episode ends (`EpisodeEnd` records).
+    pub const ENDS: u64 = 4;
+    /// The host's `WindowEnd` of a window: everything of it came before.
+    pub const WINDOW: u64 = 5;
+    /// A world's checkpoint file: version, world, byte length, the bytes.
+    pub const STATE: u64 = 6;
+    /// The host's daemon and agents are up and its bridge listens.
+    pub const READY: u64 = 7;
+    /// The host's daemon ended well on the last version.
+    pub const DONE: u64 = 8;
+    /// The host failed; the payload is why (UTF-8).
+    pub const FAILED: u64 = 9;
+
+    /// Appends one frame to `out`.
+    pub fn push(out: &mut Vec<u64>, tag: u64, payload: &[u64]) {
+        out.extend([tag, payload.len() as u64]);
+        out.extend_from_slice(payload);
+    }
+
+    /// Bytes as words, zero-padded, their length first.
+    pub fn bytes(data: &[u8]) -> Vec<u64> {
+        let mut w = vec![data.len() as u64];
+        w.extend(data.chunks(8).map(|c| {
+            let mut b = [0u8; 8];
+            b[..c.len()].copy_from_slice(c);
+            u64::from_le_bytes(b)
+        }));
+        w
+    }
+
+    /// What [`bytes`] made, back.
+    pub fn unbytes(words: &[u64]) -> Option<Vec<u8>> {
+        let (&len, rest) = words.split_first()?;
+        let len = usize::try_from(len).ok()?;
+        if len.div_ceil(8) != rest.len() {
+            return None;
+        }
+        let mut b: Vec<u8> = rest.iter().flat_map(|w| w.to_le_bytes()).collect();
+        b.truncate(len);
+        Some(b)
+    }
+
+    /// A message's frames, or why it is malformed.
+    pub fn parse(words: &[u64]) -> Result<Vec<(u64, &[u64])>, String> {
+        let mut frames = Vec::new();
+        let mut rest = words;
+        while !rest.is_empty() {
+            let [tag, len, ..] = rest else {
+                return Err("a frame cut short in its header".into());
+            };
+            let len = usize::try_from(*len).map_err(|_| "a frame's length overflows")?;
+            if !(OBS..=FAILED).contains(tag) {
+                return Err(format!("a frame of unknown kind {tag}"));
+            }
+            let body = rest
+                .get(2..2 + len)
+                .ok_or_else(|| format!("a frame of kind {tag} cut short"))?;
+            frames.push((*tag, body));
+            rest = &rest[2 + len..];
+        }
+        Ok(frames)
+    }
 }
 
 // A shard's agent on another host (`export-shard` on the daemon's host,
@@ -193,10 +338,6 @@ pub fn bytes_to_words(bytes: &[u8]) -> Option<Vec<u64>> {
     if !bytes.len().is_multiple_of(8) {
         return None;
     }
-    Some(
-        bytes
-            .chunks_exact(8)
-            .map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes")))
-            .collect(),
-    )
+    // One copy, whatever the bytes' alignment (little-endian targets only).
+    Some(bytemuck::pod_collect_to_vec(bytes))
 }

@@ -5,7 +5,7 @@
 
 use clap::Parser;
 use learner::TrainConfig;
-use learner::source::Source;
+use learner::source::{Source, SourceError};
 use learner::trainer::Settings;
 use policy::Architecture;
 use std::io::Write;
@@ -54,6 +54,11 @@ struct Args {
     /// daemon resumes from the same one).
     #[arg(long)]
     resume_version: Option<u64>,
+    /// Benchmarks only: collect this many windows and publish the same
+    /// weights as each next version, no update; print the decisions a
+    /// second the windows brought (`scripts/hosts-bench.sh --train`).
+    #[arg(long)]
+    collect_only_windows: Option<u64>,
 }
 
 fn main() -> ExitCode {
@@ -83,7 +88,44 @@ enum LearnerError {
     Train(#[from] learner::trainer::TrainError),
 }
 
+/// `--collect-only-windows`: the windows' throughput with no update.
+fn collect_only(args: &Args, windows: u64) -> Result<(), LearnerError> {
+    let net = policy::PolicyNet::seeded(args.policy, &policy::cpu(), args.init_seed);
+    let flat = policy::weights::flatten(&net);
+    let mut source = Source::join(&args.run_id, flat.len())?;
+    let arch = args.policy.index();
+    let t0 = std::time::Instant::now();
+    let (mut decisions, mut received) = (0u64, 0u64);
+    let sent = |e: shm_schemas::transport::TransportError| LearnerError::from(SourceError::from(e));
+    source.publish(arch, 0, 0, &flat).map_err(sent)?;
+    for v in 0..windows {
+        let data = source.collect(v)?;
+        let end = data.end.expect("a collected window is closed");
+        decisions += end.decisions;
+        received += data.obs.len() as u64;
+        let last = v + 1 == windows;
+        let flags = if last {
+            shm_schemas::training::WEIGHTS_LAST
+        } else {
+            0
+        };
+        source.publish(arch, v + 1, flags, &flat).map_err(sent)?;
+    }
+    let wall_s = t0.elapsed().as_secs_f64();
+    source.await_daemon_end(std::time::Duration::from_millis(
+        shm_schemas::run::DAEMON_END_MS,
+    ))?;
+    let line = serde_json::json!({
+        "windows": windows, "decisions": decisions, "received": received,
+        "wall_s": wall_s, "decisions_per_s": decisions as f64 / wall_s,
+    });
+    say(&format!("result {line}")).map_err(|e| learner::trainer::TrainError::Report(e).into())
+}
+
 fn train(args: &Args) -> Result<(), LearnerError> {
+    if let Some(windows) = args.collect_only_windows {
+        return collect_only(args, windows);
+    }
     let config = match &args.config {
         Some(p) => TrainConfig::from_file(p)?,
         None => TrainConfig::default(),

@@ -147,14 +147,17 @@ impl Source {
     /// Moves everything waiting in the streams into `data`.
     fn drain(&mut self, data: &mut WindowData) -> Result<(), TransportError> {
         let r = &mut self.received;
+        let obs_words = self.meta.obs_words;
         for s in &self.shards {
             while let Some(sample) = s
                 .obs
                 .receive()
                 .map_err(transport::ctx("receiving observations"))?
             {
-                r.observations += 1;
-                data.add_observation(sample.payload());
+                for block in blocks(sample.payload(), obs_words, data) {
+                    r.observations += 1;
+                    data.add_observation(block);
+                }
             }
             while let Some(sample) = s
                 .actions
@@ -173,8 +176,10 @@ impl Source {
                 .receive()
                 .map_err(transport::ctx("receiving boundary observations"))?
             {
-                r.boundary += 1;
-                data.add_boundary(sample.payload());
+                for block in blocks(sample.payload(), obs_words, data) {
+                    r.boundary += 1;
+                    data.add_boundary(block);
+                }
             }
             while let Some(sample) = s
                 .outcomes
@@ -257,6 +262,21 @@ impl Source {
     }
 }
 
+/// The blocks of an observation sample: one (a daemon's), or several back
+/// to back (the mirror of rollout hosts, hosts/); a sample of no whole
+/// number of blocks is refused.
+fn blocks<'a>(
+    words: &'a [u64],
+    obs_words: usize,
+    data: &mut WindowData,
+) -> std::slice::ChunksExact<'a, u64> {
+    if obs_words == 0 || words.is_empty() || !words.len().is_multiple_of(obs_words) {
+        data.refused += 1;
+        return words[..0].chunks_exact(1);
+    }
+    words.chunks_exact(obs_words)
+}
+
 /// The learner binary's windows: the daemon's, over shared memory.
 impl crate::trainer::Windows for Source {
     type Error = SourceError;
@@ -283,5 +303,23 @@ impl crate::trainer::Windows for Source {
     fn finish_unread(&mut self) -> Result<(), SourceError> {
         // Nothing collected, so the daemon may not have read the version yet.
         self.await_daemon_end(Duration::from_millis(run::DAEMON_END_MS))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_sample_holds_whole_blocks_or_is_refused() {
+        let mut data = WindowData::default();
+        let words: Vec<u64> = (0..12).collect();
+        let got: Vec<&[u64]> = blocks(&words, 4, &mut data).collect();
+        assert_eq!(got, [&words[0..4], &words[4..8], &words[8..12]]);
+        assert_eq!(blocks(&words[..4], 4, &mut data).count(), 1);
+        assert_eq!(data.refused, 0);
+        assert_eq!(blocks(&words[..6], 4, &mut data).count(), 0);
+        assert_eq!(blocks(&[], 4, &mut data).count(), 0);
+        assert_eq!(data.refused, 2);
     }
 }

@@ -572,6 +572,43 @@ pub fn create_meta(
         .map_err(ctx(format!("creating {name}")))
 }
 
+/// The run's metadata, published once (history 1) by a mirror of a run
+/// (an agent host's, a learner's host's over rollout hosts): the publisher
+/// lives while readers may still join.
+pub struct MetaPublisher {
+    publisher: BytesPublisher,
+    _service: BytesService,
+}
+
+impl MetaPublisher {
+    pub fn publish(
+        node: &Node<Ipc>,
+        meta: &run::RunMeta,
+        agents: usize,
+    ) -> Result<MetaPublisher, TransportError> {
+        let service = create_meta(node, &meta.run_id, agents)?;
+        let text = serde_json::to_vec(meta).expect("metadata serialises");
+        let publisher = service
+            .publisher_builder()
+            .initial_max_slice_len(text.len())
+            .create()
+            .map_err(ctx("metadata publisher"))?;
+        send_bytes(&publisher, &text)?;
+        Ok(MetaPublisher {
+            publisher,
+            _service: service,
+        })
+    }
+
+    /// Hands the metadata to readers that joined since: iceoryx2 gives a
+    /// late subscriber the history only when the publisher looks.
+    pub fn offer(&self) {
+        let _ = iceoryx2::port::update_connections::UpdateConnections::update_connections(
+            &self.publisher,
+        );
+    }
+}
+
 /// The daemon's heartbeat: only the newest beat matters (history 1, safe
 /// overflow), so a reader that looks now and then sees whether any came.
 pub fn create_heartbeat(

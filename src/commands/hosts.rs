@@ -17,7 +17,7 @@ pub struct HostsArgs {
 }
 
 /// skyfleet-hosts beside this binary, or how to build it.
-fn hosts_binary() -> Result<std::path::PathBuf, CommandError> {
+pub(crate) fn hosts_binary() -> Result<std::path::PathBuf, CommandError> {
     crate::rollout::binary("skyfleet-hosts").map_err(|_| {
         refused!(
             "skyfleet-hosts is not built beside skyfleet: runs across hosts need it \

@@ -63,6 +63,16 @@ pub struct TrainArgs {
     /// learner stopped (SIGSTOP), for this long is named and the run stops.
     #[arg(long, default_value_t = shm_schemas::run::STALL_TIMEOUT_MS)]
     pub stall_timeout_ms: u64,
+    /// Train over rollout hosts: listen on this Zenoh endpoint (such as
+    /// tcp/0.0.0.0:7447); each rollout host runs `skyfleet actor --connect
+    /// ENDPOINT --envs N --workers W` and takes the next N of --envs
+    /// worlds. This host runs only the learner (docs/DISTRIBUTED.md).
+    #[arg(long, conflicts_with = "serial")]
+    pub listen: Option<String>,
+    /// The run's secret for --listen (made here, mode 0600, if missing; a
+    /// copy goes to each rollout host).
+    #[arg(long, requires = "listen", default_value = "skyfleet-run.secret")]
+    pub secret_file: PathBuf,
     /// The learner showing no sign of life (it prints one at least once a
     /// second while it works) for this long is hung: the run stops, its
     /// last checkpoint kept.
@@ -160,6 +170,10 @@ fn plan(args: &TrainArgs) -> Result<(train::Training, learner::TrainConfig), Com
         train_config: args.config.clone(),
         stall_timeout: std::time::Duration::from_millis(args.stall_timeout_ms),
         learner_timeout: std::time::Duration::from_secs(args.learner_timeout_s),
+        listen: args
+            .listen
+            .clone()
+            .map(|endpoint| (endpoint, args.secret_file.clone())),
     };
     Ok((plan, config))
 }

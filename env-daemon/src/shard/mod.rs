@@ -191,7 +191,7 @@ fn open_shard(
     shard: u32,
 ) -> Result<(ShardPorts, EventListener, ShardServices), DaemonError> {
     let layout: ObsLayout = plan.layout;
-    let worlds: Vec<u32> = (0..plan.worlds)
+    let worlds: Vec<u32> = (plan.world_range.clone())
         .filter(|w| w % plan.shards == shard)
         .collect();
     let sizes = ShardSizes {
