@@ -470,7 +470,11 @@ fn mirror_said(mirror: &mut Child, out: &Path) -> Option<CommandError> {
     loop {
         match mirror.try_wait() {
             Ok(Some(status)) if !status.success() => {
-                return Some(mirror_failed(out, mirror.id(), status));
+                // A learner that failed on its own says more of it itself.
+                return match mirror_stopped(out) {
+                    Some(why) if why.starts_with("the learner") => None,
+                    _ => Some(mirror_failed(out, mirror.id(), status)),
+                };
             }
             Ok(None) if t0.elapsed() < Duration::from_secs(1) => {
                 std::thread::sleep(Duration::from_millis(10))
@@ -488,6 +492,11 @@ fn start_mirror(
     endpoint: &str,
     secret: &Path,
 ) -> Result<Child, CommandError> {
+    // An interrupted run's books are not this one's (its `stopped` above all).
+    let books = t.out.join(HOSTS);
+    if books.exists() {
+        std::fs::remove_file(&books).map_err(crate::error::io("removing", &books))?;
+    }
     let mut cmd = Command::new(crate::commands::hosts::hosts_binary()?);
     cmd.args(["train-listen", "--listen", endpoint, "--run-id", run_id])
         .arg("--secret-file")
@@ -545,11 +554,7 @@ fn await_mirror(mirror: &mut Child, out: &Path) -> Result<(), CommandError> {
 /// The mirror's end, in its own words where it wrote them (hosts.json's
 /// `stopped`: the host lost, failed or never come).
 fn mirror_failed(out: &Path, pid: u32, status: std::process::ExitStatus) -> CommandError {
-    let said = std::fs::read_to_string(out.join(HOSTS))
-        .ok()
-        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-        .and_then(|v| v["stopped"].as_str().map(str::to_string));
-    match said {
+    match mirror_stopped(out) {
         Some(why) => TrainRunError::HostsStopped(why).into(),
         None => TrainRunError::Failed {
             who: "the rollout hosts' side (skyfleet-hosts train-listen)".into(),
@@ -558,6 +563,14 @@ fn mirror_failed(out: &Path, pid: u32, status: std::process::ExitStatus) -> Comm
         }
         .into(),
     }
+}
+
+/// Why the mirror says the run stopped (hosts.json's `stopped`).
+fn mirror_stopped(out: &Path) -> Option<String> {
+    std::fs::read_to_string(out.join(HOSTS))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v["stopped"].as_str().map(str::to_string))
 }
 
 fn supervise(

@@ -86,8 +86,22 @@ pub enum ActorError {
         path: PathBuf,
         source: std::io::Error,
     },
-    #[error("this host's part of the training run failed: {0}")]
-    TrainFailed(String),
+    #[error("{who} stopped with {status}")]
+    ChildStopped { who: String, status: String },
+    #[error("this host's daemon did not start: {0}")]
+    DaemonNotStarted(#[source] shm_schemas::transport::TransportError),
+    #[error(
+        "this host's {what} is {here:#x}, the learner's {learner:#x}: build both from the same skyfleet"
+    )]
+    OtherBuild {
+        what: &'static str,
+        here: u64,
+        learner: u64,
+    },
+    #[error("the learner's host sent unreadable weights: {0}")]
+    BadWeights(String),
+    #[error(transparent)]
+    Token(#[from] shm_schemas::run::TokenError),
     #[error("sending to the learner's host: {source}")]
     Send { source: zenoh::Error },
     #[error(transparent)]
@@ -133,8 +147,14 @@ pub enum TrainListenError {
         end: u32,
         window: Option<u64>,
     },
-    #[error("the learner {0}")]
-    Learner(String),
+    #[error("the learner did not join within {0} s")]
+    LearnerLate(u64),
+    #[error("the learner sent weights this side cannot read: {0}")]
+    LearnerWeights(String),
+    #[error("the learner is gone")]
+    LearnerGone,
+    #[error("this side's Zenoh session ended")]
+    LinkGone,
     #[error("sending the weights to the rollout hosts: {source}")]
     Send { source: zenoh::Error },
     #[error("{what} {}: {source}", path.display())]

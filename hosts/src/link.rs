@@ -241,8 +241,11 @@ impl Beating {
     pub fn start(s: &zenoh::Session, key: String) -> Result<Beating, LinkError> {
         let publisher = s
             .declare_publisher(key.clone())
-            // A beat never waits for room: one lost to a full queue is silence.
+            // A beat never waits for room, and goes ahead of the data
+            // (its own queue): on a busy link it is not silence.
             .congestion_control(zenoh::qos::CongestionControl::Drop)
+            .priority(zenoh::qos::Priority::RealTime)
+            .express(true)
             .wait()
             .map_err(declaring(format!("the beat on {key}")))?;
         let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));

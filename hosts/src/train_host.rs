@@ -152,9 +152,41 @@ fn write_share(share: &TrainShare, scratch: &Scratch) -> Result<(PathBuf, PathBu
 }
 
 /// Plays `share` until the learner's last version; `Ok` once this host's
-/// daemon ended well on it.
+/// daemon ended well on it. A failure is told to the learner's host (a
+/// `failed` frame with the reason) before it is returned.
 pub fn play(
     s: &zenoh::Session,
+    run_name: &str,
+    host: &str,
+    workers: u32,
+    share: &TrainShare,
+    scratch: &Scratch,
+    watch: &mut ListenerWatch,
+) -> Result<(), ActorError> {
+    let up = s
+        .declare_publisher(wire::train_up_key(run_name, host))
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .wait()
+        .map_err(|source| ActorError::Send { source })?;
+    let played = play_share(s, &up, run_name, host, workers, share, scratch, watch);
+    if let Err(e) = &played
+        && !matches!(e, ActorError::ListenerLost | ActorError::Interrupted)
+    {
+        let mut f = Vec::new();
+        frame::push(
+            &mut f,
+            frame::FAILED,
+            &frame::bytes(e.to_string().as_bytes()),
+        );
+        let _ = up.put(wire::words_to_bytes(&f)).wait();
+    }
+    played
+}
+
+#[allow(clippy::too_many_arguments)]
+fn play_share(
+    s: &zenoh::Session,
+    up: &zenoh::pubsub::Publisher<'_>,
     run_name: &str,
     host: &str,
     workers: u32,
@@ -171,11 +203,6 @@ pub fn play(
             share.first, share.end, spec.worlds
         )));
     }
-    let up = s
-        .declare_publisher(wire::train_up_key(run_name, host))
-        .congestion_control(zenoh::qos::CongestionControl::Block)
-        .wait()
-        .map_err(|source| ActorError::Send { source })?;
     let _beating = crate::link::Beating::start(s, wire::train_host_beat_key(run_name, host))?;
     let learner_host = crate::link::Heard::listen(s, &wire::train_beat_key(run_name))?;
     let send = |words: &[u64]| {
@@ -183,18 +210,12 @@ pub fn play(
             .wait()
             .map_err(|source| ActorError::Send { source })
     };
-    let fail = |why: String| {
-        let mut f = Vec::new();
-        frame::push(&mut f, frame::FAILED, &frame::bytes(why.as_bytes()));
-        let _ = send(&f);
-        ActorError::TrainFailed(why)
-    };
     let (world, checkpoints) = write_share(share, scratch)?;
 
     // This host's run: its own name and token, the learner's place taken here.
     let local = format!("h{:x}{:x}", std::process::id(), nanos() & 0xff_ffff);
     transport::config()?;
-    let token = run::fresh_run_token().map_err(|e| fail(e.to_string()))?;
+    let token = run::fresh_run_token()?;
     let node = transport::node(&run::learner_node(&local))?;
     let weights_service = transport::create_weights(&node, &local, workers as usize + 1)?;
     let weights = weights_service
@@ -222,20 +243,50 @@ pub fn play(
     let mut children = Local::start(share, workers, &local_run)?;
 
     // The learner's side of this host's run, as the learner joins one.
-    let daemon_alive =
-        || transport::liveness(&[run::daemon_node(&local)])[0] != transport::Liveness::Dead;
-    let meta = transport::read_meta_while(
-        &node,
-        &local,
-        Duration::from_millis(run::PEER_START_MS),
-        daemon_alive,
-    )
-    .map_err(|e| fail(format!("this host's daemon did not start: {e}")))?;
-    if meta.obs_words as u64 != spec.obs_words {
-        return Err(fail(format!(
-            "this host's observation blocks are {} words, the learner's {}: build both from the same skyfleet",
-            meta.obs_words, spec.obs_words
-        )));
+    let meta = {
+        // The daemon's own end (a bad state file, say) ends the wait at once.
+        let daemon = std::cell::RefCell::new(&mut children.children[0].1);
+        let read = transport::read_meta_while(
+            &node,
+            &local,
+            Duration::from_millis(run::PEER_START_MS),
+            || matches!(daemon.borrow_mut().try_wait(), Ok(None)),
+        );
+        let ended = daemon.borrow_mut().try_wait().ok().flatten();
+        match (read, ended) {
+            (Ok(meta), _) => meta,
+            (Err(_), Some(status)) => {
+                return Err(ActorError::ChildStopped {
+                    who: "this host's daemon".into(),
+                    status: status.to_string(),
+                });
+            }
+            (Err(e), None) => return Err(ActorError::DaemonNotStarted(e)),
+        }
+    };
+    let differs = [
+        (
+            "wire schema version",
+            meta.schema_version as u64,
+            spec.schema_version as u64,
+        ),
+        (
+            "observation layout hash",
+            meta.layout_hash,
+            spec.layout_hash,
+        ),
+        (
+            "observation block's words",
+            meta.obs_words as u64,
+            spec.obs_words,
+        ),
+    ];
+    if let Some(&(what, here, learner)) = differs.iter().find(|(_, a, b)| a != b) {
+        return Err(ActorError::OtherBuild {
+            what,
+            here,
+            learner,
+        });
     }
     let sub = |name: String| -> Result<(transport::WordsService, WordsSubscriber), ActorError> {
         let service = transport::open_words(&node, &name)?;
@@ -281,8 +332,8 @@ pub fn play(
     loop {
         let mut busy = false;
         for bytes in arrived.take().into_iter().chain(wrx.try_iter()) {
-            let h = decode_weights_header(&bytes)
-                .map_err(|e| fail(format!("the learner's host sent unreadable weights: {e}")))?;
+            let h =
+                decode_weights_header(&bytes).map_err(|e| ActorError::BadWeights(e.to_string()))?;
             last |= h.flags & WEIGHTS_LAST != 0;
             transport::send_bytes(&weights, &bytes)?;
             busy = true;
@@ -360,8 +411,10 @@ pub fn play(
                 if i > 0 && status.success() && last {
                     continue;
                 }
-                let why = format!("{who} stopped with {status}");
-                let err = fail(why);
+                let err = ActorError::ChildStopped {
+                    who: who.clone(),
+                    status: status.to_string(),
+                };
                 children.stop_all();
                 return Err(err);
             }

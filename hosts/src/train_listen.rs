@@ -168,6 +168,8 @@ fn serve(
         });
     }
     let spec = TrainSpec {
+        schema_version: shm_schemas::SCHEMA_VERSION,
+        layout_hash: shm_schemas::LAYOUT_HASH,
         world_toml: config.to_toml(),
         policy: args.policy.clone(),
         seed: args.seed,
@@ -322,7 +324,10 @@ fn join(
             let _ = q.reply(q.key_expr().clone(), json).wait();
         }
         while let Ok((h, bytes)) = rx.try_recv() {
-            let words = wire::bytes_to_words(&bytes).unwrap_or_default();
+            let words = wire::bytes_to_words(&bytes).ok_or_else(|| TrainListenError::Garbled {
+                host: hosts[h].name.clone(),
+                why: "a message that is no whole number of words".into(),
+            })?;
             for (tag, body) in frame::parse(&words).map_err(|why| TrainListenError::Garbled {
                 host: hosts[h].name.clone(),
                 why,
@@ -479,9 +484,6 @@ impl Mirror {
             |_: &iceoryx2::port::BackpressureInfo| iceoryx2::port::BackpressureAction::Retry,
         )?;
         services.push(window_service);
-        // The launcher starts the learner now.
-        println!("ready");
-        let _ = std::io::stdout().flush();
 
         Ok(Mirror {
             node,
@@ -495,34 +497,22 @@ impl Mirror {
         })
     }
 
-    /// The learner's weights, once it has made them (it does once it has
-    /// read the metadata); the heartbeat goes on meanwhile (the launcher
-    /// watches it).
-    fn await_learner(
-        &mut self,
+    /// The learner's weights, if it has made them yet (it does once it
+    /// has read the metadata).
+    fn look_for_learner(
+        &self,
         run_id: &str,
-    ) -> Result<(transport::BytesService, transport::BytesSubscriber), TrainListenError> {
-        let t0 = Instant::now();
-        let service = loop {
-            check_interrupted()?;
-            self.heartbeat.beat()?;
-            self.meta.offer();
-            match transport::open_bytes(&self.node, &run::weights_service(run_id)) {
-                Ok(service) => break service,
-                Err(e) if t0.elapsed() > Duration::from_millis(run::PEER_START_MS) => {
-                    return Err(TrainListenError::Learner(format!(
-                        "did not join within {} s: {e}",
-                        run::PEER_START_MS / 1000
-                    )));
-                }
-                Err(_) => std::thread::sleep(Duration::from_millis(5)),
-            }
+    ) -> Result<Option<(transport::BytesService, transport::BytesSubscriber)>, TrainListenError>
+    {
+        self.meta.offer();
+        let Ok(service) = transport::open_bytes(&self.node, &run::weights_service(run_id)) else {
+            return Ok(None);
         };
         let weights = service
             .subscriber_builder()
             .create()
             .map_err(transport::ctx("the weights subscriber"))?;
-        Ok((service, weights))
+        Ok(Some((service, weights)))
     }
 }
 
@@ -538,20 +528,29 @@ fn relay(
     rx: &Inbox,
     books: &mut Books,
 ) -> Result<(), TrainListenError> {
-    let (_weights_service, weights) = m.await_learner(&args.run_id)?;
+    // The learner's weights, once it has joined (the hosts are watched
+    // meanwhile, and the heartbeat goes on: the launcher watches it).
+    let mut learner = None;
+    let t0 = Instant::now();
     let mut last_sent = false;
     let mut open: Option<u64> = None;
     let mut last_look = Instant::now();
     loop {
         check_interrupted()?;
         m.heartbeat.beat()?;
-        while let Some(sample) = weights
-            .receive()
-            .map_err(transport::ctx("receiving weights"))?
-        {
-            let header = decode_weights_header(sample.payload()).map_err(|e| {
-                TrainListenError::Learner(format!("sent weights this side cannot read: {e}"))
-            })?;
+        if learner.is_none() {
+            learner = m.look_for_learner(&args.run_id)?;
+            if learner.is_none() && t0.elapsed() > Duration::from_millis(run::PEER_START_MS) {
+                return Err(TrainListenError::LearnerLate(run::PEER_START_MS / 1000));
+            }
+        }
+        let weights = learner.as_ref().map(|(_, w)| w);
+        while let Some(sample) = match weights {
+            Some(w) => w.receive().map_err(transport::ctx("receiving weights"))?,
+            None => None,
+        } {
+            let header = decode_weights_header(sample.payload())
+                .map_err(|e| TrainListenError::LearnerWeights(e.to_string()))?;
             weights_out
                 .put(sample.payload().to_vec())
                 .wait()
@@ -574,19 +573,13 @@ fn relay(
                     why,
                 })?;
                 for (tag, body) in frames {
-                    apply(
-                        args,
-                        books,
-                        &mut hosts[h],
-                        &m.shards[h],
-                        tag,
-                        body,
-                        m.obs_words,
-                    )?;
+                    let frame = Frame { tag, body, open };
+                    apply(args, books, &mut hosts[h], &m.shards[h], frame, m.obs_words)?;
                 }
             }
             Err(mpsc::RecvTimeoutError::Timeout) => {}
-            Err(mpsc::RecvTimeoutError::Disconnected) => unreachable!("this loop holds a sender"),
+            // Each host's subscriber holds a sender while the run lives.
+            Err(mpsc::RecvTimeoutError::Disconnected) => return Err(TrainListenError::LinkGone),
         }
         if let Some(v) = open
             && hosts.iter().all(|h| h.window.is_some())
@@ -626,8 +619,11 @@ fn relay(
                 }
             }
             // After the last version the learner may end before the hosts.
-            if !last_sent && transport::liveness(&m.learner)[0] == Liveness::Dead {
-                return Err(TrainListenError::Learner("is gone".into()));
+            if !last_sent
+                && learner.is_some()
+                && transport::liveness(&m.learner)[0] == Liveness::Dead
+            {
+                return Err(TrainListenError::LearnerGone);
             }
         }
     }
@@ -703,16 +699,23 @@ fn states(
         .collect()
 }
 
+/// A frame of a host's, and the window open as it came.
+struct Frame<'a> {
+    tag: u64,
+    body: &'a [u64],
+    open: Option<u64>,
+}
+
 /// One frame of a host's, published into its shard here.
 fn apply(
     args: &TrainListenArgs,
     books: &mut Books,
     h: &mut Host,
     out: &ShardOut,
-    tag: u64,
-    body: &[u64],
+    frame: Frame<'_>,
     obs_words: usize,
 ) -> Result<(), TrainListenError> {
+    let Frame { tag, body, open } = frame;
     let garbled = |why: String| TrainListenError::Garbled {
         host: h.name.clone(),
         why,
@@ -745,6 +748,15 @@ fn apply(
             let world = u32::try_from(*world).unwrap_or(u32::MAX);
             if !(h.first..h.end).contains(&world) {
                 return Err(garbled(format!("a state of world {world}, not its own")));
+            }
+            // Only the checkpoint the open window's close makes.
+            let due = open
+                .map(|w| w + 1)
+                .filter(|v| args.checkpoint_every > 0 && v.is_multiple_of(args.checkpoint_every));
+            if due != Some(*version) {
+                return Err(garbled(format!(
+                    "a state for checkpoint {version}, which is not due"
+                )));
             }
             let data =
                 frame::unbytes(rest).ok_or_else(|| garbled("a world state cut short".into()))?;

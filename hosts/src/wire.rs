@@ -182,6 +182,9 @@ pub fn train_host_beat_key(run: &str, host: &str) -> String {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrainSpec {
+    /// The learner's build's wire schema: a host of another refuses.
+    pub schema_version: u32,
+    pub layout_hash: u64,
     /// The world's whole config as TOML.
     pub world_toml: String,
     /// The network the agents run (a word: `PlaySpec::check`'s rule).
@@ -273,11 +276,11 @@ pub mod frame {
             if !(OBS..=FAILED).contains(tag) {
                 return Err(format!("a frame of unknown kind {tag}"));
             }
-            let body = rest
-                .get(2..2 + len)
+            let (body, next) = rest[2..]
+                .split_at_checked(len)
                 .ok_or_else(|| format!("a frame of kind {tag} cut short"))?;
             frames.push((*tag, body));
-            rest = &rest[2 + len..];
+            rest = next;
         }
         Ok(frames)
     }
@@ -340,4 +343,36 @@ pub fn bytes_to_words(bytes: &[u8]) -> Option<Vec<u64>> {
     }
     // One copy, whatever the bytes' alignment (little-endian targets only).
     Some(bytemuck::pod_collect_to_vec(bytes))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::frame;
+
+    #[test]
+    fn frames_parse_back_and_hostile_lengths_are_refused() {
+        let mut m = Vec::new();
+        frame::push(&mut m, frame::OBS, &[1, 2, 3]);
+        frame::push(&mut m, frame::READY, &[]);
+        frame::push(&mut m, frame::FAILED, &frame::bytes(b"its daemon stopped"));
+        let f = frame::parse(&m).unwrap();
+        assert_eq!(f.len(), 3);
+        assert_eq!(f[0], (frame::OBS, &[1u64, 2, 3][..]));
+        assert_eq!(f[1], (frame::READY, &[][..]));
+        assert_eq!(frame::unbytes(f[2].1).unwrap(), b"its daemon stopped");
+        let bad: [&[u64]; 6] = [
+            &[frame::OBS],
+            &[frame::OBS, u64::MAX],
+            &[frame::OBS, u64::MAX - 1, 0],
+            &[frame::OBS, 4, 1, 2],
+            &[99, 0],
+            &[0, 0],
+        ];
+        for b in bad {
+            assert!(frame::parse(b).is_err(), "{b:?}");
+        }
+        assert!(frame::unbytes(&[u64::MAX]).is_none());
+        assert!(frame::unbytes(&[9, 0]).is_none());
+        assert!(frame::unbytes(&[]).is_none());
+    }
 }
