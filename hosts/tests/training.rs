@@ -402,3 +402,28 @@ fn a_cut_link_and_a_lost_learner_host_are_named_within_5_s() {
     hosts.assert_empty(&hosts.host_ns(0));
     hosts.assert_empty(&hosts.listener_ns());
 }
+
+#[test]
+fn a_killed_learner_stops_the_run_and_its_hosts_within_5_s() {
+    need_hosts!();
+    let hosts = Hosts::new(1);
+    let out = hosts.dir.join("run");
+    let mut launcher = train_listen(&hosts, &out, 100_000, &[]);
+    let mut a = rollout_host(&hosts, 0, 4, 2);
+    await_checkpoint(&out, 1);
+    // The learner process alone (SIGKILL): the learner's host names it and
+    // ends the run; the rollout host sees the learner's host go.
+    let killed = kill_in(&hosts, &hosts.listener_ns(), "learner", "--run-id");
+    assert_named_within_5_s(&mut launcher, "the learner is gone", killed);
+    assert_named_within_5_s(&mut a, "listener's host is lost", killed);
+    let e = ends_failed(launcher);
+    assert!(
+        e.lines()
+            .last()
+            .is_some_and(|l| l.starts_with("skyfleet: the learner (pid")),
+        "{e}"
+    );
+    ends_failed(a);
+    hosts.assert_empty(&hosts.host_ns(0));
+    hosts.assert_empty(&hosts.listener_ns());
+}
