@@ -333,34 +333,7 @@ pub fn run(
             return Err(e);
         }
     } else {
-        let mut daemon = Command::new(binary("env-daemon")?);
-        daemon
-            .args(["--run-id", &run_id])
-            .args(&t.world_args)
-            .args([
-                "--workers",
-                &t.workers.to_string(),
-                "--envs",
-                &t.envs.to_string(),
-            ])
-            .args(["--seed", &t.seed.to_string(), "--policy-name", &t.policy])
-            .args(["--train-batch", &t.batch.to_string()])
-            .args([
-                "--stall-timeout-ms",
-                &t.stall_timeout.as_millis().to_string(),
-            ])
-            .env(shm_schemas::run::RUN_TOKEN_ENV, &token)
-            .stdout(Stdio::null());
-        if t.checkpoint_every > 0 {
-            daemon
-                .arg("--checkpoint-dir")
-                .arg(t.out.join("checkpoints"))
-                .args(["--checkpoint-every", &t.checkpoint_every.to_string()]);
-        }
-        if let Some(v) = t.resume {
-            daemon.args(["--resume-version", &v.to_string()]);
-        }
-        children.push(("env-daemon".into(), spawn(&mut daemon, "env-daemon")?));
+        children.push(("env-daemon".into(), start_daemon(t, &run_id, &token)?));
     }
     let started = (|| -> Result<mpsc::Receiver<LearnerLine>, CommandError> {
         let worker = binary("agent-worker")?;
@@ -484,6 +457,43 @@ fn mirror_said(mirror: &mut Child, out: &Path) -> Option<CommandError> {
     }
 }
 
+/// The run's env-daemon in training mode.
+fn start_daemon(t: &Training, run_id: &str, token: &str) -> Result<Child, CommandError> {
+    let mut daemon = Command::new(binary("env-daemon")?);
+    daemon
+        .args(["--run-id", run_id])
+        .args(&t.world_args)
+        .args([
+            "--workers",
+            &t.workers.to_string(),
+            "--envs",
+            &t.envs.to_string(),
+        ])
+        .args(["--seed", &t.seed.to_string(), "--policy-name", &t.policy])
+        .args(["--train-batch", &t.batch.to_string()])
+        .args([
+            "--stall-timeout-ms",
+            &t.stall_timeout.as_millis().to_string(),
+        ])
+        .env(shm_schemas::run::RUN_TOKEN_ENV, token)
+        .stdout(Stdio::null());
+    checkpoint_args(t, &mut daemon);
+    spawn(&mut daemon, "env-daemon")
+}
+
+/// Where the worlds' checkpoints go, how often, and the one to resume
+/// from: the same flags for the daemon and for skyfleet-hosts' mirror.
+fn checkpoint_args(t: &Training, cmd: &mut Command) {
+    if t.checkpoint_every > 0 {
+        cmd.arg("--checkpoint-dir")
+            .arg(t.out.join("checkpoints"))
+            .args(["--checkpoint-every", &t.checkpoint_every.to_string()]);
+    }
+    if let Some(v) = t.resume {
+        cmd.args(["--resume-version", &v.to_string()]);
+    }
+}
+
 /// skyfleet-hosts' side of a run over rollout hosts: it takes the hosts'
 /// worlds and mirrors them here as the learner's daemon.
 fn start_mirror(
@@ -512,14 +522,7 @@ fn start_mirror(
         .arg("--books")
         .arg(t.out.join(HOSTS))
         .stdout(Stdio::piped());
-    if t.checkpoint_every > 0 {
-        cmd.arg("--checkpoint-dir")
-            .arg(t.out.join("checkpoints"))
-            .args(["--checkpoint-every", &t.checkpoint_every.to_string()]);
-    }
-    if let Some(v) = t.resume {
-        cmd.args(["--resume-version", &v.to_string()]);
-    }
+    checkpoint_args(t, &mut cmd);
     spawn(&mut cmd, "skyfleet-hosts train-listen")
 }
 

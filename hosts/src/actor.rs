@@ -102,15 +102,15 @@ pub fn run(args: &ActorArgs) -> Result<(), ActorError> {
             WorkReply::Wait { ms } => pause(Duration::from_millis(ms.min(5_000)), &mut watch)?,
             WorkReply::Train { share } => {
                 let workers = args.workers.max(1);
-                let played = crate::train_host::play(
-                    s,
-                    &secret.run,
-                    &name,
+                let hosting = crate::train_host::Hosting {
+                    session: s,
+                    run: &secret.run,
+                    host: &name,
                     workers,
-                    &share,
-                    &scratch,
-                    &mut watch,
-                );
+                    share: &share,
+                    scratch: &scratch,
+                };
+                let played = crate::train_host::play(&hosting, &mut watch);
                 if let Err(e) = played {
                     // Said and gone at once: closing a session whose link
                     // was cut while busy waits for its socket's linger (10 s).

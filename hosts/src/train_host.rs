@@ -151,24 +151,29 @@ fn write_share(share: &TrainShare, scratch: &Scratch) -> Result<(PathBuf, PathBu
     Ok((world, checkpoints))
 }
 
+/// This host's part of a training run: the session, the run's and this
+/// host's names, its agents, its share and its scratch folder.
+#[derive(Clone, Copy)]
+pub struct Hosting<'a> {
+    pub session: &'a zenoh::Session,
+    pub run: &'a str,
+    pub host: &'a str,
+    pub workers: u32,
+    pub share: &'a TrainShare,
+    pub scratch: &'a Scratch,
+}
+
 /// Plays `share` until the learner's last version; `Ok` once this host's
 /// daemon ended well on it. A failure is told to the learner's host (a
 /// `failed` frame with the reason) before it is returned.
-pub fn play(
-    s: &zenoh::Session,
-    run_name: &str,
-    host: &str,
-    workers: u32,
-    share: &TrainShare,
-    scratch: &Scratch,
-    watch: &mut ListenerWatch,
-) -> Result<(), ActorError> {
-    let up = s
-        .declare_publisher(wire::train_up_key(run_name, host))
+pub fn play(h: &Hosting<'_>, watch: &mut ListenerWatch) -> Result<(), ActorError> {
+    let up = h
+        .session
+        .declare_publisher(wire::train_up_key(h.run, h.host))
         .congestion_control(zenoh::qos::CongestionControl::Block)
         .wait()
         .map_err(|source| ActorError::Send { source })?;
-    let played = play_share(s, &up, run_name, host, workers, share, scratch, watch);
+    let played = play_share(h, &up, watch);
     if let Err(e) = &played
         && !matches!(e, ActorError::ListenerLost | ActorError::Interrupted)
     {
@@ -183,17 +188,19 @@ pub fn play(
     played
 }
 
-#[allow(clippy::too_many_arguments)]
 fn play_share(
-    s: &zenoh::Session,
+    h: &Hosting<'_>,
     up: &zenoh::pubsub::Publisher<'_>,
-    run_name: &str,
-    host: &str,
-    workers: u32,
-    share: &TrainShare,
-    scratch: &Scratch,
     watch: &mut ListenerWatch,
 ) -> Result<(), ActorError> {
+    let Hosting {
+        session: s,
+        run: run_name,
+        host,
+        workers,
+        share,
+        scratch,
+    } = *h;
     let spec = &share.spec;
     let refused = |why: String| ActorError::Refused(why);
     crate::wire::PlaySpec::check_word("policy", &spec.policy).map_err(refused)?;

@@ -204,7 +204,7 @@ fn serve(
         .wait()
         .map_err(declaring("the work queryable"))?;
     let (mut hosts, rx) = join(args, s, secret, &work, &spec, books)?;
-    let mirror = Mirror::create(args, &config, &hosts)?;
+    let mirror = Mirror::create(args, &config, &layout, &hosts)?;
     // The launcher starts the learner now.
     println!("ready");
     let _ = std::io::stdout().flush();
@@ -396,9 +396,9 @@ impl Mirror {
     fn create(
         args: &TrainListenArgs,
         config: &world::Config,
+        layout: &shm_schemas::ObsLayout,
         hosts: &[Host],
     ) -> Result<Mirror, TrainListenError> {
-        let layout = world::observation::layout_for(config);
         let node = transport::node(&run::daemon_node(&args.run_id))?;
         transport::cleanup_dead_nodes(&node);
         let meta = RunMeta {
